@@ -1,0 +1,164 @@
+"""The ``visuomotor`` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from visuomotor.envs import CONDITIONS, TASKS
+
+
+def _write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write JSON atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _position(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, e.g. 0.02,-0.04; got {text!r}") from exc
+    return x, y
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from visuomotor.data.collect import CollectConfig, collect
+
+    config = CollectConfig(
+        out=args.out,
+        task=args.task,
+        condition=args.condition,
+        positions=args.positions,
+        demos_per_position=args.demos_per_position,
+        recover_share=args.recover_share,
+        max_pushes=args.max_pushes,
+        image_size=args.image_size,
+        seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    result = collect(config, progress=not args.quiet)
+    print(f"wrote {result['demos']} demos ({result['steps']} steps) to {result['out']} in {result['seconds']:.1f} s")
+    if result["failed"]:
+        print(f"warning: the expert failed on seeds {result['failed']}; those episodes were not kept", file=sys.stderr)
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from visuomotor.data.inspect import demo_video, format_summary, summarize
+
+    summary = summarize(args.file)
+    print(format_summary(summary))
+    if args.json:
+        _write_json(args.json, summary)
+    if args.video:
+        print(f"video: {demo_video(args.file, args.demo, args.video)}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from visuomotor.evaluation.run import RunConfig, run_episodes
+
+    config = RunConfig(
+        policy=args.policy,
+        task=args.task,
+        condition=args.condition,
+        episodes=args.episodes,
+        seed=args.seed,
+        image_size=args.image_size,
+        position=args.position,
+    )
+    doc = run_episodes(config, video=args.video, progress=not args.quiet)
+    lo, hi = doc["success_ci95"]
+    print(
+        f"{config.policy} on {config.condition}: {doc['success_rate'] * 100:.1f}% success over {doc['episodes']} "
+        f"episodes (95% CI {lo * 100:.1f}-{hi * 100:.1f}%)"
+    )
+    if args.json:
+        _write_json(args.json, doc)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from visuomotor.demo import DemoConfig, run_demo
+
+    report = run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed))
+    print(report)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="visuomotor", description=__doc__)
+    p.add_argument("--version", action="version", version=_version())
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("collect", help="record expert demonstrations into an HDF5 episode file")
+    c.add_argument("--task", choices=sorted(TASKS), default="compound-push")
+    c.add_argument("--out", required=True, help="output .h5 file")
+    c.add_argument("--condition", choices=CONDITIONS, default="trained")
+    c.add_argument("--positions", choices=("grid", "heldout"), default="grid")
+    c.add_argument("--demos-per-position", type=int, default=3)
+    c.add_argument("--recover-share", type=float, default=0.2, help="share of the file that is disturbed episodes")
+    c.add_argument("--max-pushes", type=int, default=None, help="keep start positions needing at most N pushes")
+    c.add_argument("--image-size", type=int, default=64)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_collect)
+
+    i = sub.add_parser("inspect", help="summary and video of an episode file")
+    i.add_argument("file")
+    i.add_argument("--json", help="write the summary as JSON here")
+    i.add_argument("--video", help="write a video (.mp4 or .gif) of one demo here")
+    i.add_argument("--demo", type=int, default=0, help="which demo --video shows")
+    i.set_defaults(func=cmd_inspect)
+
+    r = sub.add_parser("run", help="closed-loop evaluation episodes")
+    r.add_argument("--policy", required=True, help="'expert' or a policy checkpoint folder")
+    r.add_argument("--task", choices=sorted(TASKS), default="compound-push")
+    r.add_argument("--condition", choices=CONDITIONS, default="trained")
+    r.add_argument("--episodes", type=int, default=100)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--image-size", type=int, default=64)
+    r.add_argument("--position", type=_position, default=None, help="fix the block start X,Y (m) for every episode")
+    r.add_argument("--json", help="write the results as JSON here")
+    r.add_argument("--video", help="write a video of the first episode here")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--quick", action="store_true", help="a small but real run (CI)")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def _version() -> str:
+    from visuomotor import __version__
+
+    return f"visuomotor {__version__}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileExistsError, FileNotFoundError, IndexError) as exc:
+        from visuomotor.data.episodes import DatasetError
+
+        kind = "dataset error" if isinstance(exc, DatasetError) else "error"
+        print(f"visuomotor {args.command}: {kind}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,110 @@
+"""Record expert demonstrations of a task into an episode file (``visuomotor collect``)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+from tqdm import tqdm
+
+from visuomotor.data.episodes import EpisodeWriter
+from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.evaluation.rollout import rollout
+
+POSITION_SETS = ("grid", "heldout")
+
+
+@dataclass
+class CollectConfig:
+    """What ``collect`` records. Defaults: the paper-sized set (25 grid positions x 3 demos, Kase et al.
+    2019, sec. IV-A) plus disturbed episodes making up ``recover_share`` of the file, so that every unit
+    of the task graph, ``recover`` included, is demonstrated."""
+
+    out: str
+    task: str = "compound-push"
+    condition: str = "trained"
+    positions: str = "grid"
+    demos_per_position: int = 3
+    recover_share: float = 0.2
+    max_pushes: int | None = None
+    image_size: int = 64
+    seed: int = 0
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.task != "compound-push":
+            raise ValueError(f"CollectConfig.task: unknown task {self.task!r}; available: ['compound-push']")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"CollectConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
+        if self.positions not in POSITION_SETS:
+            raise ValueError(f"CollectConfig.positions must be one of {list(POSITION_SETS)}, got {self.positions!r}")
+        if self.demos_per_position < 1:
+            raise ValueError(f"CollectConfig.demos_per_position must be >= 1, got {self.demos_per_position}")
+        if not 0.0 <= self.recover_share < 1.0:
+            raise ValueError(f"CollectConfig.recover_share must lie in [0, 1), got {self.recover_share}")
+        if self.max_pushes is not None and self.max_pushes < 1:
+            raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
+
+    def plan(self) -> list[dict[str, Any]]:
+        """Every episode to record: ``{"seed", "options"}``; episode i uses seed ``seed + i``."""
+        task = DEFAULT_TASK
+        base = task.heldout_positions() if self.positions == "heldout" else task.grid_positions()
+        if self.max_pushes is not None:
+            base = [p for p in base if task.pushes_needed(p[1]) <= self.max_pushes]
+        if not base:
+            raise ValueError(f"no start position needs at most {self.max_pushes} pushes")
+        plan = [(self.condition, p) for p in base for _ in range(self.demos_per_position)]
+        n_disturbed = round(len(plan) * self.recover_share / (1.0 - self.recover_share))
+        plan += [("disturbed", base[i % len(base)]) for i in range(n_disturbed)]
+        return [
+            {"seed": self.seed + i, "options": {"condition": c, "position": [float(p[0]), float(p[1])]}}
+            for i, (c, p) in enumerate(plan)
+        ]
+
+
+def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
+    """Record the planned episodes with the scripted expert; keep the successful ones.
+
+    Returns ``{"out", "demos", "failed", "steps", "seconds"}``. Each finished demo is on disk as soon
+    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`).
+    """
+    plan = config.plan()
+    env = make_task_env(config.task, image_size=config.image_size)
+    base = env.unwrapped
+    expert = ScriptedExpert(base)
+    start = time.perf_counter()
+    failed: list[int] = []
+    writer = EpisodeWriter(
+        config.out,
+        env_id=env.spec.id,
+        env_kwargs={"image_size": config.image_size},
+        fps=base.task.control_hz,
+        task_graph=base.task_graph,
+        overwrite=config.overwrite,
+    )
+    try:
+        with h5py.File(config.out, "a") as f:
+            f["data"].attrs["collect_config"] = json.dumps(asdict(config), sort_keys=True)
+        bar = tqdm(plan, desc="collect", unit="demo", disable=not progress)
+        for item in bar:
+            result = rollout(env, expert, item["seed"], item["options"], record=True)
+            if result.success and result.episode is not None:
+                writer.append(result.episode)
+            else:
+                failed.append(item["seed"])
+            bar.set_postfix(demos=writer.count, failed=len(failed))
+    finally:
+        writer.close()
+        env.close()
+    return {
+        "out": str(Path(config.out)),
+        "demos": writer.count,
+        "failed": failed,
+        "steps": writer.total,
+        "seconds": time.perf_counter() - start,
+    }

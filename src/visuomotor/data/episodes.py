@@ -1,0 +1,309 @@
+"""Episodes on disk: HDF5, format version 1, with robomimic's key names and attributes.
+
+Layout::
+
+    /data                      attrs: format_version, env_id, env_kwargs (JSON), fps, total,
+                               env_args (JSON, robomimic-style), task_graph (JSON; compound tasks only)
+    /data/demo_<i>             attrs: num_samples, seed, reset_options (JSON)
+    /data/demo_<i>/obs/image   uint8   [T, H, W, 3]  chunked per frame, gzip
+    /data/demo_<i>/obs/joints  float32 [T, J]
+    /data/demo_<i>/actions     float32 [T, A]
+    /data/demo_<i>/states      float64 [T, S]
+    /data/demo_<i>/units       compound [U]: name, from_state, to_state, t_start, t_end (exclusive)
+
+Row ``t`` holds the observation before command ``t``. The last row of an episode is the observation
+after its final command, with ``actions`` repeating that command (the robot holds still).
+
+Writing is crash-safe: the file on disk is only ever replaced whole (write to a temporary copy, flush,
+``os.replace``), so a killed collection leaves a readable file holding every finished demo.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from visuomotor.envs.task_graph import TaskGraph, UnitSegment
+
+FORMAT_VERSION = 1
+UNIT_DTYPE = np.dtype(
+    [("name", "S32"), ("from_state", "S32"), ("to_state", "S32"), ("t_start", "<i8"), ("t_end", "<i8")]
+)
+
+
+class DatasetError(ValueError):
+    """A dataset file that cannot be used; the message names the file, the demo and what is wrong."""
+
+    def __init__(self, path: str | os.PathLike, message: str, demo: str | None = None) -> None:
+        self.path = str(path)
+        self.demo = demo
+        where = f"{self.path}" + (f" [{demo}]" if demo else "")
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass
+class Episode:
+    """One demonstration in memory. ``T`` rows; shapes as in the module docstring."""
+
+    images: np.ndarray
+    joints: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray
+    seed: int = 0
+    reset_options: dict[str, Any] = field(default_factory=dict)
+    units: list[UnitSegment] | None = None
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.images.shape[0])
+
+    def validate(self, where: str = "episode") -> None:
+        """Check dtypes, shapes and unit labels; raise ``ValueError`` naming the first problem."""
+        t = self.num_samples
+        if self.images.ndim != 4 or self.images.shape[-1] != 3 or self.images.dtype != np.uint8:
+            raise ValueError(f"{where}: images must be uint8 [T, H, W, 3], got {self.images.dtype} {self.images.shape}")
+        for name, arr in (("joints", self.joints), ("actions", self.actions), ("states", self.states)):
+            if arr.ndim != 2 or arr.shape[0] != t:
+                raise ValueError(f"{where}: {name} must be [T={t}, D], got {arr.shape}")
+        if t < 1:
+            raise ValueError(f"{where}: an episode needs at least one step")
+        if self.units:
+            prev_end = 0
+            for u in self.units:
+                if not (0 <= u.t_start < u.t_end <= t):
+                    raise ValueError(f"{where}: unit {u.name!r} spans [{u.t_start}, {u.t_end}) outside [0, {t})")
+                if u.t_start < prev_end:
+                    raise ValueError(f"{where}: unit {u.name!r} starts at {u.t_start}, before the previous one ends")
+                prev_end = u.t_end
+
+
+def _units_array(units: list[UnitSegment]) -> np.ndarray:
+    rows = []
+    for u in units:
+        for s in (u.name, u.from_state, u.to_state):
+            if len(s.encode()) > 32:
+                raise ValueError(f"unit or state name {s!r} is longer than 32 bytes")
+        rows.append((u.name.encode(), u.from_state.encode(), u.to_state.encode(), u.t_start, u.t_end))
+    return np.array(rows, dtype=UNIT_DTYPE)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class EpisodeWriter:
+    """Appends demos to an HDF5 file, each one whole or not at all.
+
+    Each :meth:`append` copies the file, adds the demo to the copy, flushes it and atomically replaces
+    the original, so a process killed at any moment leaves the last complete file. The copy makes the
+    cost of writing grow with the file size; at the default dataset size (~100 demos) it is ~1 s in all.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        env_id: str,
+        env_kwargs: dict[str, Any],
+        fps: float,
+        task_graph: TaskGraph | None = None,
+        overwrite: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(f"{self.path} exists; pass overwrite=True (--overwrite) or choose another --out")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self.count = 0
+        self.total = 0
+        env_args = {"env_name": env_id, "type": 2, "env_kwargs": env_kwargs}
+        with h5py.File(self._tmp, "w") as f:
+            g = f.create_group("data")
+            g.attrs["format_version"] = FORMAT_VERSION
+            g.attrs["env_id"] = env_id
+            g.attrs["env_kwargs"] = json.dumps(env_kwargs, sort_keys=True)
+            g.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
+            g.attrs["fps"] = float(fps)
+            g.attrs["total"] = 0
+            if task_graph is not None:
+                g.attrs["task_graph"] = task_graph.to_json()
+        self._publish()
+
+    def append(self, episode: Episode) -> str:
+        """Write ``episode`` as the next ``demo_<i>``; return its key."""
+        key = f"demo_{self.count}"
+        episode.validate(f"{self.path} [{key}]")
+        shutil.copyfile(self.path, self._tmp)
+        try:
+            with h5py.File(self._tmp, "a") as f:
+                g = f["data"].create_group(key)
+                t = episode.num_samples
+                g.attrs["num_samples"] = t
+                g.attrs["seed"] = int(episode.seed)
+                g.attrs["reset_options"] = json.dumps(episode.reset_options, sort_keys=True)
+                obs = g.create_group("obs")
+                h, w = episode.images.shape[1:3]
+                obs.create_dataset(
+                    "image", data=episode.images, chunks=(1, h, w, 3), compression="gzip", compression_opts=4
+                )
+                obs.create_dataset("joints", data=episode.joints.astype(np.float32))
+                g.create_dataset("actions", data=episode.actions.astype(np.float32))
+                g.create_dataset("states", data=episode.states.astype(np.float64))
+                if episode.units is not None:
+                    g.create_dataset("units", data=_units_array(episode.units))
+                f["data"].attrs["total"] = int(f["data"].attrs["total"]) + t
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
+        self._publish()
+        self.count += 1
+        self.total += episode.num_samples
+        return key
+
+    def _publish(self) -> None:
+        _fsync(self._tmp)
+        os.replace(self._tmp, self.path)
+
+    def close(self) -> None:
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _demo_index(key: str) -> int:
+    try:
+        return int(key.split("_", 1)[1])
+    except (IndexError, ValueError):
+        return -1
+
+
+class EpisodeDataset:
+    """Read access to an episode file, checked on open; every error names the file and the demo.
+
+    ``len(ds)``, ``ds.keys``, ``ds.load(key_or_index)``, iteration over loaded :class:`Episode` s.
+    Metadata: ``env_id``, ``env_kwargs``, ``fps``, ``total``, ``task_graph``.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DatasetError(self.path, "no such file; record one with `visuomotor collect --out FILE.h5`")
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise DatasetError(self.path, f"not a readable HDF5 file (corrupt or truncated?): {exc}") from exc
+        try:
+            self._check_header()
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _check_header(self) -> None:
+        f = self._file
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise DatasetError(self.path, "no /data group: not a visuomotor episode file")
+        attrs = f["data"].attrs
+        version = attrs.get("format_version")
+        if version is None:
+            raise DatasetError(self.path, "no format_version attribute on /data: not a visuomotor episode file")
+        if int(version) != FORMAT_VERSION:
+            raise DatasetError(
+                self.path,
+                f"format version {int(version)}, this visuomotor reads version {FORMAT_VERSION}; "
+                "re-record it with `visuomotor collect` or use the visuomotor release that wrote it",
+            )
+        try:
+            self.env_id = str(attrs["env_id"])
+            self.env_kwargs = json.loads(attrs["env_kwargs"])
+            self.fps = float(attrs["fps"])
+            self.total = int(attrs["total"])
+        except (KeyError, ValueError) as exc:
+            raise DatasetError(self.path, f"missing or malformed /data attribute ({exc})") from exc
+        graph = attrs.get("task_graph")
+        try:
+            self.task_graph: TaskGraph | None = TaskGraph.from_json(graph) if graph is not None else None
+        except ValueError as exc:
+            raise DatasetError(self.path, f"task_graph attribute: {exc}") from exc
+        keys = [k for k in f["data"] if k.startswith("demo_")]
+        bad = [k for k in keys if _demo_index(k) < 0]
+        if bad:
+            raise DatasetError(self.path, f"demo groups with malformed names: {bad}")
+        self.keys: list[str] = sorted(keys, key=_demo_index)
+        counted = sum(int(f["data"][k].attrs.get("num_samples", -1)) for k in self.keys)
+        if counted != self.total:
+            raise DatasetError(self.path, f"/data total={self.total} but the demos hold {counted} samples")
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __iter__(self) -> Iterator[Episode]:
+        for k in self.keys:
+            yield self.load(k)
+
+    def load(self, demo: str | int) -> Episode:
+        """Load one demo whole, checking its shapes."""
+        key = self.keys[demo] if isinstance(demo, int) else demo
+        if key not in self.keys:
+            raise DatasetError(self.path, f"no such demo; the file has {len(self.keys)} demos", key)
+        g = self._file["data"][key]
+        try:
+            units = None
+            if "units" in g:
+                units = [
+                    UnitSegment(
+                        r["name"].decode(),
+                        r["from_state"].decode(),
+                        r["to_state"].decode(),
+                        int(r["t_start"]),
+                        int(r["t_end"]),
+                    )
+                    for r in g["units"][()]
+                ]
+            ep = Episode(
+                images=g["obs/image"][()],
+                joints=g["obs/joints"][()],
+                actions=g["actions"][()],
+                states=g["states"][()],
+                seed=int(g.attrs["seed"]),
+                reset_options=json.loads(g.attrs["reset_options"]),
+                units=units,
+            )
+        except KeyError as exc:
+            raise DatasetError(self.path, f"missing dataset or attribute ({exc})", key) from exc
+        except (OSError, ValueError, TypeError) as exc:
+            raise DatasetError(
+                self.path, f"unreadable data, the file may be corrupt or truncated ({exc})", key
+            ) from exc
+        if int(g.attrs["num_samples"]) != ep.num_samples:
+            raise DatasetError(
+                self.path, f"num_samples={int(g.attrs['num_samples'])} but obs/image has {ep.num_samples} rows", key
+            )
+        try:
+            ep.validate("demo")
+        except ValueError as exc:
+            raise DatasetError(self.path, str(exc).removeprefix("demo: "), key) from exc
+        return ep
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> EpisodeDataset:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,127 @@
+"""Closed-loop episodes: run a policy on an environment, record it, summarise many of them."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from visuomotor.data.episodes import Episode
+from visuomotor.envs.task_graph import UnitSegment
+from visuomotor.evaluation.stats import wilson_interval
+from visuomotor.policies.base import Policy
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one closed-loop episode (``episode`` holds the recording when asked for)."""
+
+    seed: int
+    position: tuple[float, float]
+    success: bool
+    steps: int
+    units: list[UnitSegment]
+    final_info: dict[str, Any]
+    latencies: list[float] = field(default_factory=list)
+    episode: Episode | None = None
+    frames: list[np.ndarray] | None = None
+    frame_attractors: list[str | None] | None = None
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "position": [round(float(v), 5) for v in self.position],
+            "success": self.success,
+            "units": [u.name for u in self.units],
+            "steps": self.steps,
+        }
+
+
+def rollout(
+    env: gym.Env,
+    policy: Policy,
+    seed: int,
+    options: dict[str, Any],
+    record: bool = False,
+    keep_frames: bool = False,
+) -> EpisodeResult:
+    """Run one episode until success or the time limit.
+
+    With ``record``, the episode comes back as an :class:`Episode`: row t is the observation before
+    command t; one last row holds the final observation with the last command repeated (a hold).
+    """
+    obs, info = env.reset(seed=seed, options=options)
+    base = env.unwrapped
+    policy.reset(seed)
+    images, joints, actions, states = [], [], [], []
+    frames = [obs["image"]] if keep_frames else None
+    frame_attractors = [info["attractor"]] if keep_frames else None
+    latencies: list[float] = []
+    terminated = truncated = False
+    action = obs["joints"]
+    while not (terminated or truncated):
+        if record:
+            images.append(obs["image"])
+            joints.append(obs["joints"])
+            states.append(base.get_state())
+        t0 = time.perf_counter()
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        latencies.append(time.perf_counter() - t0)
+        if record:
+            actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if frames is not None and frame_attractors is not None:
+            frames.append(obs["image"])
+            frame_attractors.append(info["attractor"])
+    steps = len(latencies)
+    episode = None
+    if record:
+        images.append(obs["image"])
+        joints.append(obs["joints"])
+        states.append(base.get_state())
+        actions.append(action)
+        episode = Episode(
+            images=np.stack(images),
+            joints=np.stack(joints).astype(np.float32),
+            actions=np.stack(actions).astype(np.float32),
+            states=np.stack(states),
+            seed=int(seed),
+            reset_options=_jsonable(options),
+            units=policy.units(steps + 1),
+        )
+    return EpisodeResult(
+        seed=int(seed),
+        position=tuple(float(v) for v in info["position"]),
+        success=bool(info["is_success"]),
+        steps=steps,
+        units=policy.units(steps + 1 if record else steps),
+        final_info=info,
+        latencies=latencies,
+        episode=episode,
+        frames=frames,
+        frame_attractors=frame_attractors,
+    )
+
+
+def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, Any]:
+    """The ``run --json`` document: rate, 95% Wilson interval and one row per episode."""
+    n = len(results)
+    k = sum(r.success for r in results)
+    lo, hi = wilson_interval(k, n)
+    return {
+        "condition": condition,
+        "episodes": n,
+        "success_rate": k / n if n else 0.0,
+        "success_ci95": [lo, hi],
+        "per_episode": [r.summary() for r in results],
+    }
+
+
+def _jsonable(options: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in options.items():
+        out[k] = [float(x) for x in v] if isinstance(v, (tuple, list, np.ndarray)) else v
+    return out

@@ -1,0 +1,88 @@
+"""``visuomotor run``: closed-loop evaluation episodes of a policy on a task condition.
+
+Episode i of ``run --seed S`` uses seed ``S + i`` and the condition's i-th start position (cycling),
+so every figure is reproducible and covers all positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from visuomotor.envs import CONDITIONS, TASKS, condition_positions, make_task_env
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
+from visuomotor.evaluation.video import annotate, write_video
+from visuomotor.policies.base import Policy
+
+
+@dataclass
+class RunConfig:
+    """What ``run`` evaluates; ``position`` fixes the start for every episode instead of cycling."""
+
+    policy: str = "expert"
+    task: str = "compound-push"
+    condition: str = "trained"
+    episodes: int = 100
+    seed: int = 0
+    image_size: int = 64
+    position: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"RunConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
+        if self.episodes < 1:
+            raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
+
+    def episode_options(self, i: int) -> dict[str, Any]:
+        positions = [self.position] if self.position is not None else condition_positions(self.condition)
+        x, y = positions[i % len(positions)]
+        return {"condition": self.condition, "position": (float(x), float(y))}
+
+
+def load_policy(spec: str, env: Any) -> Policy:
+    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
+    if spec == "expert":
+        return ScriptedExpert(env.unwrapped)
+    path = Path(spec)
+    if not path.is_dir():
+        raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
+    raise ValueError(f"--policy {spec!r}: this version of visuomotor runs only the scripted expert")
+
+
+def run_episodes(config: RunConfig, video: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run ``config.episodes`` episodes and return the ``run --json`` document."""
+    env = make_task_env(config.task, image_size=config.image_size)
+    results: list[EpisodeResult] = []
+    try:
+        policy = load_policy(config.policy, env)
+        bar = tqdm(range(config.episodes), desc=f"run {config.condition}", unit="ep", disable=not progress)
+        for i in bar:
+            r = rollout(
+                env, policy, config.seed + i, config.episode_options(i), keep_frames=video is not None and i == 0
+            )
+            results.append(r)
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    finally:
+        env.close()
+    if video is not None:
+        write_video(video, episode_frames(results[0]))
+    return success_summary(config.condition, results)
+
+
+def episode_frames(result: EpisodeResult) -> list:
+    """Camera frames of an episode with the step, the unit and the attractor the arm rests in."""
+    assert result.frames is not None and result.frame_attractors is not None
+    unit_at = ["-"] * len(result.frames)
+    for u in result.units:
+        for t in range(u.t_start, min(u.t_end, len(unit_at))):
+            unit_at[t] = u.name
+    return [
+        annotate(frame, [f"seed {result.seed} t={t}", f"unit: {unit_at[t]}", f"state: {att or '-'}"])
+        for t, (frame, att) in enumerate(zip(result.frames, result.frame_attractors, strict=True))
+    ]

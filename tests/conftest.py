@@ -1,0 +1,47 @@
+"""Shared fixtures: real environments (closed after use) and a small real dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+import visuomotor  # noqa: F401  (registers the environments, sets MUJOCO_GL)
+from visuomotor.data.episodes import EpisodeWriter
+from visuomotor.envs import CompoundPushEnv, make_task_env
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.evaluation.rollout import rollout
+
+#: (condition, position): every unit of the graph appears, and 1, 2 and 3 pushes.
+SMALL_PLAN = [
+    ("trained", (0.0, 0.04)),
+    ("trained", (0.0, 0.0)),
+    ("trained", (-0.04, -0.04)),
+    ("disturbed", (0.02, 0.02)),
+]
+
+
+@pytest.fixture
+def env() -> Iterator[CompoundPushEnv]:
+    e = CompoundPushEnv()
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four real expert demos written by the real writer."""
+    out = tmp_path_factory.mktemp("data") / "small.h5"
+    env = make_task_env()
+    expert = ScriptedExpert(env.unwrapped)
+    try:
+        writer = EpisodeWriter(out, env.spec.id, {"image_size": 64}, 10.0, env.unwrapped.task_graph)
+        for seed, (condition, position) in enumerate(SMALL_PLAN):
+            result = rollout(env, expert, seed, {"condition": condition, "position": position}, record=True)
+            assert result.success and result.episode is not None
+            writer.append(result.episode)
+        writer.close()
+    finally:
+        env.close()
+    return out

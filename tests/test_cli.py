@@ -1,0 +1,60 @@
+import json
+
+import numpy as np
+import pytest
+
+from visuomotor.cli import main
+from visuomotor.data.episodes import EpisodeDataset
+
+
+def test_collect_inspect_run_end_to_end(tmp_path, capsys):
+    out = tmp_path / "d.h5"
+    # --max-pushes 1 keeps the top row (5 positions); 1 demo each plus disturbed ones at share 0.2.
+    rc = main(
+        ["collect", "--out", str(out), "--demos-per-position", "1", "--max-pushes", "1", "--quiet", "--seed", "3"]
+    )
+    assert rc == 0
+    with EpisodeDataset(out) as ds:
+        assert len(ds) == 6
+        seeds = [ds.load(i).seed for i in range(len(ds))]
+        assert seeds == list(range(3, 9))
+        conditions = [ds.load(i).reset_options["condition"] for i in range(len(ds))]
+        assert conditions == ["trained"] * 5 + ["disturbed"]
+        assert {tuple(ds.load(i).reset_options["position"])[1] for i in range(5)} == {0.04}
+
+    summary_path = tmp_path / "s.json"
+    video = tmp_path / "v.mp4"
+    assert main(["inspect", str(out), "--json", str(summary_path), "--video", str(video), "--demo", "5"]) == 0
+    printed = capsys.readouterr().out
+    assert "6 demos" in printed and "recover" in printed
+    summary = json.loads(summary_path.read_text())
+    assert summary["demos"] == 6 and summary["unit_counts"]["push"] >= 6
+    assert summary["unit_counts"]["recover"] == 1 and summary["fps"] == 10.0
+    assert summary["task_graph"]["name"] == "compound-push"
+    assert video.stat().st_size > 1000
+
+    run_json = tmp_path / "r.json"
+    rc = main(["run", "--policy", "expert", "--condition", "heldout", "--episodes", "3", "--seed", "4",
+               "--json", str(run_json), "--quiet"])  # fmt: skip
+    assert rc == 0
+    doc = json.loads(run_json.read_text())
+    assert set(doc) == {"condition", "episodes", "success_rate", "success_ci95", "per_episode"}
+    assert doc["condition"] == "heldout" and doc["episodes"] == 3 and doc["success_rate"] == 1.0
+    assert [e["seed"] for e in doc["per_episode"]] == [4, 5, 6]
+    from visuomotor.envs import condition_positions
+
+    held = condition_positions("heldout")
+    assert [tuple(e["position"]) for e in doc["per_episode"]] == [tuple(np.round(p, 5)) for p in held[:3]]
+    assert all(set(e) == {"seed", "position", "success", "units", "steps"} for e in doc["per_episode"])
+
+
+def test_cli_errors_are_one_clear_line(tmp_path, capsys):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"x" * 64)
+    assert main(["inspect", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "dataset error" in err and "bad.h5" in err and "Traceback" not in err
+    assert main(["run", "--policy", str(tmp_path / "nope"), "--episodes", "1"]) == 2
+    assert "no such policy folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["collect", "--out", "x.h5", "--condition", "windy"])

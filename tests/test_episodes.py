@@ -1,0 +1,159 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from visuomotor.data.episodes import FORMAT_VERSION, DatasetError, Episode, EpisodeDataset, EpisodeWriter
+from visuomotor.envs import COMPOUND_PUSH_GRAPH, ENV_ID
+from visuomotor.envs.task_graph import UnitSegment
+
+
+def _episode(t: int = 5, seed: int = 0) -> Episode:
+    rng = np.random.default_rng(seed)
+    return Episode(
+        images=rng.integers(0, 255, (t, 8, 8, 3), dtype=np.uint8),
+        joints=rng.normal(size=(t, 5)).astype(np.float32),
+        actions=rng.normal(size=(t, 5)).astype(np.float32),
+        states=rng.normal(size=(t, 12)),
+        seed=seed,
+        reset_options={"condition": "trained", "position": [0.0, 0.02]},
+        units=[UnitSegment("approach", "HOME", "READY", 0, 2), UnitSegment("push", "READY", "READY", 2, t)],
+    )
+
+
+def test_round_trip_is_exact(tmp_path):
+    path = tmp_path / "d.h5"
+    eps = [_episode(5, 0), _episode(7, 1)]
+    with EpisodeWriter(path, ENV_ID, {"image_size": 8}, 10.0, COMPOUND_PUSH_GRAPH) as w:
+        for ep in eps:
+            w.append(ep)
+    with EpisodeDataset(path) as ds:
+        assert len(ds) == 2 and ds.total == 12 and ds.fps == 10.0
+        assert ds.env_id == ENV_ID and ds.env_kwargs == {"image_size": 8}
+        assert ds.task_graph == COMPOUND_PUSH_GRAPH
+        for ep, back in zip(eps, ds, strict=True):
+            for name in ("images", "joints", "actions", "states"):
+                assert np.array_equal(getattr(ep, name), getattr(back, name))
+            assert back.units == ep.units and back.seed == ep.seed and back.reset_options == ep.reset_options
+    with h5py.File(path, "r") as f:  # robomimic's keys and attributes
+        g = f["data"]
+        assert g.attrs["format_version"] == FORMAT_VERSION and g.attrs["total"] == 12
+        assert json.loads(g.attrs["env_args"])["env_name"] == ENV_ID
+        assert g["demo_1"].attrs["num_samples"] == 7
+        assert g["demo_0/obs/image"].chunks == (1, 8, 8, 3) and g["demo_0/obs/image"].compression == "gzip"
+
+
+def test_real_expert_demos_are_labelled_unit_by_unit(small_dataset):
+    with EpisodeDataset(small_dataset) as ds:
+        names = set()
+        for ep in ds:
+            assert ep.units[0].t_start == 0 and ep.units[-1].t_end == ep.num_samples
+            for a, b in zip(ep.units, ep.units[1:], strict=False):
+                assert a.t_end == b.t_start and a.to_state == b.from_state
+            names |= {u.name for u in ep.units}
+        assert names == set(COMPOUND_PUSH_GRAPH.unit_names)
+
+
+def test_writer_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "d.h5"
+    EpisodeWriter(path, ENV_ID, {}, 10.0).close()
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        EpisodeWriter(path, ENV_ID, {}, 10.0)
+
+
+def test_bad_episode_is_rejected_before_writing(tmp_path):
+    path = tmp_path / "d.h5"
+    ep = _episode()
+    ep.joints = ep.joints[:-1]
+    with EpisodeWriter(path, ENV_ID, {}, 10.0) as w, pytest.raises(ValueError, match="joints must be"):
+        w.append(ep)
+    with EpisodeDataset(path) as ds:
+        assert len(ds) == 0
+
+
+def test_wrong_version_names_the_file_and_what_to_do(tmp_path):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0) as w:
+        w.append(_episode())
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["format_version"] = 99
+    with pytest.raises(DatasetError, match=r"d\.h5: format version 99, this visuomotor reads version 1; re-record"):
+        EpisodeDataset(path)
+
+
+def test_garbage_file_is_a_clear_error(tmp_path):
+    path = tmp_path / "junk.h5"
+    path.write_bytes(b"not an hdf5 file at all" * 100)
+    with pytest.raises(DatasetError, match=r"junk\.h5: not a readable HDF5 file"):
+        EpisodeDataset(path)
+
+
+def test_truncated_file_is_a_clear_error(small_dataset, tmp_path):
+    data = small_dataset.read_bytes()
+    for keep in (0.5, 0.9):
+        path = tmp_path / f"cut{keep}.h5"
+        path.write_bytes(data[: int(len(data) * keep)])
+        with pytest.raises(DatasetError, match=r"cut0\.\d\.h5"), EpisodeDataset(path) as ds:
+            for _ in ds:
+                pass
+
+
+def test_corrupt_demo_names_the_demo(tmp_path):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0) as w:
+        w.append(_episode())
+        w.append(_episode())
+    with h5py.File(path, "a") as f:
+        del f["data/demo_1/actions"]
+    with EpisodeDataset(path) as ds:
+        ds.load(0)
+        with pytest.raises(DatasetError, match=r"\[demo_1\]: missing dataset"):
+            ds.load(1)
+    with h5py.File(path, "a") as f:
+        f["data/demo_0"].attrs["num_samples"] = 3
+    with pytest.raises(DatasetError, match="total=10 but the demos hold 8"):
+        EpisodeDataset(path)
+
+
+def test_missing_file_says_how_to_make_one(tmp_path):
+    with pytest.raises(DatasetError, match="visuomotor collect"):
+        EpisodeDataset(tmp_path / "none.h5")
+
+
+_WRITER_SCRIPT = """
+import sys, numpy as np
+sys.path.insert(0, {tests!r})
+from test_episodes import _episode
+from visuomotor.data.episodes import EpisodeWriter
+w = EpisodeWriter({path!r}, "x", {{}}, 10.0)
+i = 0
+while True:
+    w.append(_episode(t=40, seed=i))
+    i += 1
+    print(i, flush=True)
+"""
+
+
+@pytest.mark.parametrize("delay", [0.3, 0.7, 1.1])
+def test_killed_writer_leaves_every_finished_demo(tmp_path, delay):
+    path = tmp_path / "killed.h5"
+    script = _WRITER_SCRIPT.format(tests=os.path.dirname(__file__), path=str(path))
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    first = proc.stdout.readline()  # at least one demo is finished
+    assert first.strip() == "1"
+    time.sleep(delay)
+    proc.send_signal(signal.SIGKILL)
+    out, _ = proc.communicate()
+    finished = int(out.split()[-1]) if out.split() else 1
+    with EpisodeDataset(path) as ds:
+        # Every demo reported finished is there, whole; at most the one being written is missing.
+        assert finished <= len(ds) <= finished + 1
+        for i, ep in enumerate(ds):
+            assert np.array_equal(ep.images, _episode(t=40, seed=i).images)

@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+
+from visuomotor.envs import CONDITIONS, condition_positions, make_task_env
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.evaluation.rollout import rollout
+
+
+def _run(env, condition, seed, position):
+    """One expert episode; also the attractor the env reports after the last command of each unit."""
+    obs, info = env.reset(seed=seed, options={"condition": condition, "position": position})
+    expert = ScriptedExpert(env.unwrapped, seed=seed)
+    attractors = []
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        attractors.append(info["attractor"])
+        done = term or trunc
+    return info, expert.units(len(attractors)), attractors
+
+
+@pytest.fixture(scope="module")
+def task_env():
+    e = make_task_env()
+    yield e
+    e.close()
+
+
+def test_expert_succeeds_on_every_grid_position(task_env):
+    failures = []
+    for i, pos in enumerate(condition_positions("trained")):
+        info, units, _ = _run(task_env, "trained", i, pos)
+        if not info["is_success"]:
+            failures.append(pos)
+        names = [u.name for u in units]
+        on_line = abs(pos[0]) <= 0.005
+        assert names[0] == ("approach" if on_line else "approach_relocate")
+        assert names[-1] == "finish"
+        assert names.count("push") == [3, 3, 2, 2, 1][i // 5]
+    assert failures == []
+
+
+@pytest.mark.parametrize("condition", CONDITIONS)
+def test_expert_succeeds_in_each_condition_and_ends_units_in_their_attractor(task_env, condition):
+    position = condition_positions(condition)[7]
+    info, units, attractors = _run(task_env, condition, 11, position)
+    assert info["is_success"]
+    for u in units:
+        assert attractors[u.t_end - 1] == u.to_state, f"{u.name} ended in {attractors[u.t_end - 1]}"
+    names = [u.name for u in units]
+    if condition == "disturbed":
+        assert "recover" in names
+        k = names.index("recover")
+        assert names[k - 1] == "push" and names[k + 1] == "relocate"
+    else:
+        assert "recover" not in names
+
+
+def test_expert_is_reproducible_and_noisy(task_env):
+    a = rollout(
+        task_env, ScriptedExpert(task_env.unwrapped), 5, {"condition": "trained", "position": (0.02, 0.0)}, True
+    )
+    b = rollout(
+        task_env, ScriptedExpert(task_env.unwrapped), 5, {"condition": "trained", "position": (0.02, 0.0)}, True
+    )
+    c = rollout(
+        task_env, ScriptedExpert(task_env.unwrapped), 6, {"condition": "trained", "position": (0.02, 0.0)}, True
+    )
+    assert np.array_equal(a.episode.actions, b.episode.actions)
+    assert a.units == b.units
+    assert a.episode.actions.shape != c.episode.actions.shape or not np.allclose(a.episode.actions, c.episode.actions)
+
+
+def test_expert_commands_are_never_clamped(task_env):
+    obs, info = task_env.reset(seed=3, options={"condition": "disturbed", "position": (-0.04, -0.02)})
+    expert = ScriptedExpert(task_env.unwrapped, seed=3)
+    done = False
+    while not done:
+        obs, _, term, trunc, info = task_env.step(expert.act(obs))
+        assert not info["clamped"]
+        done = term or trunc
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("condition", CONDITIONS)
+def test_expert_success_rate_over_100_episodes(condition):
+    from visuomotor.evaluation.run import RunConfig, run_episodes
+
+    doc = run_episodes(RunConfig(condition=condition, episodes=100), progress=False)
+    assert doc["success_rate"] >= 0.99
