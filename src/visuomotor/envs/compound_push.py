@@ -17,6 +17,7 @@ from gymnasium import spaces
 
 from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
 from visuomotor.envs.kinematics import inverse_kinematics
+from visuomotor.envs.rendering import make_renderer
 from visuomotor.envs.scene import BLOCK_RGBA, TABLE_RGBA, build_scene_xml
 from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph
 from visuomotor.robot import UnsafeCommandError, clamp_command
@@ -281,9 +282,7 @@ class CompoundPushEnv(gym.Env):
 
     def _render(self) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            self._renderer = make_renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera="top")
         return self._renderer.render().copy()
 

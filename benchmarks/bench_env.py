@@ -1,0 +1,119 @@
+"""Environment speed: control steps/s with a fresh camera frame every step, and dataset collection time.
+
+Run: ``.venv/bin/python benchmarks/bench_env.py`` (or ``make bench``). Prints a table and writes
+``benchmarks/results/env.json``. Baselines measured in the same run: the bare MuJoCo physics of one
+control step (50 substeps, no rendering) and a bare ``mujoco.Renderer`` frame of the same scene, so the
+environment's own overhead is visible as a ratio. Targets on the 2-core reference machine: >= 400
+steps/s at 64x64 and the default dataset in under 2 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from visuomotor.data.collect import CollectConfig, collect
+from visuomotor.envs import CompoundPushEnv
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs.rendering import make_renderer
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def _median_rate(fn, n: int, repeats: int = 3) -> float:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(n)
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def bench_steps(image_size: int, n: int) -> dict[str, float]:
+    import mujoco  # after visuomotor, which chose the OpenGL backend (MUJOCO_GL)
+
+    env = CompoundPushEnv(image_size=image_size)
+    obs, _ = env.reset(seed=0, options={"condition": "trained", "position": (0.02, -0.02)})
+    expert = ScriptedExpert(env, seed=0)
+
+    def env_steps(k: int) -> None:
+        nonlocal obs, expert
+        for _ in range(k):
+            obs, _, term, trunc, _ = env.step(expert.act(obs))
+            if term or trunc:
+                obs, _ = env.reset(seed=0, options={"condition": "trained", "position": (0.02, -0.02)})
+                expert = ScriptedExpert(env, seed=0)
+
+    def physics_only(k: int) -> None:
+        for _ in range(k):
+            for _ in range(env.task.substeps):
+                mujoco.mj_step(env.model, env.data)
+
+    renderer = None
+
+    def render_only(k: int) -> None:
+        for _ in range(k):
+            renderer.update_scene(env.data, camera="top")
+            renderer.render()
+
+    env_rate = _median_rate(env_steps, n)
+    physics_rate = _median_rate(physics_only, n)
+    env.close()  # one renderer per process at a time
+    renderer = make_renderer(env.model, image_size, image_size)
+    render_rate = _median_rate(render_only, n)
+    renderer.close()
+    bare = 1.0 / (1.0 / physics_rate + 1.0 / render_rate)
+    return {
+        "image_size": image_size,
+        "env_steps_per_s": env_rate,
+        "bare_physics_steps_per_s": physics_rate,
+        "bare_render_frames_per_s": render_rate,
+        "bare_physics_plus_render_per_s": bare,
+        "env_over_bare": env_rate / bare,
+    }
+
+
+def bench_collect() -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "default.h5"
+        t0 = time.perf_counter()
+        result = collect(CollectConfig(out=str(out)), progress=False)
+        seconds = time.perf_counter() - t0
+        size = out.stat().st_size
+    return {"demos": result["demos"], "steps": result["steps"], "seconds": seconds, "file_mb": size / 1e6}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--no-collect", action="store_true")
+    args = p.parse_args()
+    rows = [bench_steps(s, args.steps) for s in (64, 128)]
+    print("| image | env steps/s | bare physics steps/s | bare render frames/s | bare physics+render /s | env / bare |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(
+            f"| {r['image_size']}x{r['image_size']} | {r['env_steps_per_s']:.0f} | {r['bare_physics_steps_per_s']:.0f} "
+            f"| {r['bare_render_frames_per_s']:.0f} | {r['bare_physics_plus_render_per_s']:.0f} "
+            f"| {r['env_over_bare']:.2f} |"
+        )
+    doc: dict = {"machine": platform.processor() or platform.machine(), "steps": rows}
+    if not args.no_collect:
+        c = bench_collect()
+        doc["collect_default"] = c
+        print(f"\ncollect (default dataset): {c['demos']} demos, {c['steps']} steps in {c['seconds']:.1f} s, "
+              f"{c['file_mb']:.1f} MB")  # fmt: skip
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "env.json").write_text(json.dumps(doc, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    main()
