@@ -1,0 +1,69 @@
+"""Image encoders: the convolutional autoencoder (Kase et al. 2019) and the deep spatial autoencoder
+(Finn et al. 2016), behind one contract (:class:`~visuomotor.encoders.base.ImageEncoder`)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from visuomotor.encoders.base import ImageEncoder, ImageShapeError, hwc_to_chw
+from visuomotor.encoders.cae import CAEConfig, ConvAutoencoder
+from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder, SpatialSoftmax
+from visuomotor.training.checkpoint import CheckpointError, load_state_into, load_tensors, read_checkpoint_config
+
+#: Model kinds of ``train-encoder --model``: their config class and module class.
+ENCODERS: dict[str, tuple[type, type[ImageEncoder]]] = {
+    "cae": (CAEConfig, ConvAutoencoder),
+    "spatial": (SpatialAEConfig, SpatialAutoencoder),
+}
+
+
+def build_encoder(kind: str, config: dict[str, Any] | Any) -> ImageEncoder:
+    if kind not in ENCODERS:
+        raise ValueError(f"unknown encoder {kind!r}; available: {sorted(ENCODERS)}")
+    cfg_cls, model_cls = ENCODERS[kind]
+    cfg = config if isinstance(config, cfg_cls) else cfg_cls(**config)
+    return model_cls(cfg)
+
+
+def encoder_config_dict(encoder: ImageEncoder) -> dict[str, Any]:
+    return asdict(encoder.config)
+
+
+def load_encoder(folder: str | Path) -> ImageEncoder:
+    """Load an encoder checkpoint folder (``config.json`` + ``model.safetensors``) in eval mode."""
+    folder = Path(folder)
+    doc = read_checkpoint_config(folder, "encoder")
+    kind = doc.get("model")
+    if kind not in ENCODERS:
+        raise CheckpointError(f"{folder}: unknown encoder model {kind!r}; available: {sorted(ENCODERS)}")
+    try:
+        encoder = build_encoder(kind, doc["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{folder}/config.json: bad {kind} configuration ({exc})") from exc
+    load_state_into(encoder, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))
+    encoder.eval()
+    return encoder
+
+
+def read_keypoints(folder: str | Path) -> dict[str, Any] | None:
+    path = Path(folder) / "keypoints.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+__all__ = [
+    "ENCODERS",
+    "CAEConfig",
+    "ConvAutoencoder",
+    "ImageEncoder",
+    "ImageShapeError",
+    "SpatialAEConfig",
+    "SpatialAutoencoder",
+    "SpatialSoftmax",
+    "build_encoder",
+    "hwc_to_chw",
+    "load_encoder",
+    "read_keypoints",
+]

@@ -1,0 +1,180 @@
+"""Deep spatial autoencoder (Finn et al. 2016, sec. IV-A; METHODS B1).
+
+Convolutions -> a spatial softmax per channel with a learnable temperature,
+``s_cij = exp(a_cij / alpha) / sum_ij exp(a_cij / alpha)``, and its expectation
+``f_c = (sum_ij s_cij x_ij, sum_ij s_cij y_ij)``: one 2-D feature point per channel -> one linear layer
+decoding a downsampled grayscale image. Loss: reconstruction plus the smoothness penalty
+``g_slow = ||(f_{t+1} - f_t) - (f_t - f_{t-1})||^2`` on consecutive frames.
+
+Coordinates are in [-1, 1]: x across the image (left to right), y down the image (top to bottom).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from visuomotor.encoders.base import ImageEncoder
+
+
+class SpatialSoftmax(nn.Module):
+    """Per-channel spatial softmax and its expected (x, y) (Finn et al. 2016, eq. for ``s_cij``, ``f_c``).
+
+    ``[B, C, H, W] -> [B, C, 2]`` points; :meth:`distribution` gives the softmax ``[B, C, H, W]``.
+    The temperature ``alpha`` is learnable (kept positive through its logarithm).
+    """
+
+    def __init__(self, height: int, width: int, temperature: float = 1.0, learnable: bool = True) -> None:
+        super().__init__()
+        if temperature <= 0:
+            raise ValueError(f"temperature must be positive, got {temperature}")
+        log_t = torch.tensor(math.log(temperature))
+        if learnable:
+            self.log_temperature = nn.Parameter(log_t)
+        else:
+            self.register_buffer("log_temperature", log_t)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        self.register_buffer("pos_x", xs.reshape(-1), persistent=False)
+        self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
+        self.height, self.width = height, width
+
+    @property
+    def temperature(self) -> torch.Tensor:
+        return self.log_temperature.exp()
+
+    def distribution(self, features: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = features.shape
+        return F.softmax(features.reshape(b, c, h * w) / self.temperature, dim=-1).reshape(b, c, h, w)
+
+    def expectation(self, dist: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = dist.shape
+        p = dist.reshape(b, c, h * w)
+        return torch.stack([p @ self.pos_x, p @ self.pos_y], dim=-1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.expectation(self.distribution(features))
+
+    def output_shape(self, input_shape: tuple[int, int, int, int]) -> tuple[int, int, int]:
+        return (input_shape[0], input_shape[1], 2)
+
+
+def presence(dist: torch.Tensor, points: torch.Tensor, radius: float = 0.15) -> torch.Tensor:
+    """Feature presence ``[B, C]``: softmax mass within ``radius`` (image units of [-1, 1]) of each point.
+
+    A point that tracks one object concentrates its mass near its expectation (presence near 1); a
+    channel spread over the image, or split between two places, has low presence. **(design choice;
+    Finn et al. use the softmax mass around the expected point, the radius is ours.)**
+    """
+    b, c, h, w = dist.shape
+    ys, xs = torch.meshgrid(
+        torch.linspace(-1, 1, h, device=dist.device), torch.linspace(-1, 1, w, device=dist.device), indexing="ij"
+    )
+    d2 = (xs[None, None] - points[..., 0, None, None]) ** 2 + (ys[None, None] - points[..., 1, None, None]) ** 2
+    return (dist * (d2 <= radius * radius)).sum(dim=(-1, -2))
+
+
+def smoothness_penalty(points: torch.Tensor) -> torch.Tensor:
+    """``g_slow`` averaged over windows: points ``[N, T>=3, C, 2]`` of consecutive frames."""
+    accel = points[:, 2:] - 2 * points[:, 1:-1] + points[:, :-2]
+    return accel.pow(2).sum(dim=(-1, -2)).mean()
+
+
+@dataclass
+class SpatialAEConfig:
+    """Convolutions (``channels``, ``kernels``, ``strides``; the last channel count = number of points),
+    the decoded grayscale size, and the smoothness weight (0 switches it off: ``--no-smoothness``)."""
+
+    image_size: int = 64
+    channels: tuple[int, ...] = (32, 32, 16)
+    kernels: tuple[int, ...] = (7, 5, 5)
+    strides: tuple[int, ...] = (2, 1, 1)
+    decoded_size: int = 32
+    smoothness: float = 1.0
+    temperature: float = 1.0
+    presence_radius: float = 0.15
+
+    def __post_init__(self) -> None:
+        self.channels = tuple(int(c) for c in self.channels)
+        self.kernels = tuple(int(k) for k in self.kernels)
+        self.strides = tuple(int(s) for s in self.strides)
+        if not len(self.channels) == len(self.kernels) == len(self.strides):
+            raise ValueError("SpatialAEConfig.channels, kernels and strides must have the same length")
+        if self.smoothness < 0:
+            raise ValueError(f"SpatialAEConfig.smoothness must be >= 0, got {self.smoothness}")
+        if not 4 <= self.decoded_size <= self.image_size:
+            raise ValueError(f"SpatialAEConfig.decoded_size must lie in [4, image_size], got {self.decoded_size}")
+
+    @property
+    def points(self) -> int:
+        return self.channels[-1]
+
+
+class SpatialAutoencoder(ImageEncoder):
+    """``x [B, 3, H, W] -> points [B, C, 2] -> grayscale [B, S, S]``; features = kept points' (x, y)."""
+
+    kind = "spatial"
+
+    def __init__(self, config: SpatialAEConfig) -> None:
+        super().__init__(config.image_size, 2 * config.points)
+        self.config = config
+        layers: list[nn.Module] = []
+        cin, size = 3, config.image_size
+        for cout, k, s in zip(config.channels, config.kernels, config.strides, strict=True):
+            layers += [nn.Conv2d(cin, cout, k, stride=s, padding=k // 2), nn.ReLU(inplace=True)]
+            cin, size = cout, (size + 2 * (k // 2) - k) // s + 1
+        self.conv = nn.Sequential(*layers)
+        self.map_size = size
+        self.softmax = SpatialSoftmax(size, size, config.temperature)
+        self.decoder = nn.Linear(2 * config.points, config.decoded_size**2)
+        self.register_buffer("kept", torch.ones(config.points))
+
+    def points_and_distribution(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Feature points ``[B, C, 2]`` and softmax maps ``[B, C, h, w]`` of preprocessed images."""
+        dist = self.softmax.distribution(self.conv(x))
+        return self.softmax.expectation(dist), dist
+
+    def raw_features(self, x: torch.Tensor) -> torch.Tensor:
+        """All points flattened ``[B, 2C]`` as ``(x0, y0, x1, y1, ...)``."""
+        return self.points_and_distribution(x)[0].flatten(1)
+
+    def selected(self, raw: torch.Tensor) -> torch.Tensor:
+        idx = torch.nonzero(self.kept > 0.5).flatten()
+        cols = torch.stack([2 * idx, 2 * idx + 1], dim=1).flatten()
+        return raw[:, cols]
+
+    @property
+    def kept_indices(self) -> list[int]:
+        return [int(i) for i in torch.nonzero(self.kept > 0.5).flatten()]
+
+    def target(self, x: torch.Tensor) -> torch.Tensor:
+        """Downsampled grayscale reconstruction target ``[B, S, S]`` (ITU-R BT.601 luma)."""
+        gray = 0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]
+        return F.adaptive_avg_pool2d(gray[:, None], self.config.decoded_size)[:, 0]
+
+    def decode(self, points: torch.Tensor) -> torch.Tensor:
+        s = self.config.decoded_size
+        return self.decoder(points.flatten(1)).view(-1, s, s)
+
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames."""
+        x = self.preprocess(batch["images"])
+        points, _ = self.points_and_distribution(x)
+        recon = torch.mean((self.decode(points) - self.target(x)) ** 2)
+        window = int(batch.get("window", 1))
+        metrics = {"recon": recon.item(), "temperature": self.softmax.temperature.item()}
+        if window >= 3 and self.config.smoothness > 0:
+            slow = smoothness_penalty(points.view(-1, window, *points.shape[1:]))
+            metrics["slow"] = slow.item()
+            return recon + self.config.smoothness * slow, metrics
+        return recon, metrics
+
+    @torch.no_grad()
+    def presence(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points ``[B, C, 2]`` and their presence ``[B, C]`` for images ``[B, 3, H, W]``."""
+        points, dist = self.points_and_distribution(self.preprocess(images))
+        return points, presence(dist, points, self.config.presence_radius)

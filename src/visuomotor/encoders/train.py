@@ -1,0 +1,215 @@
+"""``visuomotor train-encoder``: train an image encoder on the frames of an episode file.
+
+Batches are windows of 3 consecutive frames of one demonstration (the smoothness penalty needs them;
+the CAE ignores the grouping). Each epoch tiles every training demo into windows from an offset that
+rotates with the epoch, so every frame is seen once per epoch; the order depends only on
+``(seed, epoch)``, which makes ``--resume`` end with the same weights as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from visuomotor.data.episodes import EpisodeDataset
+from visuomotor.data.frames import FrameSet, load_frames
+from visuomotor.encoders import ENCODERS, build_encoder
+from visuomotor.encoders.base import ImageEncoder
+from visuomotor.encoders.keypoints import SelectionConfig, select_points
+from visuomotor.encoders.spatial import SpatialAutoencoder
+from visuomotor.training.checkpoint import atomic_write_json, save_checkpoint
+from visuomotor.training.loop import TrainConfig, fit
+
+WINDOW = 3
+
+
+@dataclass
+class EncoderTrainConfig:
+    """Everything ``train-encoder`` needs; saved as the run's ``config.json``."""
+
+    data: str
+    out: str
+    model: str = "spatial"
+    epochs: int = 12
+    image_size: int = 64
+    seed: int = 0
+    smoothness: bool = True
+    smoothness_weight: float = 1.0
+    batch_windows: int = 21
+    lr: float = 1e-3
+    val_share: float = 0.1
+    features: int = 20
+    points: int = 16
+
+    def __post_init__(self) -> None:
+        if self.model not in ENCODERS:
+            raise ValueError(f"EncoderTrainConfig.model must be one of {sorted(ENCODERS)}, got {self.model!r}")
+        if not 0.0 <= self.val_share < 0.5:
+            raise ValueError(f"EncoderTrainConfig.val_share must lie in [0, 0.5), got {self.val_share}")
+        if self.batch_windows < 1:
+            raise ValueError(f"EncoderTrainConfig.batch_windows must be >= 1, got {self.batch_windows}")
+        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
+
+    def model_config(self) -> dict[str, Any]:
+        if self.model == "cae":
+            return {"image_size": self.image_size, "features": self.features}
+        weight = self.smoothness_weight if self.smoothness else 0.0
+        return {"image_size": self.image_size, "channels": (32, 32, self.points), "smoothness": weight}
+
+
+class WindowBatches:
+    """The batches of one epoch: ``{"images": uint8 [B*3, 3, H, W], "window": 3}``."""
+
+    def __init__(self, frames: FrameSet, batch_windows: int, seed: int | None, epoch: int) -> None:
+        windows = frames.windows(WINDOW, offset=epoch % WINDOW if seed is not None else 0)
+        if seed is not None:
+            windows = windows[np.random.default_rng([seed, epoch]).permutation(len(windows))]
+        self.frames, self.windows, self.bw = frames, windows, batch_windows
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.windows) / self.bw)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        idx = self.windows[i * self.bw : (i + 1) * self.bw].reshape(-1)
+        return {"images": self.frames.images[torch.from_numpy(idx)], "window": WINDOW}
+
+
+def split_demos(n: int, val_share: float, seed: int) -> tuple[list[int], list[int]]:
+    """Hold out ``ceil(val_share * n)`` whole demos (at least one when there are two or more)."""
+    order = np.random.default_rng([seed, 12345]).permutation(n)
+    n_val = min(n - 1, max(1 if n >= 2 and val_share > 0 else 0, math.ceil(val_share * n)))
+    return sorted(int(i) for i in order[n_val:]), sorted(int(i) for i in order[:n_val])
+
+
+@torch.no_grad()
+def encode_all(encoder: ImageEncoder, images: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    """Raw features ``[N, R]`` of uint8 images ``[N, 3, H, W]``."""
+    encoder.eval()
+    return torch.cat(
+        [encoder.raw_features(encoder.preprocess(images[i : i + batch])) for i in range(0, len(images), batch)]
+    )
+
+
+@torch.no_grad()
+def points_and_presence(
+    encoder: SpatialAutoencoder, images: torch.Tensor, batch: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    pts, pres = [], []
+    for i in range(0, len(images), batch):
+        p, q = encoder.presence(images[i : i + batch])
+        pts.append(p.numpy())
+        pres.append(q.numpy())
+    return np.concatenate(pts), np.concatenate(pres)
+
+
+def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train, select feature points (spatial), fit the normalisation and save the checkpoint folder."""
+    torch.set_flush_denormal(True)  # low-temperature softmaxes make denormals, which CPUs handle slowly
+    out = Path(config.out)
+    with EpisodeDataset(config.data) as ds:
+        n_demos = len(ds)
+    train_ids, val_ids = split_demos(n_demos, config.val_share, config.seed)
+    train = load_frames(config.data, train_ids, config.image_size)
+    val = load_frames(config.data, val_ids, config.image_size) if val_ids else None
+    torch.manual_seed(config.seed)
+    encoder = build_encoder(config.model, config.model_config())
+    run_config = asdict(config)
+    t0 = time.perf_counter()
+    result = fit(
+        encoder,
+        train_batches=lambda epoch: WindowBatches(train, config.batch_windows, config.seed, epoch),
+        val_batches=lambda: WindowBatches(val if val is not None else train, config.batch_windows, None, 0),
+        config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
+        run_dir=out,
+        resume=resume,
+        progress=progress,
+        desc=f"train-encoder {config.model}",
+        run_config=run_config,
+    )
+    seconds = time.perf_counter() - t0
+    keypoints = None
+    if isinstance(encoder, SpatialAutoencoder):
+        pts, pres = points_and_presence(encoder, train.images)
+        keypoints = select_points(pts, pres, train.windows(WINDOW), SelectionConfig())
+        encoder.kept.zero_()
+        encoder.kept[keypoints["kept"]] = 1.0
+    encoder.fit_normalisation(encode_all(encoder, train.images))
+    extra = {
+        "train": run_config,
+        "data": {
+            "path": str(Path(config.data)),
+            "train_demos": train_ids,
+            "val_demos": val_ids,
+            "train_frames": len(train),
+            "val_frames": len(val) if val is not None else 0,
+        },  # fmt: skip
+        "best_epoch": result["best_epoch"],
+        "best_val_loss": result["best_val"],
+        "train_seconds": seconds,
+        "feature_dim": encoder.feature_dim,
+    }
+    if keypoints is not None:
+        atomic_write_json(out / "keypoints.json", keypoints)
+    save_checkpoint(out, "encoder", config.model, asdict(encoder.config), encoder.state_dict(), extra)
+    _plots(out, encoder, result["history"], val if val is not None else train)
+    return {"out": str(out), "seconds": seconds, **{k: extra[k] for k in ("best_epoch", "best_val_loss", "feature_dim")},
+            "kept_points": keypoints["kept"] if keypoints else []}  # fmt: skip
+
+
+def _plots(out: Path, encoder: ImageEncoder, history: list[dict[str, Any]], frames: FrameSet) -> None:
+    """``loss_curves.png`` and ``reconstructions.png`` (inputs above, decodings below)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    epochs = [h["epoch"] for h in history]
+    for key in ("train/loss", "val/loss", "train/recon", "val/recon"):
+        if history and key in history[0]:
+            ax.plot(epochs, [h[key] for h in history], label=key, ls="-" if "loss" in key else "--")
+    ax.set_xlabel("epoch")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    ax.set_title(f"{encoder.kind} encoder")
+    fig.tight_layout()
+    fig.savefig(out / "loss_curves.png", dpi=100)
+    plt.close(fig)
+
+    idx = torch.linspace(0, len(frames) - 1, 8).long()
+    images = frames.images[idx]
+    with torch.no_grad():
+        x = encoder.preprocess(images)
+        if isinstance(encoder, SpatialAutoencoder):
+            points, _ = encoder.points_and_distribution(x)
+            decoded = encoder.decode(points).clamp(0, 1)
+            target = encoder.target(x)
+            rows = [target.numpy(), decoded.numpy()]
+            kept = encoder.kept_indices
+        else:
+            rows = [x.permute(0, 2, 3, 1).numpy(), encoder.reconstruct(images).permute(0, 2, 3, 1).numpy()]
+            points, kept = None, []
+    fig, axes = plt.subplots(2, 8, figsize=(12, 3.2))
+    for r, row in enumerate(rows):
+        for c in range(8):
+            a = axes[r, c]
+            a.imshow(row[c], cmap="gray" if row[c].ndim == 2 else None, vmin=0, vmax=1)
+            a.axis("off")
+            if r == 0 and points is not None:
+                s = row[c].shape[0]
+                for k in kept:
+                    px, py = points[c, k].numpy()
+                    a.plot((px + 1) / 2 * (s - 1), (py + 1) / 2 * (s - 1), "o", ms=3, mfc="none", mec="lime")
+    axes[0, 0].set_title("input" + (" + kept points" if kept else ""), fontsize=8, loc="left")
+    axes[1, 0].set_title("reconstruction", fontsize=8, loc="left")
+    fig.tight_layout()
+    fig.savefig(out / "reconstructions.png", dpi=100)
+    plt.close(fig)

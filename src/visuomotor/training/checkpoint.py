@@ -1,0 +1,125 @@
+"""Checkpoint folders: ``config.json`` + ``model.safetensors`` (+ extra JSON files). Nothing is pickled.
+
+Every file is written to a temporary name and moved into place with ``os.replace``, so a killed process
+never leaves a half-written file. Loading checks the format version and the model kind and names the
+folder in every error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be loaded; the message says which folder and what to do."""
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def save_tensors(
+    path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None
+) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+
+
+def load_tensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing; the checkpoint folder is incomplete")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
+
+
+def save_checkpoint(folder: str | os.PathLike, kind: str, model: str, config: dict[str, Any],
+                    tensors: dict[str, torch.Tensor], extra: dict[str, Any] | None = None) -> Path:  # fmt: skip
+    """Write ``folder/model.safetensors`` then ``folder/config.json`` (``{"format_version", "kind",
+    "model", "config", ...extra}``)."""
+    folder = Path(folder)
+    save_tensors(folder / "model.safetensors", tensors)
+    doc = {"format_version": CHECKPOINT_VERSION, "kind": kind, "model": model, "config": config, **(extra or {})}
+    atomic_write_json(folder / "config.json", doc)
+    return folder
+
+
+def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, Any]:
+    """Read and check ``folder/config.json`` for a checkpoint of ``kind`` (e.g. ``"encoder"``)."""
+    folder = Path(folder)
+    cfg_path = folder / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"{folder}: no config.json; not a visuomotor checkpoint folder")
+    try:
+        doc = json.loads(cfg_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{cfg_path}: not valid JSON ({exc})") from exc
+    version = doc.get("format_version")
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{folder}: checkpoint format version {version}, this visuomotor reads {CHECKPOINT_VERSION}; "
+            "retrain it or use the release that wrote it"
+        )
+    if doc.get("kind") != kind:
+        raise CheckpointError(f"{folder}: a checkpoint of a {doc.get('kind')!r}, not of an {kind!r}")
+    return doc
+
+
+def load_state_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], where: str) -> None:
+    """Load ``tensors`` into ``module`` strictly, naming missing, unexpected and mis-shaped tensors."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(f"{where}: tensors missing {missing[:8]}, unexpected {unexpected[:8]}; "
+                              "the checkpoint is for another model or configuration")  # fmt: skip
+    shapes = [k for k in own if tuple(own[k].shape) != tuple(tensors[k].shape)]
+    if shapes:
+        k = shapes[0]
+        raise CheckpointError(f"{where}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the model expects "
+                              f"{tuple(own[k].shape)}; the checkpoint is for another configuration")  # fmt: skip
+    module.load_state_dict(tensors, strict=True)
+
+
+def optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Flatten an optimizer state into tensors + JSON (param groups and scalar entries)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, Any] = {}
+    for idx, state in sd["state"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{idx}.{key}"] = value
+            else:
+                scalars[f"{idx}.{key}"] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in list(tensors.items()) + list(meta["scalars"].items()):
+        idx, key = name.split(".", 1)
+        state.setdefault(int(idx), {})[key] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})

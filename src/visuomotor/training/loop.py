@@ -1,0 +1,181 @@
+"""The one training loop: every model of the project trains through :func:`fit`.
+
+A model is an ``nn.Module`` with ``loss(batch) -> (loss, metrics)``. The loop keeps, in
+``run_dir/train_state/``, the last epoch's weights and optimizer state in one safetensors file (atomic),
+and the best weights by validation loss. ``resume=True`` continues from the last finished epoch; since
+batches depend only on ``(seed, epoch)``, a resumed run ends with the same weights as an uninterrupted
+one. A non-finite loss stops training before the step, so no checkpoint is ever overwritten by NaNs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from tqdm import tqdm
+
+from visuomotor.training.checkpoint import (
+    CheckpointError,
+    load_state_into,
+    optimizer_from_tensors,
+    optimizer_to_tensors,
+    save_tensors,
+)
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings shared by every model (Adam)."""
+
+    epochs: int = 20
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise ValueError(f"TrainConfig.epochs must be >= 1, got {self.epochs}")
+        if not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr}")
+        if self.grad_clip <= 0:
+            raise ValueError(f"TrainConfig.grad_clip must be positive, got {self.grad_clip}")
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN or infinite loss; the last good checkpoint is kept."""
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    keys = rows[0].keys() if rows else []
+    return {k: float(sum(r[k] for r in rows) / len(rows)) for k in keys}
+
+
+def fit(
+    model: torch.nn.Module,
+    train_batches: Callable[[int], Sequence[Any]],
+    val_batches: Callable[[], Iterable[Any]],
+    config: TrainConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    desc: str = "train",
+    run_config: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train ``model`` for ``config.epochs`` epochs; return ``{"history", "best_epoch", "best_val"}``.
+
+    ``train_batches(epoch)`` gives that epoch's batches (deterministic in the epoch); ``val_batches()``
+    the validation batches. On return the model holds the **best** weights by validation loss.
+    ``run_config`` (the full run configuration) must match on resume.
+    """
+    run_dir = Path(run_dir)
+    state_dir = run_dir / "train_state"
+    last_path, best_path = state_dir / "last.safetensors", state_dir / "best.safetensors"
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    state: dict[str, Any] = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "history": [],
+                             "run_config": run_config, "train_config": asdict(config)}  # fmt: skip
+    if last_path.exists():
+        if not resume:
+            raise FileExistsError(
+                f"{run_dir} holds a training run; pass --resume to continue it or choose another --out"
+            )
+        state = _load_last(last_path, model, opt)
+        if state["run_config"] != run_config:
+            raise ValueError(f"{run_dir}: --resume with a different configuration than the run it continues; "
+                             f"saved: {json.dumps(state['run_config'], sort_keys=True)}")  # fmt: skip
+    run_dir.mkdir(parents=True, exist_ok=True)
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = SummaryWriter(str(run_dir / "tb"), purge_step=state["epoch"] + 1)
+    metrics_path = run_dir / "metrics.jsonl"
+    start_epoch = state["epoch"] + 1
+    if start_epoch == 1:
+        metrics_path.unlink(missing_ok=True)
+    total_steps = sum(len(train_batches(e)) for e in range(start_epoch, config.epochs + 1))
+    bar = tqdm(total=total_steps, desc=desc, unit="step", disable=not progress)
+    try:
+        for epoch in range(start_epoch, config.epochs + 1):
+            t0 = time.perf_counter()
+            model.train()
+            rows = []
+            for step, batch in enumerate(train_batches(epoch)):
+                loss, metrics = model.loss(batch)
+                if not torch.isfinite(loss):
+                    raise NonFiniteLossError(
+                        f"non-finite training loss ({float(loss)}) at epoch {epoch}, step {step}; "
+                        f"the last good checkpoint (epoch {state['epoch']}) is kept in {state_dir}. "
+                        "Lower the learning rate or check the data for NaN."
+                    )
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                opt.step()
+                rows.append({"loss": loss.item(), **metrics})
+                bar.update(1)
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.4g}")
+            train_m = _mean(rows)
+            val_m = evaluate(model, val_batches())
+            row = {"epoch": epoch, "seconds": time.perf_counter() - t0,
+                   **{f"train/{k}": v for k, v in train_m.items()}, **{f"val/{k}": v for k, v in val_m.items()}}  # fmt: skip
+            for k, v in row.items():
+                if "/" in k:
+                    tb.add_scalar(k, v, epoch)
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            state["history"].append(row)
+            val_loss = val_m.get("loss", train_m["loss"])
+            if val_loss < state["best_val"]:
+                state["best_val"], state["best_epoch"] = val_loss, epoch
+                save_tensors(best_path, model.state_dict())
+            state["epoch"] = epoch
+            _save_last(last_path, model, opt, state)
+            bar.set_postfix(epoch=epoch, train=f"{train_m['loss']:.4g}", val=f"{val_loss:.4g}")
+    finally:
+        bar.close()
+        tb.close()
+    if best_path.exists():
+        from safetensors.torch import load_file
+
+        load_state_into(model, load_file(str(best_path)), str(best_path))
+    return {"history": state["history"], "best_epoch": state["best_epoch"], "best_val": state["best_val"]}
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, batches: Iterable[Any]) -> dict[str, float]:
+    """Mean of ``model.loss`` metrics over ``batches`` in eval mode."""
+    model.eval()
+    rows = []
+    for batch in batches:
+        loss, metrics = model.loss(batch)
+        rows.append({"loss": float(loss), **metrics})
+    model.train()
+    return _mean(rows)
+
+
+def _save_last(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+    opt_tensors, opt_meta = optimizer_to_tensors(opt)
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors.update({f"optim.{k}": v for k, v in opt_tensors.items()})
+    meta = {"state": json.dumps({**state, "best_val": float(state["best_val"])}), "optim": json.dumps(opt_meta)}
+    save_tensors(path, tensors, metadata=meta)
+
+
+def _load_last(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer) -> dict[str, Any]:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata()
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no __iter__
+    except Exception as exc:  # safetensors raises its own error types for corrupt files
+        raise CheckpointError(f"{path}: unreadable training state ({exc}); delete it to start over") from exc
+    model_t = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
+    opt_t = {k.removeprefix("optim."): v for k, v in tensors.items() if k.startswith("optim.")}
+    load_state_into(model, model_t, str(path))
+    optimizer_from_tensors(opt, opt_t, json.loads(meta["optim"]))
+    return json.loads(meta["state"])
