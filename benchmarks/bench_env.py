@@ -108,8 +108,10 @@ def main() -> None:
     if not args.no_collect:
         c = bench_collect()
         doc["collect_default"] = c
-        print(f"\ncollect (default dataset): {c['demos']} demos, {c['steps']} steps in {c['seconds']:.1f} s, "
-              f"{c['file_mb']:.1f} MB")  # fmt: skip
+        print(
+            f"\ncollect (default dataset): {c['demos']} demos, {c['steps']} steps in {c['seconds']:.1f} s, "
+            f"{c['file_mb']:.1f} MB"
+        )
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "env.json").write_text(json.dumps(doc, indent=2) + "\n")
 

@@ -34,8 +34,22 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     assert video.stat().st_size > 1000
 
     run_json = tmp_path / "r.json"
-    rc = main(["run", "--policy", "expert", "--condition", "heldout", "--episodes", "3", "--seed", "4",
-               "--json", str(run_json), "--quiet"])  # fmt: skip
+    rc = main(
+        [
+            "run",
+            "--policy",
+            "expert",
+            "--condition",
+            "heldout",
+            "--episodes",
+            "3",
+            "--seed",
+            "4",
+            "--json",
+            str(run_json),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     doc = json.loads(run_json.read_text())
     assert set(doc) == {"condition", "episodes", "success_rate", "success_ci95", "per_episode"}

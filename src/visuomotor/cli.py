@@ -87,6 +87,41 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_encoder(args: argparse.Namespace) -> int:
+    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+
+    config = EncoderTrainConfig(
+        data=args.data,
+        out=args.out,
+        model=args.model,
+        epochs=args.epochs,
+        image_size=args.image_size,
+        seed=args.seed,
+        smoothness=not args.no_smoothness,
+        lr=args.lr,
+        val_share=args.val_share,
+        features=args.features,
+        points=args.points,
+    )
+    result = train_encoder(config, resume=args.resume, progress=not args.quiet)
+    kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
+    print(
+        f"{config.model} encoder -> {result['out']}: best epoch {result['best_epoch']}, val loss "
+        f"{result['best_val_loss']:.5f}, {result['feature_dim']} features{kept}, {result['seconds']:.0f} s"
+    )
+    return 0
+
+
+def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
+    from visuomotor.evaluation.encoder_eval import evaluate_encoder, format_encoder_eval
+
+    doc = evaluate_encoder(args.encoder, args.data, fit_data=args.fit_data, video=args.video)
+    print(format_encoder_eval(doc))
+    if args.json:
+        _write_json(args.json, doc)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from visuomotor.demo import DemoConfig, run_demo
 
@@ -134,6 +169,30 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
+    te = sub.add_parser("train-encoder", help="train an image encoder (CAE or spatial autoencoder)")
+    te.add_argument("--data", required=True, help="episode file (.h5)")
+    te.add_argument("--model", choices=("cae", "spatial"), default="spatial")
+    te.add_argument("--out", required=True, help="checkpoint and run folder")
+    te.add_argument("--no-smoothness", action="store_true", help="spatial: drop the smoothness penalty g_slow")
+    te.add_argument("--epochs", type=int, default=10)
+    te.add_argument("--image-size", type=int, default=64)
+    te.add_argument("--seed", type=int, default=0)
+    te.add_argument("--lr", type=float, default=3e-3)
+    te.add_argument("--val-share", type=float, default=0.1, help="share of demos held out for validation")
+    te.add_argument("--features", type=int, default=20, help="cae: bottleneck size")
+    te.add_argument("--points", type=int, default=16, help="spatial: feature points (last conv channels)")
+    te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
+    te.add_argument("--quiet", action="store_true", help="no progress bar")
+    te.set_defaults(func=cmd_train_encoder)
+
+    ee = sub.add_parser("evaluate-encoder", help="how well an encoder's features locate the block")
+    ee.add_argument("--encoder", required=True, help="encoder checkpoint folder")
+    ee.add_argument("--data", required=True, help="test episode file (positions the encoder never saw)")
+    ee.add_argument("--fit-data", help="episode file to fit the probe on (default: the encoder's training file)")
+    ee.add_argument("--json", help="write the results as JSON here")
+    ee.add_argument("--video", help="write a video with the kept feature points drawn")
+    ee.set_defaults(func=cmd_evaluate_encoder)
+
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--quick", action="store_true", help="a small but real run (CI)")
@@ -149,10 +208,12 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from visuomotor.training.loop import NonFiniteLossError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileExistsError, FileNotFoundError, IndexError) as exc:
+    except (ValueError, FileExistsError, FileNotFoundError, IndexError, NonFiniteLossError) as exc:
         from visuomotor.data.episodes import DatasetError
 
         kind = "dataset error" if isinstance(exc, DatasetError) else "error"

@@ -39,8 +39,14 @@ class FrameSet:
 
     def subset(self, mask: np.ndarray) -> FrameSet:
         idx = np.flatnonzero(mask)
-        return FrameSet(self.images[torch.from_numpy(idx)], self.joints[idx], self.block_xy[idx], self.demo[idx],
-                        self.t[idx], self.source)  # fmt: skip
+        return FrameSet(
+            self.images[torch.from_numpy(idx)],
+            self.joints[idx],
+            self.block_xy[idx],
+            self.demo[idx],
+            self.t[idx],
+            self.source,
+        )
 
 
 def _block_xy(states: np.ndarray) -> np.ndarray:
@@ -58,13 +64,23 @@ def load_frames(path: str | os.PathLike, demos: list[int] | None = None, image_s
         for i in demos if demos is not None else range(len(ds)):
             ep = ds.load(i)
             if image_size is not None and ep.images.shape[1:3] != (image_size, image_size):
-                raise DatasetError(path, f"images are {ep.images.shape[1]}x{ep.images.shape[2]}, expected "
-                                   f"{image_size}x{image_size} (--image-size)", ds.keys[i])  # fmt: skip
+                raise DatasetError(
+                    path,
+                    f"images are {ep.images.shape[1]}x{ep.images.shape[2]}, expected "
+                    f"{image_size}x{image_size} (--image-size)",
+                    ds.keys[i],
+                )
             images.append(torch.from_numpy(ep.images).permute(0, 3, 1, 2).contiguous())
             joints.append(ep.joints)
             # The block's position is known for the built-in task only (NaN elsewhere).
             block.append(_block_xy(ep.states) if ds.env_id == ENV_ID else np.full((ep.num_samples, 2), np.nan))
             demo_idx.append(np.full(ep.num_samples, i))
             t_idx.append(np.arange(ep.num_samples))
-    return FrameSet(torch.cat(images), np.concatenate(joints), np.concatenate(block), np.concatenate(demo_idx),
-                    np.concatenate(t_idx), str(path))  # fmt: skip
+    return FrameSet(
+        torch.cat(images),
+        np.concatenate(joints),
+        np.concatenate(block),
+        np.concatenate(demo_idx),
+        np.concatenate(t_idx),
+        str(path),
+    )

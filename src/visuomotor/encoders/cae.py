@@ -6,6 +6,7 @@ features, a mirrored transposed-convolution decoder, trained on the mean squared
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +42,7 @@ class ConvAutoencoder(ImageEncoder):
         self.config = config
         chans = (3, *config.channels)
         enc: list[nn.Module] = []
-        for cin, cout in zip(chans[:-1], chans[1:], strict=True):
+        for cin, cout in itertools.pairwise(chans):
             enc += [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.ReLU(inplace=True)]
         self.encoder = nn.Sequential(*enc)
         self.grid = config.image_size // 2 ** len(config.channels)
@@ -50,7 +51,7 @@ class ConvAutoencoder(ImageEncoder):
         self.from_features = nn.Sequential(nn.Linear(config.features, flat), nn.ReLU(inplace=True))
         dec: list[nn.Module] = []
         rev = chans[::-1]
-        for i, (cin, cout) in enumerate(zip(rev[:-1], rev[1:], strict=True)):
+        for i, (cin, cout) in enumerate(itertools.pairwise(rev)):
             dec.append(nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1))
             dec.append(nn.ReLU(inplace=True) if i < len(rev) - 2 else nn.Sigmoid())
         self.decoder = nn.Sequential(*dec)

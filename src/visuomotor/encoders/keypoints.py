@@ -19,7 +19,7 @@ import numpy as np
 @dataclass
 class SelectionConfig:
     min_presence: float = 0.5
-    min_motion: float = 0.02
+    min_motion: float = 0.05
     max_jitter: float = 0.5
     max_points: int = 8
 
@@ -56,8 +56,16 @@ def select_points(
             reason = f"jittery (acceleration/variance {jitter[c]:.2f} > {config.max_jitter})"
         else:
             reason = "kept"
-        rows.append({"index": c, "presence_mean": float(pres[c]), "position_std": float(std[c]),
-                     "jitter": float(jitter[c]), "kept": reason == "kept", "reason": reason})  # fmt: skip
+        rows.append(
+            {
+                "index": c,
+                "presence_mean": float(pres[c]),
+                "position_std": float(std[c]),
+                "jitter": float(jitter[c]),
+                "kept": reason == "kept",
+                "reason": reason,
+            }
+        )
     candidates = sorted((r for r in rows if r["kept"]), key=lambda r: -r["presence_mean"])
     for r in candidates[config.max_points :]:
         r["kept"], r["reason"] = False, f"beyond the {config.max_points} most present points"
@@ -77,8 +85,14 @@ class KalmanFilter:
     whose presence is below ``min_presence`` is treated as a missing measurement (prediction only).
     """
 
-    def __init__(self, n_points: int, dt: float, process_noise: float = 1.0, measurement_noise: float = 1e-3,
-                 min_presence: float = 0.3) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n_points: int,
+        dt: float,
+        process_noise: float = 1.0,
+        measurement_noise: float = 1e-3,
+        min_presence: float = 0.3,
+    ) -> None:
         self.n, self.dt = n_points, dt
         self.F = np.array([[1.0, dt], [0.0, 1.0]])
         self.Q = process_noise * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])

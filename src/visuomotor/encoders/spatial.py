@@ -67,10 +67,10 @@ def presence(dist: torch.Tensor, points: torch.Tensor, radius: float = 0.15) -> 
     """Feature presence ``[B, C]``: softmax mass within ``radius`` (image units of [-1, 1]) of each point.
 
     A point that tracks one object concentrates its mass near its expectation (presence near 1); a
-    channel spread over the image, or split between two places, has low presence. **(design choice;
-    Finn et al. use the softmax mass around the expected point, the radius is ours.)**
+    channel spread over the image, or split between two places, has low presence. **(design choice:
+    the paper text we have does not fix the measure; this one and its radius are ours.)**
     """
-    b, c, h, w = dist.shape
+    _b, _c, h, w = dist.shape
     ys, xs = torch.meshgrid(
         torch.linspace(-1, 1, h, device=dist.device), torch.linspace(-1, 1, w, device=dist.device), indexing="ij"
     )
@@ -87,7 +87,14 @@ def smoothness_penalty(points: torch.Tensor) -> torch.Tensor:
 @dataclass
 class SpatialAEConfig:
     """Convolutions (``channels``, ``kernels``, ``strides``; the last channel count = number of points),
-    the decoded grayscale size, and the smoothness weight (0 switches it off: ``--no-smoothness``)."""
+    the decoded grayscale size, and the smoothness weight (0 switches it off: ``--no-smoothness``).
+
+    **(design choices, measured on the default dataset; docs/encoders.md)** ``batch_norm`` after each
+    convolution (not in the paper) and an initial temperature of 0.1: with unit-scale activations and
+    ``alpha = 1`` the softmax maps stay nearly uniform, the expectations become linear image statistics
+    and no point tracks the block (best single-point probe 2.1 cm after 734 steps); with ``alpha = 0.1``
+    the maps are peaked from the start and several points track the block (0.17 cm after 440 steps).
+    """
 
     image_size: int = 64
     channels: tuple[int, ...] = (32, 32, 16)
@@ -95,8 +102,9 @@ class SpatialAEConfig:
     strides: tuple[int, ...] = (2, 1, 1)
     decoded_size: int = 32
     smoothness: float = 1.0
-    temperature: float = 1.0
+    temperature: float = 0.1
     presence_radius: float = 0.15
+    batch_norm: bool = True
 
     def __post_init__(self) -> None:
         self.channels = tuple(int(c) for c in self.channels)
@@ -125,7 +133,10 @@ class SpatialAutoencoder(ImageEncoder):
         layers: list[nn.Module] = []
         cin, size = 3, config.image_size
         for cout, k, s in zip(config.channels, config.kernels, config.strides, strict=True):
-            layers += [nn.Conv2d(cin, cout, k, stride=s, padding=k // 2), nn.ReLU(inplace=True)]
+            layers.append(nn.Conv2d(cin, cout, k, stride=s, padding=k // 2))
+            if config.batch_norm:
+                layers.append(nn.BatchNorm2d(cout))
+            layers.append(nn.ReLU(inplace=True))
             cin, size = cout, (size + 2 * (k // 2) - k) // s + 1
         self.conv = nn.Sequential(*layers)
         self.map_size = size
@@ -155,6 +166,12 @@ class SpatialAutoencoder(ImageEncoder):
         """Downsampled grayscale reconstruction target ``[B, S, S]`` (ITU-R BT.601 luma)."""
         gray = 0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]
         return F.adaptive_avg_pool2d(gray[:, None], self.config.decoded_size)[:, 0]
+
+    @torch.no_grad()
+    def init_decoder_bias(self, images: torch.Tensor) -> None:
+        """Start the decoder at the mean target image, so training begins at the mean-image plateau
+        instead of spending its first hundred steps learning the background."""
+        self.decoder.bias.copy_(self.target(self.preprocess(images)).mean(0).flatten())
 
     def decode(self, points: torch.Tensor) -> torch.Tensor:
         s = self.config.decoded_size

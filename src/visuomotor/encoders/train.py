@@ -36,13 +36,13 @@ class EncoderTrainConfig:
     data: str
     out: str
     model: str = "spatial"
-    epochs: int = 12
+    epochs: int = 10
     image_size: int = 64
     seed: int = 0
     smoothness: bool = True
     smoothness_weight: float = 1.0
     batch_windows: int = 21
-    lr: float = 1e-3
+    lr: float = 3e-3
     val_share: float = 0.1
     features: int = 20
     points: int = 16
@@ -121,6 +121,8 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     val = load_frames(config.data, val_ids, config.image_size) if val_ids else None
     torch.manual_seed(config.seed)
     encoder = build_encoder(config.model, config.model_config())
+    if isinstance(encoder, SpatialAutoencoder):
+        encoder.init_decoder_bias(train.images[:: max(1, len(train) // 512)])
     run_config = asdict(config)
     t0 = time.perf_counter()
     result = fit(
@@ -150,7 +152,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
             "val_demos": val_ids,
             "train_frames": len(train),
             "val_frames": len(val) if val is not None else 0,
-        },  # fmt: skip
+        },
         "best_epoch": result["best_epoch"],
         "best_val_loss": result["best_val"],
         "train_seconds": seconds,
@@ -160,8 +162,12 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
         atomic_write_json(out / "keypoints.json", keypoints)
     save_checkpoint(out, "encoder", config.model, asdict(encoder.config), encoder.state_dict(), extra)
     _plots(out, encoder, result["history"], val if val is not None else train)
-    return {"out": str(out), "seconds": seconds, **{k: extra[k] for k in ("best_epoch", "best_val_loss", "feature_dim")},
-            "kept_points": keypoints["kept"] if keypoints else []}  # fmt: skip
+    return {
+        "out": str(out),
+        "seconds": seconds,
+        **{k: extra[k] for k in ("best_epoch", "best_val_loss", "feature_dim")},
+        "kept_points": keypoints["kept"] if keypoints else [],
+    }
 
 
 def _plots(out: Path, encoder: ImageEncoder, history: list[dict[str, Any]], frames: FrameSet) -> None:

@@ -142,12 +142,18 @@ class ScriptedExpert:
 
     # ------------------------------------------------------------------ units
     def _plan_approach(self) -> list[Phase]:
-        return [lambda: self._line(self._above(self._ready_point()), "transit"),
-                lambda: self._line(self._ready_point(), "contact"), self._hold]  # fmt: skip
+        return [
+            lambda: self._line(self._above(self._ready_point()), "transit"),
+            lambda: self._line(self._ready_point(), "contact"),
+            self._hold,
+        ]
 
     def _plan_approach_relocate(self) -> list[Phase]:
-        return [lambda: self._line(self._above(self._side_point()), "transit"),
-                lambda: self._line(self._side_point(), "contact"), self._hold]  # fmt: skip
+        return [
+            lambda: self._line(self._above(self._side_point()), "transit"),
+            lambda: self._line(self._side_point(), "contact"),
+            self._hold,
+        ]
 
     def _plan_relocate(self) -> list[Phase]:
         reach = self._reach()
@@ -160,9 +166,14 @@ class ScriptedExpert:
         def back_off() -> list[np.ndarray]:
             return self._line(self._tip_cmd() + np.array([side * self.env.task.standoff, 0, 0]), "contact")
 
-        return [slide, back_off, lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
-                lambda: self._line(self._above(self._ready_point()), "transit"),
-                lambda: self._line(self._ready_point(), "contact"), self._hold]  # fmt: skip
+        return [
+            slide,
+            back_off,
+            lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
+            lambda: self._line(self._above(self._ready_point()), "transit"),
+            lambda: self._line(self._ready_point(), "contact"),
+            self._hold,
+        ]
 
     def _plan_push(self) -> list[Phase]:
         stroke = float(self.rng.uniform(*self.config.stroke_range)) if self.config.noise else 0.045
@@ -179,14 +190,20 @@ class ScriptedExpert:
         return [forward, back_off, self._hold]
 
     def _plan_recover(self) -> list[Phase]:
-        return [lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
-                lambda: self._line(self._above(self._side_point()), "transit"),
-                lambda: self._line(self._side_point(), "contact"), self._hold]  # fmt: skip
+        return [
+            lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
+            lambda: self._line(self._above(self._side_point()), "transit"),
+            lambda: self._line(self._side_point(), "contact"),
+            self._hold,
+        ]
 
     def _plan_finish(self) -> list[Phase]:
-        return [lambda: self._line(self._tip_cmd() - np.array([0, 0.015, 0]), "contact"),
-                lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
-                lambda: self._joint_move(self.env.home), self._hold]  # fmt: skip
+        return [
+            lambda: self._line(self._tip_cmd() - np.array([0, 0.015, 0]), "contact"),
+            lambda: self._line(self._above(self._tip_cmd(), jitter=False), "transit"),
+            lambda: self._joint_move(self.env.home),
+            self._hold,
+        ]
 
     # ------------------------------------------------------------------ waypoints
     def _reach(self) -> float:
@@ -217,8 +234,13 @@ class ScriptedExpert:
 
     def _above(self, p: np.ndarray, jitter: bool = True) -> np.ndarray:
         s = self.config.waypoint_sigma if jitter else 0.0
-        return np.array([p[0] + self._jitter(s) if s else p[0], p[1] + self._jitter(s) if s else p[1],
-                         self.env.task.tip_transit_z + (self._jitter(2 * s) if s else 0.0)])  # fmt: skip
+        return np.array(
+            [
+                p[0] + self._jitter(s) if s else p[0],
+                p[1] + self._jitter(s) if s else p[1],
+                self.env.task.tip_transit_z + (self._jitter(2 * s) if s else 0.0),
+            ]
+        )
 
     # ------------------------------------------------------------------ trajectories
     def _steps_for(self, distance: float, speed: float) -> int:
@@ -227,8 +249,11 @@ class ScriptedExpert:
 
     def _line(self, target: np.ndarray, kind: str) -> list[np.ndarray]:
         """Straight tip line from the last command to ``target`` with a minimum-jerk profile."""
-        speed = {"transit": self.config.transit_speed, "contact": self.config.contact_speed,
-                 "push": self.config.push_speed}[kind]  # fmt: skip
+        speed = {
+            "transit": self.config.transit_speed,
+            "contact": self.config.contact_speed,
+            "push": self.config.push_speed,
+        }[kind]
         start = self._tip_cmd()
         n = self._steps_for(float(np.linalg.norm(target - start)), speed)
         while True:

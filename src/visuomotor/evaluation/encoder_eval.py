@@ -84,7 +84,7 @@ def evaluate_encoder(
         "block_error_cm": {
             "all": _errors_cm(pred, test.block_xy, all_test),
             "arm_home": _errors_cm(pred, test.block_xy, home_test),
-        },  # fmt: skip
+        },
         "best_point": None,
         "reconstruction_mse": evaluate(encoder, WindowBatches(test, 21, None, 0))["recon"],
         "kept_points": [],
@@ -102,8 +102,11 @@ def evaluate_encoder(
         assert best is not None
         _, k, p = best
         pk = p.predict(raw_test.numpy()[:, 2 * k : 2 * k + 2])
-        doc["best_point"] = {"index": k, "all": _errors_cm(pk, test.block_xy, all_test),
-                             "arm_home": _errors_cm(pk, test.block_xy, home_test)}  # fmt: skip
+        doc["best_point"] = {
+            "index": k,
+            "all": _errors_cm(pk, test.block_xy, all_test),
+            "arm_home": _errors_cm(pk, test.block_xy, home_test),
+        }
         kp = read_keypoints(encoder_dir)
         if kp is not None:
             doc["keypoints"] = [r for r in kp["points"] if r["kept"]]
@@ -123,8 +126,16 @@ def _overlay_frames(encoder: Any, frames: FrameSet, demo_limit: int = 2, size: i
     if isinstance(encoder, SpatialAutoencoder):
         with torch.no_grad():
             points, _ = encoder.points_and_distribution(encoder.preprocess(frames.images[torch.from_numpy(idx)]))
-    colours = [(0, 255, 0), (0, 200, 255), (255, 200, 0), (255, 0, 255), (255, 255, 255), (0, 0, 0), (255, 128, 0),
-               (128, 255, 128)]  # fmt: skip
+    colours = [
+        (0, 255, 0),
+        (0, 200, 255),
+        (255, 200, 0),
+        (255, 0, 255),
+        (255, 255, 255),
+        (0, 0, 0),
+        (255, 128, 0),
+        (128, 255, 128),
+    ]
     for j, i in enumerate(idx):
         frame = annotate(frames.images[i].permute(1, 2, 0).numpy(), [f"demo {frames.demo[i]} t={frames.t[i]}"], size)
         if points is not None:
@@ -138,3 +149,21 @@ def _overlay_frames(encoder: Any, frames: FrameSet, demo_limit: int = 2, size: i
             frame = np.asarray(img)
         out.append(frame)
     return out
+
+
+def format_encoder_eval(doc: dict[str, Any]) -> str:
+    def cell(d: dict[str, float]) -> str:
+        return f"mean {d['mean']:.2f} cm, p95 {d['p95']:.2f} cm ({d['frames']} frames)"
+
+    lines = [
+        f"{doc['model']} encoder {doc['encoder']} on {doc['data']} (probe fitted on {doc['fit_data']})",
+        f"  all features ({doc['feature_dim']}): all frames {cell(doc['block_error_cm']['all'])}",
+        f"  {'':>{len(str(doc['feature_dim'])) + 16}}arm home   {cell(doc['block_error_cm']['arm_home'])}",
+    ]
+    if doc["best_point"]:
+        bp = doc["best_point"]
+        lines.append(f"  best point #{bp['index']}: all frames {cell(bp['all'])}")
+        lines.append(f"  {'':>{len(str(bp['index'])) + 13}}arm home   {cell(bp['arm_home'])}")
+        lines.append(f"  kept points {doc['kept_points']}")
+    lines.append(f"  reconstruction MSE {doc['reconstruction_mse']:.5f}")
+    return "\n".join(lines)

@@ -55,8 +55,14 @@ def load_tensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
 
 
-def save_checkpoint(folder: str | os.PathLike, kind: str, model: str, config: dict[str, Any],
-                    tensors: dict[str, torch.Tensor], extra: dict[str, Any] | None = None) -> Path:  # fmt: skip
+def save_checkpoint(
+    folder: str | os.PathLike,
+    kind: str,
+    model: str,
+    config: dict[str, Any],
+    tensors: dict[str, torch.Tensor],
+    extra: dict[str, Any] | None = None,
+) -> Path:
     """Write ``folder/model.safetensors`` then ``folder/config.json`` (``{"format_version", "kind",
     "model", "config", ...extra}``)."""
     folder = Path(folder)
@@ -93,13 +99,17 @@ def load_state_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], w
     missing = sorted(set(own) - set(tensors))
     unexpected = sorted(set(tensors) - set(own))
     if missing or unexpected:
-        raise CheckpointError(f"{where}: tensors missing {missing[:8]}, unexpected {unexpected[:8]}; "
-                              "the checkpoint is for another model or configuration")  # fmt: skip
+        raise CheckpointError(
+            f"{where}: tensors missing {missing[:8]}, unexpected {unexpected[:8]}; "
+            "the checkpoint is for another model or configuration"
+        )
     shapes = [k for k in own if tuple(own[k].shape) != tuple(tensors[k].shape)]
     if shapes:
         k = shapes[0]
-        raise CheckpointError(f"{where}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the model expects "
-                              f"{tuple(own[k].shape)}; the checkpoint is for another configuration")  # fmt: skip
+        raise CheckpointError(
+            f"{where}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the model expects "
+            f"{tuple(own[k].shape)}; the checkpoint is for another configuration"
+        )
     module.load_state_dict(tensors, strict=True)
 
 

@@ -53,6 +53,11 @@ class NonFiniteLossError(RuntimeError):
     """Training produced a NaN or infinite loss; the last good checkpoint is kept."""
 
 
+def _without_epochs(run_config: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What must match on resume: everything but the epoch count (resuming may train longer)."""
+    return None if run_config is None else {k: v for k, v in run_config.items() if k != "epochs"}
+
+
 def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
     keys = rows[0].keys() if rows else []
     return {k: float(sum(r[k] for r in rows) / len(rows)) for k in keys}
@@ -73,23 +78,31 @@ def fit(
 
     ``train_batches(epoch)`` gives that epoch's batches (deterministic in the epoch); ``val_batches()``
     the validation batches. On return the model holds the **best** weights by validation loss.
-    ``run_config`` (the full run configuration) must match on resume.
+    ``run_config`` (the full run configuration) must match on resume, except ``epochs``.
     """
     run_dir = Path(run_dir)
     state_dir = run_dir / "train_state"
     last_path, best_path = state_dir / "last.safetensors", state_dir / "best.safetensors"
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    state: dict[str, Any] = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "history": [],
-                             "run_config": run_config, "train_config": asdict(config)}  # fmt: skip
+    state: dict[str, Any] = {
+        "epoch": 0,
+        "best_val": math.inf,
+        "best_epoch": 0,
+        "history": [],
+        "run_config": run_config,
+        "train_config": asdict(config),
+    }
     if last_path.exists():
         if not resume:
             raise FileExistsError(
                 f"{run_dir} holds a training run; pass --resume to continue it or choose another --out"
             )
         state = _load_last(last_path, model, opt)
-        if state["run_config"] != run_config:
-            raise ValueError(f"{run_dir}: --resume with a different configuration than the run it continues; "
-                             f"saved: {json.dumps(state['run_config'], sort_keys=True)}")  # fmt: skip
+        if _without_epochs(state["run_config"]) != _without_epochs(run_config):
+            raise ValueError(
+                f"{run_dir}: --resume with a different configuration than the run it continues; "
+                f"saved: {json.dumps(state['run_config'], sort_keys=True)}"
+            )
     run_dir.mkdir(parents=True, exist_ok=True)
     from torch.utils.tensorboard import SummaryWriter
 
@@ -119,11 +132,15 @@ def fit(
                 opt.step()
                 rows.append({"loss": loss.item(), **metrics})
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.4g}")
+                bar.set_postfix(epoch=epoch, loss=f"{rows[-1]['loss']:.4g}")
             train_m = _mean(rows)
             val_m = evaluate(model, val_batches())
-            row = {"epoch": epoch, "seconds": time.perf_counter() - t0,
-                   **{f"train/{k}": v for k, v in train_m.items()}, **{f"val/{k}": v for k, v in val_m.items()}}  # fmt: skip
+            row = {
+                "epoch": epoch,
+                "seconds": time.perf_counter() - t0,
+                **{f"train/{k}": v for k, v in train_m.items()},
+                **{f"val/{k}": v for k, v in val_m.items()},
+            }
             for k, v in row.items():
                 if "/" in k:
                     tb.add_scalar(k, v, epoch)

@@ -1,0 +1,206 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from visuomotor.encoders import (
+    CAEConfig,
+    ConvAutoencoder,
+    ImageShapeError,
+    SpatialAEConfig,
+    SpatialAutoencoder,
+    SpatialSoftmax,
+    build_encoder,
+    load_encoder,
+)
+from visuomotor.encoders.keypoints import KalmanFilter, SelectionConfig, select_points
+from visuomotor.encoders.spatial import presence, smoothness_penalty
+from visuomotor.training.checkpoint import CheckpointError, save_checkpoint
+
+
+def test_spatial_softmax_finds_a_bright_spot():
+    h = w = 21
+    fmap = torch.zeros(1, 2, h, w)
+    fmap[0, 0, 5, 15] = 50.0  # row 5, column 15
+    fmap[0, 1, 10, 10] = 50.0  # the centre
+    pts = SpatialSoftmax(h, w, temperature=1.0)(fmap)
+    step = 2 / (w - 1)
+    assert pts[0, 0, 0].item() == pytest.approx(-1 + 15 * step, abs=1e-4)  # x from the column
+    assert pts[0, 0, 1].item() == pytest.approx(-1 + 5 * step, abs=1e-4)  # y from the row
+    assert torch.allclose(pts[0, 1], torch.zeros(2), atol=1e-4)
+
+
+def test_lower_temperature_is_closer_to_the_argmax():
+    torch.manual_seed(0)
+    fmap = torch.rand(1, 1, 16, 16)
+    fmap[0, 0, 3, 12] += 1.0
+    target = torch.tensor([-1 + 12 * 2 / 15, -1 + 3 * 2 / 15])
+    errs = [(SpatialSoftmax(16, 16, t)(fmap)[0, 0] - target).norm().item() for t in (1.0, 0.3, 0.1, 0.03)]
+    assert errs == sorted(errs, reverse=True)
+    assert errs[-1] < 0.02 < errs[0]
+
+
+def test_presence_is_high_for_a_spot_and_low_for_two():
+    fmap = torch.full((1, 2, 16, 16), -1e4)
+    fmap[0, 0, 8, 8] = 0.0
+    fmap[0, 1, 2, 2] = 0.0
+    fmap[0, 1, 13, 13] = 0.0  # mass split between two corners: the expectation lies between them
+    sm = SpatialSoftmax(16, 16)
+    dist = sm.distribution(fmap)
+    p = presence(dist, sm.expectation(dist), radius=0.15)
+    assert p[0, 0] > 0.99 and p[0, 1] < 0.01
+
+
+def test_smoothness_penalty_is_zero_on_constant_velocity():
+    t = torch.arange(5.0)[None, :, None, None]
+    pts = torch.cat([0.1 * t - 0.3, -0.05 * t + 0.2], dim=-1).expand(2, 5, 3, 2)  # [N, T, C, 2]
+    assert smoothness_penalty(pts).item() == pytest.approx(0.0, abs=1e-12)
+    bent = pts.clone()
+    bent[:, 2] += 0.1
+    assert smoothness_penalty(bent).item() > 0.01
+
+
+def test_kalman_filter_matches_a_hand_computed_step():
+    dt, q, r = 0.1, 2.0, 0.01
+    kf = KalmanFilter(1, dt, process_noise=q, measurement_noise=r, min_presence=0.3)
+    kf.step(np.array([[0.0, 0.0]]), np.array([1.0]))
+    pos, vel = kf.step(np.array([[0.1, -0.2]]), np.array([1.0]))
+    # By hand: P0 = diag(r, 1); P- = F P0 F^T + Q; K = P-[:, 0] / (P-[0, 0] + r); x = K * z.
+    F = np.array([[1, dt], [0, 1]])
+    Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+    Pm = F @ np.diag([r, 1.0]) @ F.T + Q
+    K = Pm[:, 0] / (Pm[0, 0] + r)
+    assert pos[0] == pytest.approx(K[0] * np.array([0.1, -0.2]))
+    assert vel[0] == pytest.approx(K[1] * np.array([0.1, -0.2]))
+
+
+def test_kalman_filter_predicts_through_missing_measurements():
+    kf = KalmanFilter(1, 0.1, process_noise=1e-4, measurement_noise=1e-6)
+    for t in range(20):  # constant velocity 0.5 per second in x
+        kf.step(np.array([[0.05 * t, 0.0]]), np.array([1.0]))
+    pos, vel = kf.step(np.array([[9.0, 9.0]]), np.array([0.0]))  # absent: the outlier is ignored
+    assert pos[0, 0] == pytest.approx(0.05 * 20, abs=1e-3) and pos[0, 1] == pytest.approx(0.0, abs=1e-3)
+    assert vel[0, 0] == pytest.approx(0.5, abs=1e-2)
+
+
+def test_selection_keeps_present_moving_smooth_points():
+    n = 60
+    t = np.arange(n) / n
+    pts = np.zeros((n, 4, 2))
+    pts[:, 0, 0] = np.sin(2 * np.pi * t)  # moves smoothly
+    pts[:, 1] = 0.3  # static
+    pts[:, 2, 0] = np.random.default_rng(0).uniform(-1, 1, n)  # jumps around
+    pts[:, 3, 0] = np.cos(2 * np.pi * t)  # moves, but is rarely present
+    pres = np.ones((n, 4))
+    pres[:, 3] = 0.1
+    windows = np.stack([np.arange(0, n - 2), np.arange(1, n - 1), np.arange(2, n)], axis=1)
+    doc = select_points(pts, pres, windows, SelectionConfig())
+    assert doc["kept"] == [0]
+    reasons = [r["reason"] for r in doc["points"]]
+    assert reasons[1].startswith("static") and reasons[2].startswith("jittery") and reasons[3].startswith("presence")
+
+
+ENCODERS = [
+    lambda: ConvAutoencoder(CAEConfig(image_size=32, channels=(8, 8), features=6)),
+    lambda: SpatialAutoencoder(
+        SpatialAEConfig(image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=16)
+    ),
+]
+
+
+@pytest.mark.parametrize("make", ENCODERS, ids=["cae", "spatial"])
+def test_encoder_contract_and_save_load(make, tmp_path):
+    torch.manual_seed(0)
+    enc = make().eval()
+    imgs = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+    before = imgs.clone()
+    f = enc.encode(imgs)
+    assert f.shape == enc.output_shape(4) and torch.equal(imgs, before)  # input not mutated
+    assert torch.allclose(enc.encode(imgs.float() / 255), f, atol=1e-6)  # uint8 and float agree
+    enc.fit_normalisation(enc.raw_features(enc.preprocess(imgs)))
+    f = enc.encode(imgs)
+    assert f.min() >= -1 - 1e-5 and f.max() <= 1 + 1e-5
+    from dataclasses import asdict
+
+    save_checkpoint(tmp_path, "encoder", enc.kind, asdict(enc.config), enc.state_dict())
+    back = load_encoder(tmp_path)
+    assert torch.equal(back.encode(imgs), f)
+    with pytest.raises(ImageShapeError, match=r"takes images \[B, 3, 32, 32\], got \[4, 32, 32, 3\]"):
+        enc.encode(imgs.permute(0, 2, 3, 1))
+    with pytest.raises(ImageShapeError, match="trained at 32x32"):
+        enc.encode(torch.zeros(1, 3, 64, 64, dtype=torch.uint8))
+
+
+def test_checkpoint_for_another_model_or_missing_tensors(tmp_path):
+    cae = ENCODERS[0]()
+    from dataclasses import asdict
+
+    save_checkpoint(tmp_path / "a", "policy", "lstm", {}, cae.state_dict())
+    with pytest.raises(CheckpointError, match="not of an 'encoder'"):
+        load_encoder(tmp_path / "a")
+    sd = cae.state_dict()
+    sd.pop("to_features.weight")
+    save_checkpoint(tmp_path / "b", "encoder", "cae", asdict(cae.config), sd)
+    with pytest.raises(CheckpointError, match=r"missing \['to_features.weight'\]"):
+        load_encoder(tmp_path / "b")
+    with pytest.raises(CheckpointError, match=r"no config\.json"):
+        load_encoder(tmp_path / "none")
+
+
+def test_same_seed_same_weights():
+    def make():
+        torch.manual_seed(3)
+        return build_encoder(
+            "spatial", {"image_size": 32, "channels": (8, 4), "kernels": (5, 3), "strides": (2, 1), "decoded_size": 16}
+        )
+
+    a, b = make(), make()
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+
+def _dot_frames(n: int = 240, size: int = 32, seed: int = 0) -> tuple[torch.Tensor, np.ndarray]:
+    """Frames of one bright dot moving smoothly on a dark background, and its true (x, y) in [-1, 1]."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)
+    phase = rng.uniform(0, 2 * math.pi, 2)
+    cx = 0.6 * np.sin(2 * math.pi * t / 60 + phase[0])
+    cy = 0.6 * np.sin(2 * math.pi * t / 47 + phase[1])
+    grid = np.linspace(-1, 1, size)
+    xx, yy = np.meshgrid(grid, grid)
+    imgs = np.zeros((n, 3, size, size), np.uint8)
+    for i in range(n):
+        blob = np.exp(-((xx - cx[i]) ** 2 + (yy - cy[i]) ** 2) / (2 * 0.06**2))
+        imgs[i, 0] = (255 * blob).astype(np.uint8)
+        imgs[i, 1] = (200 * blob).astype(np.uint8)
+    return torch.from_numpy(imgs), np.stack([cx, cy], axis=1)
+
+
+def test_spatial_autoencoder_learns_to_track_a_moving_dot():
+    torch.manual_seed(0)
+    images, truth = _dot_frames()
+    enc = SpatialAutoencoder(
+        SpatialAEConfig(
+            image_size=32, channels=(16, 8), kernels=(5, 5), strides=(1, 1), decoded_size=16, smoothness=1.0
+        )
+    )
+    opt = torch.optim.Adam(enc.parameters(), lr=3e-3)
+    windows = np.stack([np.arange(i, i + 3) for i in range(0, len(images) - 2, 3)])
+    for epoch in range(10):
+        for w in np.array_split(np.random.default_rng(epoch).permutation(windows), 4):
+            loss, _ = enc.loss({"images": images[torch.from_numpy(w.reshape(-1))], "window": 3})
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    points, pres = enc.presence(images)
+    kept = select_points(points.numpy(), pres.numpy(), windows, SelectionConfig())["kept"]
+    pix = 2 / 31  # one pixel in [-1, 1] units
+    # A kept point follows the dot within 1 pixel (after a linear map: a point's frame is the image's,
+    # up to the offset of the convolution's receptive field).
+    errs = {}
+    for c in kept:
+        a = np.c_[points[:, c].numpy(), np.ones(len(truth))]
+        w, *_ = np.linalg.lstsq(a, truth, rcond=None)
+        errs[c] = float(np.linalg.norm(a @ w - truth, axis=1).mean())
+    best = min(errs, key=errs.get)
+    assert errs[best] < pix, f"best kept point error {errs[best] / pix:.2f} px"

@@ -1,0 +1,144 @@
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from visuomotor.cli import main
+from visuomotor.encoders import load_encoder
+from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+from visuomotor.training.loop import NonFiniteLossError, TrainConfig, fit
+
+
+class _Regression(nn.Module):
+    """y = 2x + 1 by least squares; ``poison`` batches carry a NaN target."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin = nn.Linear(1, 1)
+
+    def loss(self, batch):
+        x, y = batch
+        loss = torch.mean((self.lin(x) - y) ** 2)
+        return loss, {}
+
+
+def _batches(epoch, poison_epoch=None):
+    g = torch.Generator().manual_seed(epoch)
+    x = torch.rand(8, 1, generator=g)
+    y = 2 * x + 1
+    if epoch == poison_epoch:
+        y = y * float("nan")
+    return [(x, y)]
+
+
+def test_nan_loss_stops_without_touching_the_last_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    model = _Regression()
+    fit(model, _batches, lambda: _batches(0), TrainConfig(epochs=2), tmp_path, progress=False)
+    last = (tmp_path / "train_state" / "last.safetensors").read_bytes()
+    best = (tmp_path / "train_state" / "best.safetensors").read_bytes()
+    with pytest.raises(NonFiniteLossError, match=r"epoch 3, step 0; the last good checkpoint \(epoch 2\)"):
+        fit(
+            model,
+            lambda e: _batches(e, poison_epoch=3),
+            lambda: _batches(0),
+            TrainConfig(epochs=4),
+            tmp_path,
+            resume=True,
+            progress=False,
+        )
+    assert (tmp_path / "train_state" / "last.safetensors").read_bytes() == last
+    assert (tmp_path / "train_state" / "best.safetensors").read_bytes() == best
+
+
+def test_existing_run_needs_resume(tmp_path):
+    fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
+    with pytest.raises(FileExistsError, match="--resume"):
+        fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
+
+
+@pytest.mark.parametrize("model", ["spatial", "cae"])
+def test_resume_equals_uninterrupted_and_checkpoint_round_trip(small_dataset, tmp_path, model):
+    def cfg(out, epochs, **kw):
+        return EncoderTrainConfig(
+            data=str(small_dataset),
+            out=str(out),
+            model=model,
+            epochs=epochs,
+            val_share=0.25,
+            points=8,
+            features=8,
+            **kw,
+        )
+
+    train_encoder(cfg(tmp_path / "straight", 2), progress=False)
+    # The state a run killed during epoch 2 leaves: epoch 1 finished and saved.
+    train_encoder(cfg(tmp_path / "resumed", 1), progress=False)
+    with pytest.raises(ValueError, match="different configuration"):
+        train_encoder(cfg(tmp_path / "resumed", 2, lr=1e-2), resume=True, progress=False)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_encoder(cfg(tmp_path / "resumed", 2), progress=False)
+    train_encoder(cfg(tmp_path / "resumed", 2), resume=True, progress=False)
+    a, b = load_encoder(tmp_path / "straight"), load_encoder(tmp_path / "resumed")
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    doc = json.loads((tmp_path / "straight" / "config.json").read_text())
+    assert doc["kind"] == "encoder" and doc["model"] == model and doc["train"]["epochs"] == 2
+    for name in ("loss_curves.png", "reconstructions.png", "metrics.jsonl", "model.safetensors"):
+        assert (tmp_path / "straight" / name).is_file()
+    assert (tmp_path / "straight" / "keypoints.json").is_file() == (model == "spatial")
+    assert len((tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys):
+    out = tmp_path / "enc"
+    rc = main(
+        [
+            "train-encoder",
+            "--data",
+            str(small_dataset),
+            "--model",
+            "spatial",
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--points",
+            "8",
+            "--val-share",
+            "0.25",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    kp = json.loads((out / "keypoints.json").read_text())
+    assert len(kp["points"]) == 8 and kp["kept"] and all("reason" in r for r in kp["points"])
+    js = tmp_path / "eval.json"
+    video = tmp_path / "points.mp4"
+    assert (
+        main(
+            [
+                "evaluate-encoder",
+                "--encoder",
+                str(out),
+                "--data",
+                str(small_dataset),
+                "--json",
+                str(js),
+                "--video",
+                str(video),
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(js.read_text())
+    for key in ("block_error_cm", "best_point", "reconstruction_mse", "kept_points"):
+        assert key in doc
+    for part in ("all", "arm_home"):
+        assert set(doc["block_error_cm"][part]) >= {"mean", "p95"}
+        assert set(doc["best_point"][part]) >= {"mean", "p95"}
+    assert doc["block_error_cm"]["arm_home"]["frames"] > 0
+    assert doc["best_point"]["index"] in doc["kept_points"] == kp["kept"]
+    assert video.stat().st_size > 1000
+    assert "best point" in capsys.readouterr().out
