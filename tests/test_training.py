@@ -142,3 +142,18 @@ def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys):
     assert doc["best_point"]["index"] in doc["kept_points"] == kp["kept"]
     assert video.stat().st_size > 1000
     assert "best point" in capsys.readouterr().out
+
+
+def test_bad_datasets_stop_with_a_clear_message(small_dataset, tmp_path):
+    from visuomotor.data.episodes import DatasetError, EpisodeWriter
+    from visuomotor.envs import ENV_ID
+
+    empty = tmp_path / "empty.h5"
+    EpisodeWriter(empty, ENV_ID, {}, 10.0).close()
+    with pytest.raises(DatasetError, match="holds no demos"):
+        train_encoder(EncoderTrainConfig(data=str(empty), out=str(tmp_path / "a")), progress=False)
+    with pytest.raises(DatasetError, match=r"images are 64x64, expected 32x32 \(--image-size\)"):
+        train_encoder(
+            EncoderTrainConfig(data=str(small_dataset), out=str(tmp_path / "b"), image_size=32), progress=False
+        )
+    assert not (tmp_path / "b" / "model.safetensors").exists()

@@ -122,6 +122,41 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+
+    config = PolicyTrainConfig(
+        data=args.data,
+        encoder=args.encoder,
+        out=args.out,
+        constraint=args.constraint,
+        whole_episodes=args.whole_episodes,
+        lam=args.lam,
+        hidden=args.hidden,
+        epochs=args.epochs,
+        seed=args.seed,
+        lr=args.lr,
+    )
+    r = train_policy(config, resume=args.resume, progress=not args.quiet)
+    print(
+        f"policy ({config.effective_constraint}) -> {r['out']}: best epoch {r['best_epoch']}, val loss "
+        f"{r['best_val_loss']:.4f}, decoding threshold {r['decoding']['threshold']:.3f}, {r['seconds']:.0f} s"
+    )
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from visuomotor.evaluation.analyze import analyze
+
+    doc = analyze(args.policy, args.data, args.out)
+    d = doc["distances"]
+    print(
+        f"mean ||H_p(T) - H_q(0)||: pairs in E {d['in_E']:.3f}, pairs not in E {d['not_in_E']:.3f} "
+        f"(ratio {d['ratio']:.2f}); figures in {args.out}"
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from visuomotor.demo import DemoConfig, run_demo
 
@@ -192,6 +227,27 @@ def build_parser() -> argparse.ArgumentParser:
     ee.add_argument("--json", help="write the results as JSON here")
     ee.add_argument("--video", help="write a video with the kept feature points drawn")
     ee.set_defaults(func=cmd_evaluate_encoder)
+
+    tp = sub.add_parser("train-policy", help="train the multiple-attractor LSTM on unit-labelled demos")
+    tp.add_argument("--data", required=True, help="episode file with unit labels")
+    tp.add_argument("--encoder", required=True, help="encoder checkpoint folder (copied into the policy)")
+    tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
+    tp.add_argument("--constraint", choices=("multi", "single", "none"), default="multi")
+    tp.add_argument("--whole-episodes", action="store_true", help="train on whole demos (no segmentation)")
+    tp.add_argument("--lambda", dest="lam", type=float, default=1.0, help="weight of the attractor constraint")
+    tp.add_argument("--hidden", type=int, default=64)
+    tp.add_argument("--epochs", type=int, default=300)
+    tp.add_argument("--lr", type=float, default=3e-3)
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--resume", action="store_true")
+    tp.add_argument("--quiet", action="store_true", help="no progress bar")
+    tp.set_defaults(func=cmd_train_policy)
+
+    an = sub.add_parser("analyze", help="hidden-state PCA and attractor figures of a policy")
+    an.add_argument("--policy", required=True)
+    an.add_argument("--data", required=True)
+    an.add_argument("--out", required=True)
+    an.set_defaults(func=cmd_analyze)
 
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
     d.add_argument("--out", default="runs/demo")

@@ -71,12 +71,12 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append("  unit               count  length min/mean/max")
         for name, n in s["unit_counts"].items():
             st = s["unit_length"].get(name, {})
-            lines.append(f"    {name:<17}{n:>6}  {st.get('min', '-')}/{st.get('mean', '-')}/{st.get('max', '-')}")
+            lines.append(f"    {name:<19}{n:>4}  {st.get('min', '-')}/{st.get('mean', '-')}/{st.get('max', '-')}")
     g = s["task_graph"]
     if g:
         lines.append(f"  task graph      {g['name']}: states {g['states']}")
         for u in g["units"]:
-            lines.append(f"    {u['name']:<17}{u['from_state']} -> {u['to_state']}")
+            lines.append(f"    {u['name']:<19}{u['from_state']} -> {u['to_state']}")
         lines.append("  constraint pairs E: " + ", ".join(f"({p},{q})" for p, q in g["constraint_pairs"]))
     return "\n".join(lines)
 

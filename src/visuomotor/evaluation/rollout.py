@@ -13,6 +13,7 @@ from visuomotor.data.episodes import Episode
 from visuomotor.envs.task_graph import UnitSegment
 from visuomotor.evaluation.stats import wilson_interval
 from visuomotor.policies.base import Policy
+from visuomotor.robot import UnsafeCommandError
 
 
 @dataclass
@@ -29,15 +30,33 @@ class EpisodeResult:
     episode: Episode | None = None
     frames: list[np.ndarray] | None = None
     frame_attractors: list[str | None] | None = None
+    decoded: list[str] | None = None
+    stopped: str | None = None
 
     def summary(self) -> dict[str, Any]:
-        return {
+        doc: dict[str, Any] = {
             "seed": self.seed,
             "position": [round(float(v), 5) for v in self.position],
             "success": self.success,
             "units": [u.name for u in self.units],
             "steps": self.steps,
         }
+        if self.decoded is not None:
+            doc["states"] = _collapse(self.decoded)
+            if self.latencies:
+                lat = np.asarray(self.latencies) * 1e3
+                doc["latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
+        if self.stopped:
+            doc["stopped"] = self.stopped
+        return doc
+
+
+def _collapse(states: list[str]) -> list[str]:
+    out: list[str] = []
+    for s in states:
+        if not out or out[-1] != s:
+            out.append(s)
+    return out
 
 
 def rollout(
@@ -61,6 +80,7 @@ def rollout(
     frame_attractors = [info["attractor"]] if keep_frames else None
     latencies: list[float] = []
     terminated = truncated = False
+    stopped = None
     action = obs["joints"]
     while not (terminated or truncated):
         if record:
@@ -68,7 +88,13 @@ def rollout(
             joints.append(obs["joints"])
             states.append(base.get_state())
         t0 = time.perf_counter()
-        action = np.asarray(policy.act(obs), dtype=np.float32)
+        try:
+            action = np.asarray(policy.act(obs), dtype=np.float32)
+        except UnsafeCommandError as exc:  # the robot is not commanded; the episode ends as a failure
+            stopped = str(exc)
+            if record:
+                images.pop(), joints.pop(), states.pop()
+            break
         latencies.append(time.perf_counter() - t0)
         if record:
             actions.append(action)
@@ -95,7 +121,7 @@ def rollout(
     return EpisodeResult(
         seed=int(seed),
         position=tuple(float(v) for v in info["position"]),
-        success=bool(info["is_success"]),
+        success=bool(info["is_success"]) and stopped is None,
         steps=steps,
         units=policy.units(steps + 1 if record else steps),
         final_info=info,
@@ -103,6 +129,8 @@ def rollout(
         episode=episode,
         frames=frames,
         frame_attractors=frame_attractors,
+        decoded=list(policy.states) if hasattr(policy, "states") else None,
+        stopped=stopped,
     )
 
 
@@ -111,13 +139,17 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
     n = len(results)
     k = sum(r.success for r in results)
     lo, hi = wilson_interval(k, n)
-    return {
+    doc: dict[str, Any] = {
         "condition": condition,
         "episodes": n,
         "success_rate": k / n if n else 0.0,
         "success_ci95": [lo, hi],
         "per_episode": [r.summary() for r in results],
     }
+    if results and results[0].decoded is not None and any(r.latencies for r in results):
+        lat = np.concatenate([r.latencies for r in results]) * 1e3
+        doc["control_latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
+    return doc
 
 
 def _jsonable(options: dict[str, Any]) -> dict[str, Any]:

@@ -52,7 +52,9 @@ def load_policy(spec: str, env: Any) -> Policy:
     path = Path(spec)
     if not path.is_dir():
         raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
-    raise ValueError(f"--policy {spec!r}: this version of visuomotor runs only the scripted expert")
+    from visuomotor.policies.runner import load_policy_folder
+
+    return load_policy_folder(path, env.unwrapped.max_joint_step)
 
 
 def run_episodes(config: RunConfig, video: str | None = None, progress: bool = True) -> dict[str, Any]:
@@ -82,7 +84,12 @@ def episode_frames(result: EpisodeResult) -> list:
     for u in result.units:
         for t in range(u.t_start, min(u.t_end, len(unit_at))):
             unit_at[t] = u.name
-    return [
-        annotate(frame, [f"seed {result.seed} t={t}", f"unit: {unit_at[t]}", f"state: {att or '-'}"])
-        for t, (frame, att) in enumerate(zip(result.frames, result.frame_attractors, strict=True))
-    ]
+    frames = []
+    for t, (frame, att) in enumerate(zip(result.frames, result.frame_attractors, strict=True)):
+        lines = [f"seed {result.seed} t={t}", f"unit: {unit_at[t]}"]
+        if result.decoded is not None:
+            # The decoded state after command t-1 is the one the network is in at frame t.
+            lines.append(f"decoded: {result.decoded[t - 1] if 0 < t <= len(result.decoded) else '-'}")
+        lines.append(f"arm: {att or '-'}")
+        frames.append(annotate(frame, lines))
+    return frames

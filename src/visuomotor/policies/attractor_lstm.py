@@ -1,0 +1,157 @@
+"""The multiple-attractor predictive LSTM (Kase et al. 2019, sec. III-C/D; METHODS A3-A4).
+
+Notation (paper -> code): ``x_t = [f_t, j_t]`` -> ``x [B, T, D]`` (image features then joints, both
+normalised to [-1, 1]); ``H_q(0)`` -> :meth:`initial_state` (learnable, one per attractor state);
+``H_p(T_p)`` -> the hidden and cell state after the last step of unit sequence p.
+
+- Prediction (A3): the LSTM maps ``x_t`` to ``x_{t+1}``. In training the joint part of the input is the
+  model's own previous prediction after the first step (closed loop) and the image part is measured
+  (open loop), through a per-modality blend ``input = a * measured + (1 - a) * predicted``
+  (``blend_joints = 0``, ``blend_features = 1``).
+- Constraint (A4): ``L = L_predict + lambda * L_constraint`` with
+  ``L_constraint = sum_{(p, q) in E} ||H_p(T_p) - H_q(0)||^2``. With initial states per start state,
+  ``H_q(0) = H0[from(q)] = H0[to(p)]`` for every q that may follow p, so the sum reduces to pulling each
+  unit's final state to the initial state of the state it ends in (each pair of E counted once per unit
+  sequence). **(design choice)** ``H`` = hidden and cell state; initial states per *state*, not per unit.
+
+Baselines by the same code: ``constraint="single"`` (one shared initial state that every unit starts
+from and is pulled back to: the authors' earlier single-attractor method), ``constraint="none"``
+(per-state initial states, no constraint term).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+CONSTRAINTS = ("multi", "single", "none")
+
+
+@dataclass
+class AttractorLSTMConfig:
+    feature_dim: int
+    joint_dim: int
+    states: tuple[str, ...] = ("HOME", "AT_BLOCK", "READY")
+    hidden: int = 64
+    constraint: str = "multi"
+    lam: float = 1.0
+    blend_joints: float = 0.0
+    blend_features: float = 1.0
+    init_scale: float = 0.5
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.states = tuple(self.states)
+        if self.constraint not in CONSTRAINTS:
+            raise ValueError(
+                f"AttractorLSTMConfig.constraint must be one of {list(CONSTRAINTS)}, got {self.constraint!r}"
+            )
+        if self.lam < 0:
+            raise ValueError(f"AttractorLSTMConfig.lam (lambda) must be >= 0, got {self.lam}")
+        for name in ("blend_joints", "blend_features"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"AttractorLSTMConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
+        if self.hidden < 1 or self.feature_dim < 0 or self.joint_dim < 1:
+            raise ValueError("AttractorLSTMConfig: hidden and joint_dim must be >= 1, feature_dim >= 0")
+
+    @property
+    def input_dim(self) -> int:
+        return self.feature_dim + self.joint_dim
+
+    @property
+    def n_initial(self) -> int:
+        return 1 if self.constraint == "single" else len(self.states)
+
+
+class AttractorLSTM(nn.Module):
+    """``x_t [B, D] -> x_{t+1} [B, D]`` with learnable initial states ``H0 [S, 2, hidden]``."""
+
+    def __init__(self, config: AttractorLSTMConfig) -> None:
+        super().__init__()
+        self.config = config
+        d, h = config.input_dim, config.hidden
+        self.cell = nn.LSTMCell(d, h)
+        self.head = nn.Linear(h, d)
+        # Distinct random starts, so the attractors do not begin on top of each other.
+        self.h0 = nn.Parameter(config.init_scale * torch.randn(config.n_initial, h).tanh())
+        self.c0 = nn.Parameter(config.init_scale * torch.randn(config.n_initial, h))
+        blend = torch.cat(
+            [
+                torch.full((config.feature_dim,), config.blend_features),
+                torch.full((config.joint_dim,), config.blend_joints),
+            ]
+        )
+        self.register_buffer("blend", blend)
+        # Joint normalisation to [-1, 1] (features arrive normalised by their encoder).
+        self.register_buffer("joint_min", -torch.ones(config.joint_dim))
+        self.register_buffer("joint_max", torch.ones(config.joint_dim))
+
+    # ------------------------------------------------------------------ normalisation
+    def normalise_joints(self, j: torch.Tensor) -> torch.Tensor:
+        return 2.0 * (j - self.joint_min) / (self.joint_max - self.joint_min).clamp_min(1e-6) - 1.0
+
+    def denormalise_joints(self, jn: torch.Tensor) -> torch.Tensor:
+        return (jn + 1.0) / 2.0 * (self.joint_max - self.joint_min) + self.joint_min
+
+    # ------------------------------------------------------------------ states
+    def state_index(self, state: str) -> int:
+        """Index of a state's initial hidden state (always 0 for the single-attractor model)."""
+        return 0 if self.config.constraint == "single" else self.config.states.index(state)
+
+    def initial_state(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``H_q(0)`` for each row: ``index [B]`` -> ``(h, c)`` each ``[B, hidden]``."""
+        return self.h0[index], self.c0[index]
+
+    def attractors(self) -> torch.Tensor:
+        """The learned initial states as points ``[S, 2 * hidden]`` (h then c)."""
+        return torch.cat([self.h0, self.c0], dim=1)
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, tuple]:
+        """One LSTM step: ``x [B, D]`` -> prediction of the next step ``[B, D]`` and the new ``(h, c)``."""
+        h, c = self.cell(x, hc)
+        return self.head(h), (h, c)
+
+    def rollout(
+        self, x: torch.Tensor, start: torch.Tensor, lengths: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Unroll over padded sequences with the per-modality blend (METHODS A3).
+
+        ``x [B, T, D]`` measured inputs, ``start [B]`` initial-state indices, ``lengths [B]`` valid steps.
+        Returns predictions ``[B, T, D]``, hidden+cell states ``[B, T, 2H]`` and the final state of each
+        sequence (after its last valid step) ``[B, 2H]``.
+        """
+        b, t, _ = x.shape
+        hc = self.initial_state(start)
+        preds, states = [], []
+        pred = x[:, 0]
+        for k in range(t):
+            inp = x[:, 0] if k == 0 else self.blend * x[:, k] + (1.0 - self.blend) * pred
+            pred, hc = self.step(inp, hc)
+            preds.append(pred)
+            states.append(torch.cat(hc, dim=1))
+        p, s = torch.stack(preds, 1), torch.stack(states, 1)
+        final = s[torch.arange(b), (lengths - 1).clamp_min(0)]
+        return p, s, final
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """``L_predict + lambda * L_constraint`` (Kase et al. 2019, eqs. for L_predict and L_constraint).
+
+        Batch: ``x [B, T, D]`` inputs, ``y [B, T, D]`` targets (the next steps), ``mask [B, T]``,
+        ``lengths [B]``, ``start [B]`` and ``end [B]`` initial-state indices of each unit's start and end.
+        """
+        p, _, final = self.rollout(batch["x"], batch["start"], batch["lengths"])
+        mask = batch["mask"].unsqueeze(-1)
+        sq = ((p - batch["y"]) ** 2 * mask).sum(-1)
+        l_pred = sq.sum() / mask.sum().clamp_min(1)
+        l_joint = ((p - batch["y"]) ** 2 * mask)[..., self.config.feature_dim :].sum() / mask.sum().clamp_min(1)
+        metrics = {"predict": l_pred.item(), "joint_mse": l_joint.item() / self.config.joint_dim}
+        if self.config.constraint == "none" or self.config.lam == 0:
+            return l_pred, metrics
+        target = self.attractors()[batch["end"]]
+        l_con = ((final - target) ** 2).sum(-1).mean()
+        metrics["constraint"] = l_con.item()
+        return l_pred + self.config.lam * l_con, metrics

@@ -1,0 +1,280 @@
+"""``visuomotor train-policy``: train the attractor LSTM on labelled unit segments (METHODS A3-A4).
+
+Image features are computed once per dataset with the (frozen) encoder, not per epoch. Each unit
+segment becomes one sequence: inputs ``x[t_start .. t_end - 1]``, targets ``x[t_start + 1 .. t_end]``
+(row ``t_end`` is the attractor posture the unit reached). ``--whole-episodes`` trains on whole
+demonstrations instead (no segmentation, no constraint). Full BPTT per sequence, padded batches with
+masks, a validation split by demo, the best checkpoint by validation loss.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from visuomotor.data.episodes import DatasetError, EpisodeDataset
+from visuomotor.encoders import load_encoder
+from visuomotor.encoders.base import ImageEncoder
+from visuomotor.encoders.train import split_demos
+from visuomotor.envs.task_graph import TaskGraph
+from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig
+from visuomotor.training.checkpoint import save_checkpoint
+from visuomotor.training.loop import TrainConfig, fit
+
+ENCODER_FILES = ("config.json", "model.safetensors", "keypoints.json")
+
+
+@dataclass
+class PolicyTrainConfig:
+    """Everything ``train-policy`` needs; saved in the policy's ``config.json``."""
+
+    data: str
+    encoder: str
+    out: str
+    constraint: str = "multi"
+    whole_episodes: bool = False
+    lam: float = 1.0
+    hidden: int = 64
+    epochs: int = 300
+    batch_size: int = 64
+    lr: float = 3e-3
+    seed: int = 0
+    val_share: float = 0.1
+    blend_joints: float = 0.0
+    blend_features: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.constraint not in CONSTRAINTS:
+            raise ValueError(
+                f"PolicyTrainConfig.constraint must be one of {list(CONSTRAINTS)}, got {self.constraint!r}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
+        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)
+
+    @property
+    def effective_constraint(self) -> str:
+        return "none" if self.whole_episodes else self.constraint
+
+
+@dataclass
+class Sequences:
+    """Padded sequences: ``x [N, T+1, D]`` rows (inputs are ``[:, :-1]``, targets ``[:, 1:]``)."""
+
+    x: torch.Tensor
+    lengths: torch.Tensor
+    start: torch.Tensor
+    end: torch.Tensor
+    names: list[str]
+    demo: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def batch(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        i = torch.from_numpy(idx)
+        lengths = self.lengths[i]
+        t = int(lengths.max())
+        x = self.x[i, : t + 1]
+        mask = (torch.arange(t)[None] < lengths[:, None]).float()
+        return {
+            "x": x[:, :-1],
+            "y": x[:, 1:],
+            "mask": mask,
+            "lengths": lengths,
+            "start": self.start[i],
+            "end": self.end[i],
+        }
+
+
+class SequenceBatches:
+    def __init__(self, seqs: Sequences, batch_size: int, seed: int | None, epoch: int) -> None:
+        order = np.arange(len(seqs))
+        if seed is not None:
+            order = np.random.default_rng([seed, epoch]).permutation(len(seqs))
+        self.seqs, self.order, self.bs = seqs, order, batch_size
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.order) / self.bs)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self.seqs.batch(self.order[i * self.bs : (i + 1) * self.bs])
+
+
+@torch.no_grad()
+def demo_features(encoder: ImageEncoder, images: np.ndarray, batch: int = 256) -> torch.Tensor:
+    """Normalised features ``[T, Df]`` of a demo's images ``[T, H, W, 3]``."""
+    chw = torch.from_numpy(images).permute(0, 3, 1, 2)
+    return torch.cat([encoder.encode(chw[i : i + batch]) for i in range(0, len(chw), batch)])
+
+
+def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], TaskGraph]:
+    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels."""
+    demos = []
+    with EpisodeDataset(path) as ds:
+        if ds.task_graph is None:
+            raise DatasetError(path, "has no task graph; train-policy needs unit-labelled demos of a compound task")
+        if len(ds) == 0:
+            raise DatasetError(path, "holds no demos; record some with `visuomotor collect`")
+        for i in range(len(ds)):
+            ep = ds.load(i)
+            if not ep.units:
+                raise DatasetError(path, "has no unit labels", ds.keys[i])
+            demos.append(
+                {
+                    "features": demo_features(encoder, ep.images),
+                    "joints": torch.from_numpy(ep.joints),
+                    "units": ep.units,
+                    "index": i,
+                }
+            )
+        return demos, ds.task_graph
+
+
+def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool) -> Sequences:
+    rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
+    for d in demos:
+        x = torch.cat([d["features"], model.normalise_joints(d["joints"])], dim=1)
+        n = len(x)
+        spans = (
+            [(0, n - 1, d["units"][0].from_state, d["units"][-1].to_state, "episode")]
+            if whole
+            else [(u.t_start, min(u.t_end, n - 1), u.from_state, u.to_state, u.name) for u in d["units"]]
+        )
+        for a, b, s0, s1, name in spans:
+            if b - a < 1:
+                continue
+            rows.append(x[a : b + 1])
+            lengths.append(b - a)
+            start.append(model.state_index(s0))
+            end.append(model.state_index(s1))
+            names.append(name)
+            demo_ids.append(d["index"])
+    t = max(lengths)
+    x = torch.zeros(len(rows), t + 1, rows[0].shape[1])
+    for i, r in enumerate(rows):
+        x[i, : len(r)] = r
+    return Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
+
+
+@torch.no_grad()
+def calibrate_decoding(model: AttractorLSTM, seqs: Sequences) -> dict[str, Any]:
+    """Distances for online attractor decoding: how far unit ends lie from their attractor.
+
+    ``threshold`` = 2 x the 95th percentile of those distances, capped at half the smallest distance
+    between two attractors, so a state is decoded only when it is clearly near one attractor.
+    """
+    model.eval()
+    idx = np.arange(len(seqs))
+    b = seqs.batch(idx)
+    _, _, final = model.rollout(b["x"], b["start"], b["lengths"])
+    att = model.attractors()
+    d_end = (final - att[b["end"]]).norm(dim=1).numpy()
+    pair = torch.cdist(att, att).numpy()
+    off = pair[~np.eye(len(pair), dtype=bool)]
+    cap = 0.5 * float(off.min()) if off.size else float("inf")
+    threshold = min(2.0 * float(np.percentile(d_end, 95)), cap)
+    return {
+        "threshold": threshold,
+        "end_distance_p95": float(np.percentile(d_end, 95)),
+        "end_distance_mean": float(d_end.mean()),
+        "attractor_distance_min": float(off.min()) if off.size else None,
+    }
+
+
+def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train the LSTM and write the policy folder (holding its encoder as ``encoder/``)."""
+    torch.set_flush_denormal(True)
+    out = Path(config.out)
+    encoder = load_encoder(config.encoder)
+    demos, graph = load_demos(config.data, encoder)
+    train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
+    torch.manual_seed(config.seed)
+    mcfg = AttractorLSTMConfig(
+        feature_dim=encoder.feature_dim,
+        joint_dim=int(demos[0]["joints"].shape[1]),
+        states=graph.states,
+        hidden=config.hidden,
+        constraint=config.effective_constraint,
+        lam=config.lam,
+        blend_joints=config.blend_joints,
+        blend_features=config.blend_features,
+    )
+    model = AttractorLSTM(mcfg)
+    joints = torch.cat([demos[i]["joints"] for i in train_ids])
+    model.joint_min.copy_(joints.min(0).values)
+    model.joint_max.copy_(joints.max(0).values)
+    train = build_sequences([demos[i] for i in train_ids], model, config.whole_episodes)
+    val = build_sequences([demos[i] for i in val_ids], model, config.whole_episodes) if val_ids else train
+    t0 = time.perf_counter()
+    result = fit(
+        model,
+        lambda e: SequenceBatches(train, config.batch_size, config.seed, e),
+        lambda: SequenceBatches(val, config.batch_size, None, 0),
+        TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
+        out,
+        resume=resume,
+        progress=progress,
+        desc=f"train-policy {config.effective_constraint}",
+        run_config=asdict(config),
+    )
+    seconds = time.perf_counter() - t0
+    decoding = calibrate_decoding(model, train)
+    enc_dir = out / "encoder"
+    enc_dir.mkdir(parents=True, exist_ok=True)
+    for name in ENCODER_FILES:
+        src = Path(config.encoder) / name
+        if src.is_file():
+            shutil.copyfile(src, enc_dir / name)
+    extra = {
+        "train": asdict(config),
+        "task_graph": graph.to_dict(),
+        "decoding": decoding,
+        "data": {
+            "path": config.data,
+            "train_demos": train_ids,
+            "val_demos": val_ids,
+            "train_sequences": len(train),
+            "val_sequences": len(val),
+        },
+        "best_epoch": result["best_epoch"],
+        "best_val_loss": result["best_val"],
+        "train_seconds": seconds,
+    }
+    save_checkpoint(out, "policy", "attractor_lstm", asdict(mcfg), model.state_dict(), extra)
+    _loss_plot(out, result["history"])
+    return {
+        "out": str(out),
+        "seconds": seconds,
+        "best_epoch": result["best_epoch"],
+        "best_val_loss": result["best_val"],
+        "decoding": decoding,
+    }
+
+
+def _loss_plot(out: Path, history: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    epochs = [h["epoch"] for h in history]
+    for key in ("train/loss", "val/loss", "train/predict", "train/constraint"):
+        if history and key in history[0]:
+            ax.plot(epochs, [h[key] for h in history], label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "loss_curves.png", dpi=100)
+    plt.close(fig)

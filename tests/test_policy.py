@@ -1,0 +1,146 @@
+import numpy as np
+import pytest
+import torch
+
+from visuomotor.envs import COMPOUND_PUSH_GRAPH
+from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
+from visuomotor.policies.runner import UNDEFINED, AttractorDecoder, AttractorPolicy, units_from_states
+from visuomotor.robot import UnsafeCommandError
+
+
+def _model(**kw) -> AttractorLSTM:
+    torch.manual_seed(0)
+    return AttractorLSTM(AttractorLSTMConfig(feature_dim=2, joint_dim=3, hidden=8, **kw))
+
+
+def _batch(model, b=3, t=6, start=(0, 1, 2), end=(2, 2, 0)):
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(b, t + 1, 5, generator=g) * 2 - 1
+    lengths = torch.tensor([t, t - 2, t - 1])[:b]
+    mask = (torch.arange(t)[None] < lengths[:, None]).float()
+    return {
+        "x": x[:, :-1],
+        "y": x[:, 1:],
+        "mask": mask,
+        "lengths": lengths,
+        "start": torch.tensor(start[:b]),
+        "end": torch.tensor(end[:b]),
+    }
+
+
+def test_constraint_is_zero_when_end_states_match_and_its_gradient_reaches_the_initial_states():
+    model = _model(lam=1.0)
+    one = _batch(model, b=1, start=(1,), end=(2,))
+    _, _, final = model.rollout(one["x"], one["start"], one["lengths"])
+    with torch.no_grad():  # put attractor 2 where this unit (starting from attractor 1) ends
+        model.h0[2] = final[0, :8]
+        model.c0[2] = final[0, 8:]
+    _, m = model.loss(one)
+    assert m["constraint"] == pytest.approx(0.0, abs=1e-10)
+    model.zero_grad()
+    loss, m = model.loss(_batch(model))
+    assert m["constraint"] > 0
+    loss.backward()
+    for p in (model.h0, model.c0):
+        assert p.grad is not None and all(p.grad[k].abs().sum() > 0 for k in range(3))
+
+
+def test_no_constraint_term_for_the_none_baseline_and_one_state_for_single():
+    none = _model(constraint="none")
+    _, m = none.loss(_batch(none))
+    assert "constraint" not in m
+    single = _model(constraint="single")
+    assert single.h0.shape[0] == 1 and single.state_index("READY") == 0
+
+
+def test_closed_loop_training_feeds_predictions_back():
+    model = _model()  # blend_joints = 0: measured joints after the first step are never read
+    batch = _batch(model, b=1)
+    p1, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
+    x2 = batch["x"].clone()
+    x2[:, 1:, 2:] = 99.0  # corrupt the measured joints of every step after the first
+    p2, _, _ = model.rollout(x2, batch["start"], batch["lengths"])
+    assert torch.allclose(p1, p2)
+    x3 = batch["x"].clone()
+    x3[:, 1:, :2] += 0.5  # image features are open loop: measured ones are used
+    p3, _, _ = model.rollout(x3, batch["start"], batch["lengths"])
+    assert not torch.allclose(p1[:, 1:], p3[:, 1:])
+
+
+def test_blend_coefficient_mixes_measured_and_predicted_inputs():
+    model = _model(blend_joints=0.25)
+    batch = _batch(model, b=1)
+    p, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
+    # The same unrolled by hand: input = a * measured + (1 - a) * predicted, per modality.
+    hc = model.initial_state(batch["start"])
+    a = torch.tensor([1.0, 1.0, 0.25, 0.25, 0.25])
+    inp = batch["x"][:, 0]
+    for t in range(batch["x"].shape[1]):
+        pred, hc = model.step(inp, hc)
+        assert torch.allclose(pred, p[:, t], atol=1e-6)
+        if t + 1 < batch["x"].shape[1]:
+            inp = a * batch["x"][:, t + 1] + (1 - a) * pred
+
+
+def test_attractor_decoding_on_a_hand_made_trajectory():
+    att = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    dec = AttractorDecoder(att, ("HOME", "AT_BLOCK", "READY"), threshold=1.0)
+    path = [
+        (0.1, 0.0),
+        (3.0, 0.0),
+        (9.5, 0.2),
+        (10.0, 0.0),
+        (5.0, 5.0),
+        (0.0, 9.8),
+        (0.0, 5.0),
+        (0.1, 10.0),
+        (0.0, 4.0),
+        (0.0, 0.5),
+    ]
+    states = [dec(np.array(p))[0] for p in path]
+    assert states == [
+        "HOME",
+        UNDEFINED,
+        "AT_BLOCK",
+        "AT_BLOCK",
+        UNDEFINED,
+        "READY",
+        UNDEFINED,
+        "READY",
+        UNDEFINED,
+        "HOME",
+    ]
+    units = units_from_states(states, COMPOUND_PUSH_GRAPH, "HOME")
+    assert [u.name for u in units] == ["approach_relocate", "relocate", "push", "finish"]
+    assert units[0].t_start == 1 and units[0].t_end == 3  # leaves HOME after step 0, arrives at step 2
+
+
+class _Enc:
+    feature_dim = 2
+
+    def eval(self):
+        return self
+
+    def encode(self, images):
+        return torch.zeros(images.shape[0], 2)
+
+
+def test_runner_stops_on_nan_and_on_an_overlong_step():
+    model = _model()
+    dec = AttractorDecoder(model.attractors().detach().numpy(), model.config.states, 0.1)
+    policy = AttractorPolicy(_Enc(), model, COMPOUND_PUSH_GRAPH, dec, max_step=0.15)
+    obs = {"image": np.zeros((8, 8, 3), np.uint8), "joints": np.zeros(3, np.float32)}
+    with torch.no_grad():
+        model.head.bias.fill_(float("nan"))
+    with pytest.raises(UnsafeCommandError, match="non-finite"):
+        policy.act(obs)
+    with torch.no_grad():
+        model.head.weight.zero_()
+        model.head.bias.fill_(1.0)  # predicts joints at the top of their range: a 1 rad jump
+    policy.reset(0)
+    with pytest.raises(UnsafeCommandError, match="rad step"):
+        policy.act(obs)
+    with torch.no_grad():
+        model.head.bias.fill_(0.0)  # the middle of the range: 0 rad from the measured joints
+    assert np.allclose(policy.act(obs), 0.0)
+    assert policy.states and policy.state_sequence()
