@@ -158,10 +158,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from visuomotor.demo import DemoConfig, run_demo
+    from visuomotor.demo import DemoConfig, run_demo, success_table
 
-    report = run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed))
-    print(report)
+    run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed))
+    results = json.loads((Path(args.out) / "results.json").read_text())
+    print(success_table(results))
+    print(f"report: {Path(args.out) / 'report.md'}")
     return 0
 
 

@@ -1,90 +1,157 @@
 """``visuomotor demo``: the main job on the built-in task, with a report.
 
-Today it records the default dataset, summarises it, writes a video of one demonstration and
-measures the scripted expert (the upper bound for learned policies) on every condition.
+collect the default dataset -> train the spatial encoder -> train the multiple-attractor LSTM ->
+evaluate it closed loop on every condition -> analyse its hidden states -> ``OUT/report.md``.
+``OUT`` holds ``data.h5``, ``encoder/``, ``policy/``, ``results.json`` and the figures.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from visuomotor.data.collect import CollectConfig, collect
-from visuomotor.data.inspect import demo_video, format_summary, summarize
+from visuomotor.data.inspect import format_summary, summarize
+from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS
+from visuomotor.evaluation.analyze import analyze
 from visuomotor.evaluation.run import RunConfig, run_episodes
+from visuomotor.policies.train import PolicyTrainConfig, train_policy
+from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 
 
 @dataclass
 class DemoConfig:
-    """``quick``: one demo per position and 5 evaluation episodes per condition (CI-sized)."""
+    """``quick``: one demo per position, short training, 5 episodes per condition (what CI runs)."""
 
     out: str = "runs/demo"
     quick: bool = False
     seed: int = 0
+    encoder_epochs: int = 10
+    policy_epochs: int = 300
+    episodes: int = 100
+
+    def __post_init__(self) -> None:
+        if self.quick:
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 120, 5
 
     @property
     def demos_per_position(self) -> int:
         return 1 if self.quick else 3
 
-    @property
-    def eval_episodes(self) -> int:
-        return 5 if self.quick else 100
 
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def run_demo(config: DemoConfig) -> str:
-    """Run the pipeline into ``config.out``; return the report text (also written as ``report.md``)."""
+def run_demo(config: DemoConfig, progress: bool = True) -> str:
+    """Run the pipeline into ``config.out``; return the report (also written as ``report.md``)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_text(out / "config.json", json.dumps(asdict(config), indent=2) + "\n")
+    atomic_write_json(out / "config.json", asdict(config))
+    times: dict[str, float] = {}
     t0 = time.perf_counter()
     data = out / "data.h5"
     collected = collect(
-        CollectConfig(out=str(data), demos_per_position=config.demos_per_position, seed=config.seed, overwrite=True)
+        CollectConfig(out=str(data), demos_per_position=config.demos_per_position, seed=config.seed, overwrite=True),
+        progress=progress,
     )
+    times["collect"] = time.perf_counter() - t0
     summary = summarize(data)
-    _atomic_text(out / "dataset.json", json.dumps(summary, indent=2) + "\n")
-    demo_video(data, 0, out / "demo_0.mp4")
-    expert: dict[str, dict] = {}
-    for condition in CONDITIONS:
-        doc = run_episodes(RunConfig(condition=condition, episodes=config.eval_episodes, seed=config.seed))
-        expert[condition] = {k: doc[k] for k in ("success_rate", "success_ci95", "episodes")}
-    _atomic_text(out / "expert.json", json.dumps({"conditions": expert}, indent=2) + "\n")
-    rows = [
-        f"| {c} | {v['success_rate'] * 100:.1f}% | {v['success_ci95'][0] * 100:.1f}-{v['success_ci95'][1] * 100:.1f}% "
-        f"| {v['episodes']} |"
-        for c, v in expert.items()
-    ]
-    report = "\n".join(
-        [
-            "# visuomotor demo report",
-            "",
-            f"Dataset: `{data}`, {collected['demos']} demos, {collected['steps']} steps, "
-            f"recorded in {collected['seconds']:.1f} s. Video of demo 0: `demo_0.mp4`.",
-            "",
-            "```",
-            format_summary(summary),
-            "```",
-            "",
-            "Scripted expert (upper bound), closed loop, `visuomotor run --policy expert --condition C "
-            f"--episodes {config.eval_episodes} --seed {config.seed}`:",
-            "",
-            "| condition | success | 95% Wilson interval | episodes |",
-            "| --- | --- | --- | --- |",
-            *rows,
-            "",
-            f"Total time: {time.perf_counter() - t0:.1f} s.",
-            "",
-        ]
+
+    t = time.perf_counter()
+    enc_dir = out / "encoder"
+    _fresh(enc_dir)
+    train_encoder(
+        EncoderTrainConfig(
+            data=str(data), out=str(enc_dir), model="spatial", epochs=config.encoder_epochs, seed=config.seed
+        ),
+        progress=progress,
     )
-    _atomic_text(out / "report.md", report)
+    times["encoder"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    pol_dir = out / "policy"
+    _fresh(pol_dir)
+    train_policy(
+        PolicyTrainConfig(
+            data=str(data), encoder=str(enc_dir), out=str(pol_dir), epochs=config.policy_epochs, seed=config.seed
+        ),
+        progress=progress,
+    )
+    times["policy"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    results: dict[str, Any] = {"conditions": {}}
+    for condition in CONDITIONS:
+        doc = run_episodes(
+            RunConfig(policy=str(pol_dir), condition=condition, episodes=config.episodes, seed=config.seed),
+            video=str(out / f"run_{condition}.mp4"),
+            progress=progress,
+        )
+        atomic_write_json(out / f"run_{condition}.json", doc)
+        results["conditions"][condition] = {k: doc[k] for k in ("success_rate", "success_ci95", "episodes")}
+        results["conditions"][condition]["control_latency_ms"] = doc.get("control_latency_ms")
+    times["evaluate"] = time.perf_counter() - t
+    analysis = analyze(str(pol_dir), str(data), str(out / "analysis"))
+    times["total"] = time.perf_counter() - t0
+    results["seconds"] = times
+    atomic_write_json(out / "results.json", results)
+    report = _report(config, collected, summary, results, analysis, times)
+    atomic_write_text(out / "report.md", report)
     return report
+
+
+def _fresh(folder: Path) -> None:
+    """A demo run retrains from scratch: drop the previous run's training state in that folder."""
+    import shutil
+
+    if (folder / "train_state").exists():
+        shutil.rmtree(folder / "train_state")
+
+
+def success_table(results: dict[str, Any]) -> str:
+    rows = ["| condition | success | 95% Wilson interval | episodes |", "| --- | --- | --- | --- |"]
+    for c, v in results["conditions"].items():
+        lo, hi = v["success_ci95"]
+        rows.append(f"| {c} | {v['success_rate'] * 100:.1f}% | {lo * 100:.1f}-{hi * 100:.1f}% | {v['episodes']} |")
+    return "\n".join(rows)
+
+
+def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, analysis: dict, times: dict) -> str:
+    d = analysis["distances"]
+    lat = next((v["control_latency_ms"] for v in results["conditions"].values() if v.get("control_latency_ms")), None)
+    lines = [
+        "# visuomotor demo report",
+        "",
+        f"Configuration: `{json.dumps(asdict(config))}`",
+        "",
+        "## Closed-loop success of the multiple-attractor LSTM",
+        "",
+        success_table(results),
+        "",
+        (f"Control step (encode + LSTM step): median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms." if lat else ""),
+        "",
+        "## Attractors",
+        "",
+        f"Mean `||H_p(T) - H_q(0)||` over pairs in E: {d['in_E']:.3f}; over pairs not in E: {d['not_in_E']:.3f} "
+        f"(ratio {d['ratio']:.2f}).",
+        "",
+        "![hidden-state PCA](analysis/pca_2d.png)",
+        "",
+        "Loss curves: ![policy loss](policy/loss_curves.png) ![encoder loss](encoder/loss_curves.png)",
+        "",
+        "Videos: " + ", ".join(f"`run_{c}.mp4`" for c in CONDITIONS) + " (first episode of each condition, with the "
+        "unit, the decoded attractor and the arm's actual state written on each frame).",
+        "",
+        "## Data",
+        "",
+        f"{collected['demos']} demos, {collected['steps']} steps.",
+        "",
+        "```",
+        format_summary(summary),
+        "```",
+        "",
+        "Time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),
+        "",
+    ]
+    return "\n".join(lines)

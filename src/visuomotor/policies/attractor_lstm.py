@@ -41,6 +41,7 @@ class AttractorLSTMConfig:
     blend_joints: float = 0.0
     blend_features: float = 1.0
     init_scale: float = 0.5
+    residual: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -111,9 +112,15 @@ class AttractorLSTM(nn.Module):
 
     # ------------------------------------------------------------------ dynamics
     def step(self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, tuple]:
-        """One LSTM step: ``x [B, D]`` -> prediction of the next step ``[B, D]`` and the new ``(h, c)``."""
+        """One LSTM step: ``x [B, D]`` -> prediction of the next step ``[B, D]`` and the new ``(h, c)``.
+
+        With ``residual`` (default) the output layer gives the change, ``x_{t+1} = x_t + head(h_t)``: the
+        prediction is still the absolute next step, but a network that is off by a constant no longer
+        commands a constant offset from where the arm is (**design choice**, docs/policy.md).
+        """
         h, c = self.cell(x, hc)
-        return self.head(h), (h, c)
+        out = self.head(h)
+        return (x + out if self.config.residual else out), (h, c)
 
     def rollout(
         self, x: torch.Tensor, start: torch.Tensor, lengths: torch.Tensor

@@ -140,6 +140,28 @@ def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], 
         return demos, ds.task_graph
 
 
+def arrival_boundaries(units: list, actions: np.ndarray) -> list:
+    """Move each boundary between two units back to the step the first unit *arrives* at its attractor.
+
+    Demonstrations end a unit with a few steps of holding still in the attractor posture. Trained as the
+    end of the unit, those steps teach the network that "near the attractor, arm at rest" means "stay",
+    and closed loop it never leaves the attractor; trained as the start of the next unit, they teach it
+    to wait briefly and go on. **(design choice; docs/policy.md gives the figures.)** A hold is a repeated
+    command (``actions[t] == actions[t - 1]``).
+    """
+    from visuomotor.envs.task_graph import UnitSegment
+
+    out = [units[0]]
+    for nxt in units[1:]:
+        prev = out[-1]
+        end = prev.t_end
+        while end - 1 > prev.t_start + 1 and np.array_equal(actions[end - 1], actions[end - 2]):
+            end -= 1
+        out[-1] = UnitSegment(prev.name, prev.from_state, prev.to_state, prev.t_start, end)
+        out.append(UnitSegment(nxt.name, nxt.from_state, nxt.to_state, end, nxt.t_end))
+    return out
+
+
 def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool) -> Sequences:
     rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
     for d in demos:

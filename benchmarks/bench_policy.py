@@ -1,0 +1,115 @@
+"""Attractor-LSTM speed: the control step (encode one 64x64 image + one LSTM step) and training
+sequences/s through the framework's loop against a bare PyTorch loop of the same model over the same
+tensors in memory, at the project's default shapes and at the peer-comparison shapes of DESIGN.md
+(T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
+
+Run: ``.venv/bin/python benchmarks/bench_policy.py``. Prints a table, writes
+``benchmarks/results/policy.json``. Target: control step <= 1 ms median.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from visuomotor.encoders import build_encoder
+from visuomotor.encoders.train import EncoderTrainConfig
+from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
+from visuomotor.policies.train import SequenceBatches, Sequences
+from visuomotor.training.loop import TrainConfig, fit
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, t + 1, d, generator=g) * 2 - 1
+    lengths = torch.full((n,), t)
+    start = torch.randint(0, 3, (n,), generator=g)
+    return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
+
+
+def control_step(hidden: int, joints: int) -> dict[str, float]:
+    enc_cfg = EncoderTrainConfig(data="", out="").model_config()
+    encoder = build_encoder("spatial", enc_cfg).eval()
+    model = AttractorLSTM(AttractorLSTMConfig(feature_dim=encoder.feature_dim, joint_dim=joints, hidden=hidden)).eval()
+    image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
+    j = torch.zeros(1, joints)
+    hc = model.initial_state(torch.tensor([0]))
+    lat = []
+    with torch.no_grad():
+        for i in range(520):
+            t0 = time.perf_counter()
+            x = torch.cat([encoder.encode(image), model.normalise_joints(j)], dim=1)
+            _, hc = model.step(x, hc)
+            if i >= 20:
+                lat.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": statistics.median(lat), "p95_ms": float(np.percentile(lat, 95))}
+
+
+def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, name: str) -> dict[str, float]:
+    d = 2 + joints
+    seqs = _sequences(n, t, d)
+    cfg = AttractorLSTMConfig(feature_dim=2, joint_dim=joints, hidden=hidden)
+    batches = SequenceBatches(seqs, batch, seed=0, epoch=1)
+    mats = [batches[i] for i in range(len(batches))]
+
+    torch.manual_seed(0)
+    model = AttractorLSTM(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    t0 = time.perf_counter()
+    for b in mats:
+        loss, _ = model.loss(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    bare = n / (time.perf_counter() - t0)
+
+    torch.manual_seed(0)
+    model = AttractorLSTM(cfg)
+    t0 = time.perf_counter()
+    fit(
+        model,
+        lambda e: SequenceBatches(seqs, batch, 0, e),
+        lambda: [mats[0]],
+        TrainConfig(epochs=1, lr=3e-3),
+        tmp / name,
+        progress=False,
+    )
+    framework = n / (time.perf_counter() - t0)
+    return {"bare_sequences_per_s": bare, "framework_sequences_per_s": framework, "overhead": 1 - framework / bare}
+
+
+def main() -> None:
+    torch.set_flush_denormal(True)
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        for name, hidden, joints, t, batch, n in (("default", 64, 5, 50, 64, 640), ("peer", 50, 8, 187, 5, 100)):
+            row = {"shapes": name, "hidden": hidden, "joints": joints, "T": t, "batch": batch}
+            row.update({f"control_{k}": v for k, v in control_step(hidden, joints).items()})
+            row.update(training(hidden, joints, t, batch, n, tmp, name))
+            rows.append(row)
+    print(
+        "| shapes | hidden | joints | T | batch | control step median | p95 | bare seq/s | framework seq/s | overhead |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(
+            f"| {r['shapes']} | {r['hidden']} | {r['joints']} | {r['T']} | {r['batch']} "
+            f"| {r['control_median_ms']:.3f} ms "
+            f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
+            f"| {r['overhead'] * 100:.1f}% |"
+        )
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "policy.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
