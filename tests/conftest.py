@@ -45,3 +45,15 @@ def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     finally:
         env.close()
     return out
+
+
+@pytest.fixture(scope="session")
+def small_encoder(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A spatial encoder trained for one epoch on the small dataset (a real, if weak, encoder)."""
+    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+
+    out = tmp_path_factory.mktemp("enc") / "spatial"
+    train_encoder(
+        EncoderTrainConfig(data=str(small_dataset), out=str(out), epochs=1, points=8, val_share=0.25), progress=False
+    )
+    return out

@@ -144,3 +144,53 @@ def test_runner_stops_on_nan_and_on_an_overlong_step():
         model.head.bias.fill_(0.0)  # the middle of the range: 0 rad from the measured joints
     assert np.allclose(policy.act(obs), 0.0)
     assert policy.states and policy.state_sequence()
+
+
+def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_encoder, tmp_path):
+    import json
+
+    from visuomotor.cli import main
+    from visuomotor.policies.runner import load_policy_folder
+    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+
+    def cfg(out, epochs):
+        return PolicyTrainConfig(
+            data=str(small_dataset), encoder=str(small_encoder), out=str(out), epochs=epochs, hidden=16, val_share=0.25
+        )
+
+    train_policy(cfg(tmp_path / "straight", 4), progress=False)
+    train_policy(cfg(tmp_path / "resumed", 2), progress=False)
+    train_policy(cfg(tmp_path / "resumed", 4), resume=True, progress=False)
+    a = load_policy_folder(tmp_path / "straight", 0.15)
+    b = load_policy_folder(tmp_path / "resumed", 0.15)
+    for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+    folder = tmp_path / "straight"
+    doc = json.loads((folder / "config.json").read_text())
+    assert doc["kind"] == "policy" and doc["decoding"]["threshold"] > 0
+    assert (folder / "encoder" / "model.safetensors").is_file()  # the policy folder is self-contained
+
+    out = tmp_path / "run.json"
+    assert main(["run", "--policy", str(folder), "--episodes", "1", "--json", str(out), "--quiet"]) == 0
+    run = json.loads(out.read_text())
+    ep = run["per_episode"][0]
+    assert "states" in ep and "control_latency_ms" in run and ep["steps"] >= 1
+    assert main(["analyze", "--policy", str(folder), "--data", str(small_dataset), "--out", str(tmp_path / "an")]) == 0
+    an = json.loads((tmp_path / "an" / "analysis.json").read_text())
+    assert an["distances"]["in_E"] >= 0 and (tmp_path / "an" / "pca_2d.png").is_file()
+    assert (tmp_path / "an" / "pca_3d.png").is_file()
+
+
+def test_whole_episode_and_single_baselines_train(small_dataset, small_encoder, tmp_path):
+    from visuomotor.policies.runner import load_policy_folder
+    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+
+    for name, kw in (("whole", {"whole_episodes": True}), ("single", {"constraint": "single"})):
+        train_policy(
+            PolicyTrainConfig(
+                data=str(small_dataset), encoder=str(small_encoder), out=str(tmp_path / name), epochs=1, hidden=8, **kw
+            ),
+            progress=False,
+        )
+        policy = load_policy_folder(tmp_path / name, 0.15)
+        assert policy.model.config.constraint == ("none" if name == "whole" else "single")

@@ -136,6 +136,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         seed=args.seed,
         lr=args.lr,
+        blend_joints=args.blend_joints,
     )
     r = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
@@ -241,6 +242,12 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--epochs", type=int, default=300)
     tp.add_argument("--lr", type=float, default=3e-3)
     tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument(
+        "--blend-joints",
+        type=float,
+        default=0.0,
+        help="training input blend for joints: 0 = closed loop (own predictions), 1 = measured",
+    )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=cmd_train_policy)
