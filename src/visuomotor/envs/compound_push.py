@@ -240,8 +240,9 @@ class CompoundPushEnv(gym.Env):
         self._prev_tip = self.tip().copy()
         n = self.task.substeps
         for k in range(1, n + 1):
-            # Ramp the servo set point over the period, as a real position controller interpolates.
-            self.data.ctrl[:] = start + (target - start) * (k / n)
+            # Ramp the set point over the first half of the period (as a position controller interpolates),
+            # so the joints settle on the target by the end of it: the next measured joints match the command.
+            self.data.ctrl[:] = start + (target - start) * min(1.0, 2.0 * k / n)
             mujoco.mj_step(self.model, self.data)
         # mj_step leaves positions of bodies one substep stale; the camera and the tip must be current.
         mujoco.mj_forward(self.model, self.data)

@@ -19,7 +19,7 @@ def build_scene_xml(task: TaskGeometry = DEFAULT_TASK, arm: ArmGeometry = DEFAUL
     goal_len = 0.06
     ph, phh = arm.paddle_half, arm.paddle_half_height
     actuators = "\n".join(
-        f'    <position name="{name}" joint="{name}" kp="120" dampratio="1" ctrlrange="{lo} {hi}" ctrllimited="true"/>'
+        f'    <position name="{name}" joint="{name}" kp="300" dampratio="1" ctrlrange="{lo} {hi}" ctrllimited="true"/>'
         for name, lo, hi in zip(JOINT_NAMES, arm.lower, arm.upper, strict=True)
     )
     ranges = dict(zip(JOINT_NAMES, zip(arm.lower, arm.upper, strict=True), strict=True))
