@@ -131,6 +131,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         out=args.out,
         constraint=args.constraint,
         whole_episodes=args.whole_episodes,
+        chain=args.chain,
         lam=args.lam,
         hidden=args.hidden,
         epochs=args.epochs,
@@ -237,6 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
     tp.add_argument("--constraint", choices=("multi", "single", "none"), default="multi")
     tp.add_argument("--whole-episodes", action="store_true", help="train on whole demos (no segmentation)")
+    tp.add_argument(
+        "--chain",
+        action="store_true",
+        help="train whole demos with the state carried across units and the constraint at each boundary",
+    )
     tp.add_argument("--lambda", dest="lam", type=float, default=1.0, help="weight of the attractor constraint")
     tp.add_argument("--hidden", type=int, default=64)
     tp.add_argument("--epochs", type=int, default=300)

@@ -42,6 +42,7 @@ class AttractorLSTMConfig:
     blend_features: float = 1.0
     init_scale: float = 0.5
     residual: bool = True
+    start_noise: float = 0.03
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -123,16 +124,19 @@ class AttractorLSTM(nn.Module):
         return (x + out if self.config.residual else out), (h, c)
 
     def rollout(
-        self, x: torch.Tensor, start: torch.Tensor, lengths: torch.Tensor
+        self, x: torch.Tensor, start: torch.Tensor, lengths: torch.Tensor, noise: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Unroll over padded sequences with the per-modality blend (METHODS A3).
 
         ``x [B, T, D]`` measured inputs, ``start [B]`` initial-state indices, ``lengths [B]`` valid steps.
         Returns predictions ``[B, T, D]``, hidden+cell states ``[B, T, 2H]`` and the final state of each
-        sequence (after its last valid step) ``[B, 2H]``.
+        sequence (after its last valid step) ``[B, 2H]``. ``noise [B, 2H]`` is added to the initial states.
         """
         b, t, _ = x.shape
         hc = self.initial_state(start)
+        if noise is not None:
+            h = self.config.hidden
+            hc = (hc[0] + noise[:, :h], hc[1] + noise[:, h:])
         preds, states = [], []
         pred = x[:, 0]
         for k in range(t):
@@ -148,9 +152,11 @@ class AttractorLSTM(nn.Module):
         """``L_predict + lambda * L_constraint`` (Kase et al. 2019, eqs. for L_predict and L_constraint).
 
         Batch: ``x [B, T, D]`` inputs, ``y [B, T, D]`` targets (the next steps), ``mask [B, T]``,
-        ``lengths [B]``, ``start [B]`` and ``end [B]`` initial-state indices of each unit's start and end.
+        ``lengths [B]``, ``start [B]`` and ``end [B]`` initial-state indices of each unit's start and end,
+        and optionally ``noise [B, 2H]``: training starts each unit from ``H0 + noise`` (``start_noise``),
+        because closed loop a unit begins wherever the previous one ended, near but not at ``H0``.
         """
-        p, _, final = self.rollout(batch["x"], batch["start"], batch["lengths"])
+        p, states, final = self.rollout(batch["x"], batch["start"], batch["lengths"], batch.get("noise"))
         mask = batch["mask"].unsqueeze(-1)
         sq = ((p - batch["y"]) ** 2 * mask).sum(-1)
         l_pred = sq.sum() / mask.sum().clamp_min(1)
@@ -158,7 +164,13 @@ class AttractorLSTM(nn.Module):
         metrics = {"predict": l_pred.item(), "joint_mse": l_joint.item() / self.config.joint_dim}
         if self.config.constraint == "none" or self.config.lam == 0:
             return l_pred, metrics
-        target = self.attractors()[batch["end"]]
-        l_con = ((final - target) ** 2).sum(-1).mean()
+        if "bounds" in batch:  # chained units: the constraint at every boundary of the carried state
+            valid = batch["bounds"] >= 0
+            rows = torch.arange(len(valid))[:, None].expand_as(valid)[valid]
+            at = states[rows, batch["bounds"][valid]]
+            l_con = ((at - self.attractors()[batch["bound_state"][valid]]) ** 2).sum(-1).mean()
+        else:
+            target = self.attractors()[batch["end"]]
+            l_con = ((final - target) ** 2).sum(-1).mean()
         metrics["constraint"] = l_con.item()
         return l_pred + self.config.lam * l_con, metrics

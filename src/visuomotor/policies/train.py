@@ -40,6 +40,7 @@ class PolicyTrainConfig:
     out: str
     constraint: str = "multi"
     whole_episodes: bool = False
+    chain: bool = False
     lam: float = 1.0
     hidden: int = 64
     epochs: int = 300
@@ -74,6 +75,8 @@ class Sequences:
     end: torch.Tensor
     names: list[str]
     demo: np.ndarray
+    bounds: torch.Tensor | None = None
+    bound_state: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -91,14 +94,25 @@ class Sequences:
             "lengths": lengths,
             "start": self.start[i],
             "end": self.end[i],
+            **({"bounds": self.bounds[i], "bound_state": self.bound_state[i]} if self.bounds is not None else {}),
         }
 
 
 class SequenceBatches:
-    def __init__(self, seqs: Sequences, batch_size: int, seed: int | None, epoch: int) -> None:
+    """One epoch's batches; with a seed (training) shuffled, and each unit's start state perturbed by
+    ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
+    ``(seed, epoch)`` so that a resumed run sees the same batches."""
+
+    def __init__(
+        self, seqs: Sequences, batch_size: int, seed: int | None, epoch: int, noise: float = 0.0, state_dim: int = 0
+    ) -> None:
         order = np.arange(len(seqs))
+        self.noise = None
         if seed is not None:
-            order = np.random.default_rng([seed, epoch]).permutation(len(seqs))
+            rng = np.random.default_rng([seed, epoch])
+            order = rng.permutation(len(seqs))
+            if noise > 0:
+                self.noise = torch.from_numpy(rng.normal(0.0, noise, (len(seqs), state_dim)).astype(np.float32))
         self.seqs, self.order, self.bs = seqs, order, batch_size
 
     def __len__(self) -> int:
@@ -107,7 +121,11 @@ class SequenceBatches:
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         if not 0 <= i < len(self):
             raise IndexError(i)
-        return self.seqs.batch(self.order[i * self.bs : (i + 1) * self.bs])
+        idx = self.order[i * self.bs : (i + 1) * self.bs]
+        batch = self.seqs.batch(idx)
+        if self.noise is not None:
+            batch["noise"] = self.noise[torch.from_numpy(idx)]
+        return batch
 
 
 @torch.no_grad()
@@ -162,16 +180,22 @@ def arrival_boundaries(units: list, actions: np.ndarray) -> list:
     return out
 
 
-def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool) -> Sequences:
+def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False) -> Sequences:
+    """Unit sequences (default), whole demos (``whole``), or whole demos with every unit boundary marked
+    (``chain``: the state is carried across units and the constraint applies at each boundary)."""
     rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
+    bounds: list[list[tuple[int, int]]] = []
     for d in demos:
         x = torch.cat([d["features"], model.normalise_joints(d["joints"])], dim=1)
         n = len(x)
         spans = (
             [(0, n - 1, d["units"][0].from_state, d["units"][-1].to_state, "episode")]
-            if whole
+            if whole or chain
             else [(u.t_start, min(u.t_end, n - 1), u.from_state, u.to_state, u.name) for u in d["units"]]
         )
+        if chain:
+            # The state after input row b - 1 is H at the unit's end (row b, its arrival posture).
+            bounds.append([(min(u.t_end, n - 1) - 1, model.state_index(u.to_state)) for u in d["units"]])
         for a, b, s0, s1, name in spans:
             if b - a < 1:
                 continue
@@ -185,7 +209,15 @@ def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bo
     x = torch.zeros(len(rows), t + 1, rows[0].shape[1])
     for i, r in enumerate(rows):
         x[i, : len(r)] = r
-    return Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
+    seqs = Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
+    if chain:
+        k = max(len(b) for b in bounds)
+        seqs.bounds = torch.full((len(bounds), k), -1, dtype=torch.long)
+        seqs.bound_state = torch.zeros((len(bounds), k), dtype=torch.long)
+        for i, bl in enumerate(bounds):
+            for j, (step, state) in enumerate(bl):
+                seqs.bounds[i, j], seqs.bound_state[i, j] = step, state
+    return seqs
 
 
 @torch.no_grad()
@@ -198,9 +230,14 @@ def calibrate_decoding(model: AttractorLSTM, seqs: Sequences) -> dict[str, Any]:
     model.eval()
     idx = np.arange(len(seqs))
     b = seqs.batch(idx)
-    _, _, final = model.rollout(b["x"], b["start"], b["lengths"])
+    _, states, final = model.rollout(b["x"], b["start"], b["lengths"])
     att = model.attractors()
-    d_end = (final - att[b["end"]]).norm(dim=1).numpy()
+    if seqs.bounds is not None:
+        valid = b["bounds"] >= 0
+        rows = torch.arange(len(valid))[:, None].expand_as(valid)[valid]
+        d_end = (states[rows, b["bounds"][valid]] - att[b["bound_state"][valid]]).norm(dim=1).numpy()
+    else:
+        d_end = (final - att[b["end"]]).norm(dim=1).numpy()
     pair = torch.cdist(att, att).numpy()
     off = pair[~np.eye(len(pair), dtype=bool)]
     cap = 0.5 * float(off.min()) if off.size else float("inf")
@@ -235,12 +272,12 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     joints = torch.cat([demos[i]["joints"] for i in train_ids])
     model.joint_min.copy_(joints.min(0).values)
     model.joint_max.copy_(joints.max(0).values)
-    train = build_sequences([demos[i] for i in train_ids], model, config.whole_episodes)
-    val = build_sequences([demos[i] for i in val_ids], model, config.whole_episodes) if val_ids else train
+    train = build_sequences([demos[i] for i in train_ids], model, config.whole_episodes, config.chain)
+    val = build_sequences([demos[i] for i in val_ids], model, config.whole_episodes, config.chain) if val_ids else train
     t0 = time.perf_counter()
     result = fit(
         model,
-        lambda e: SequenceBatches(train, config.batch_size, config.seed, e),
+        lambda e: SequenceBatches(train, config.batch_size, config.seed, e, mcfg.start_noise, 2 * mcfg.hidden),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
         out,

@@ -1,0 +1,28 @@
+import json
+
+from visuomotor.cli import main
+
+
+def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["conditions"]) == {"trained", "heldout", "distractor", "disturbed"}
+    for v in results["conditions"].values():
+        assert v["episodes"] == 5 and 0.0 <= v["success_rate"] <= 1.0
+        lo, hi = v["success_ci95"]
+        assert 0.0 <= lo <= v["success_rate"] <= hi <= 1.0
+    for path in (
+        "data.h5",
+        "encoder/model.safetensors",
+        "encoder/keypoints.json",
+        "policy/model.safetensors",
+        "policy/encoder/model.safetensors",
+        "report.md",
+        "analysis/pca_2d.png",
+        "run_trained.mp4",
+    ):
+        assert (out / path).is_file(), path
+    report = (out / "report.md").read_text()
+    assert "| trained |" in report and "pairs in E" in report
+    assert "| trained |" in capsys.readouterr().out
