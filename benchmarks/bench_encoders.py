@@ -47,13 +47,16 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    t0 = time.perf_counter()
-    for b in batch_list:
-        loss, _ = model.loss(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    bare = n_batches * images_per_step / (time.perf_counter() - t0)
+    rates = []
+    for _ in range(2):  # the first pass warms allocator and thread pool; keep the faster
+        t0 = time.perf_counter()
+        for b in batch_list:
+            loss, _ = model.loss(b)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        rates.append(n_batches * images_per_step / (time.perf_counter() - t0))
+    bare = max(rates)
 
     # The framework: fit() with its window batches, validation, metrics, checkpoints and TensorBoard.
     torch.manual_seed(0)
@@ -69,8 +72,12 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
             return batches[i]
 
     t0 = time.perf_counter()
-    fit(model, lambda e: Limited(), lambda: [batches[0]], TrainConfig(epochs=1, lr=cfg.lr), tmp / kind, progress=False)
-    framework = n_batches * images_per_step / (time.perf_counter() - t0)
+    result = fit(
+        model, lambda e: Limited(), lambda: [batches[0]], TrainConfig(epochs=3, lr=cfg.lr), tmp / kind, progress=False
+    )
+    whole = 3 * n_batches * images_per_step / (time.perf_counter() - t0)
+    # Steady state: an epoch after the first (its batches, one validation batch and the checkpoint).
+    framework = n_batches * images_per_step / min(h["seconds"] for h in result["history"][1:])
 
     model.eval()
     one = frames.images[:1]
@@ -89,6 +96,7 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
         "bare_images_per_s": bare,
         "framework_images_per_s": framework,
         "overhead": 1.0 - framework / bare,
+        "framework_with_setup_images_per_s": whole,
         "encode_ms_median": statistics.median(lat),
         "encode_ms_p95": float(np.percentile(lat, 95)),
     }
@@ -100,7 +108,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         frames = _frames(tmp)
-        rows = [bench(kind, frames, 60, tmp) for kind in ("cae", "spatial")]
+        rows = [bench(kind, frames, 40, tmp) for kind in ("cae", "spatial")]
     print("| encoder | batch | bare images/s | framework images/s | overhead | encode 1 image median | p95 |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:

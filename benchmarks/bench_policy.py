@@ -63,27 +63,37 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     torch.manual_seed(0)
     model = AttractorLSTM(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    t0 = time.perf_counter()
-    for b in mats:
-        loss, _ = model.loss(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    bare = n / (time.perf_counter() - t0)
+    rates = []
+    for _ in range(2):  # the first pass warms allocator and thread pool; keep the faster
+        t0 = time.perf_counter()
+        for b in mats:
+            loss, _ = model.loss(b)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        rates.append(n / (time.perf_counter() - t0))
+    bare = max(rates)
 
     torch.manual_seed(0)
     model = AttractorLSTM(cfg)
     t0 = time.perf_counter()
-    fit(
+    result = fit(
         model,
         lambda e: SequenceBatches(seqs, batch, 0, e),
         lambda: [mats[0]],
-        TrainConfig(epochs=1, lr=3e-3),
+        TrainConfig(epochs=3, lr=3e-3),
         tmp / name,
         progress=False,
     )
-    framework = n / (time.perf_counter() - t0)
-    return {"bare_sequences_per_s": bare, "framework_sequences_per_s": framework, "overhead": 1 - framework / bare}
+    whole = 3 * n / (time.perf_counter() - t0)
+    # Steady state: an epoch after the first (its batches, one validation batch and the checkpoint).
+    epoch = n / min(h["seconds"] for h in result["history"][1:])
+    return {
+        "bare_sequences_per_s": bare,
+        "framework_sequences_per_s": epoch,
+        "overhead": 1 - epoch / bare,
+        "framework_with_setup_sequences_per_s": whole,
+    }
 
 
 def main() -> None:

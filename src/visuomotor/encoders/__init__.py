@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +25,6 @@ def build_encoder(kind: str, config: dict[str, Any] | Any) -> ImageEncoder:
     cfg_cls, model_cls = ENCODERS[kind]
     cfg = config if isinstance(config, cfg_cls) else cfg_cls(**config)
     return model_cls(cfg)
-
-
-def encoder_config_dict(encoder: ImageEncoder) -> dict[str, Any]:
-    return asdict(encoder.config)
 
 
 def load_encoder(folder: str | Path) -> ImageEncoder:

@@ -10,9 +10,7 @@ machine it went through.
 from __future__ import annotations
 
 import itertools
-import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -135,7 +133,3 @@ def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
     names = ("SHARED",) if model.config.constraint == "single" else model.config.states
     decoder = AttractorDecoder(model.attractors().detach().numpy(), names, doc["decoding"]["threshold"])
     return AttractorPolicy(encoder, model, graph, decoder, max_step)
-
-
-def policy_info(folder: str | Path) -> dict[str, Any]:
-    return json.loads((Path(folder) / "config.json").read_text())
