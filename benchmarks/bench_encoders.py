@@ -23,6 +23,7 @@ from visuomotor.encoders.train import EncoderTrainConfig, WindowBatches
 from visuomotor.training.loop import TrainConfig, fit
 
 RESULTS = Path(__file__).parent / "results"
+ROUNDS = 5
 
 
 def _frames(tmp: Path):
@@ -47,20 +48,9 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    rates = []
-    for _ in range(2):  # the first pass warms allocator and thread pool; keep the faster
-        t0 = time.perf_counter()
-        for b in batch_list:
-            loss, _ = model.loss(b)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        rates.append(n_batches * images_per_step / (time.perf_counter() - t0))
-    bare = max(rates)
-
     # The framework: fit() with its window batches, validation, metrics, checkpoints and TensorBoard.
     torch.manual_seed(0)
-    model = build_encoder(kind, cfg.model_config())
+    fw_model = build_encoder(kind, cfg.model_config())
 
     class Limited:
         def __len__(self) -> int:
@@ -71,13 +61,30 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
                 raise IndexError(i)
             return batches[i]
 
-    t0 = time.perf_counter()
-    result = fit(
-        model, lambda e: Limited(), lambda: [batches[0]], TrainConfig(epochs=3, lr=cfg.lr), tmp / kind, progress=False
-    )
-    whole = 3 * n_batches * images_per_step / (time.perf_counter() - t0)
-    # Steady state: an epoch after the first (its batches, one validation batch and the checkpoint).
-    framework = n_batches * images_per_step / min(h["seconds"] for h in result["history"][1:])
+    # Interleave the two (bare pass, framework epoch, ...) so that drift of this shared machine hits both.
+    bare_rates, fw_rates = [], []
+    for r in range(1, ROUNDS + 1):
+        t0 = time.perf_counter()
+        for b in batch_list:
+            loss, _ = model.loss(b)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # as fit() does
+            opt.step()
+        bare_rates.append(n_batches * images_per_step / (time.perf_counter() - t0))
+        result = fit(
+            fw_model,
+            lambda e: Limited(),
+            lambda: [batches[0]],
+            TrainConfig(epochs=r, lr=cfg.lr),
+            tmp / kind,
+            resume=r > 1,
+            progress=False,
+        )
+        # One epoch: its batches, one validation batch, the checkpoint (setup of the call excluded).
+        fw_rates.append(n_batches * images_per_step / result["history"][-1]["seconds"])
+    bare, framework = statistics.median(bare_rates[1:]), statistics.median(fw_rates[1:])
+    model = fw_model
 
     model.eval()
     one = frames.images[:1]
@@ -96,7 +103,7 @@ def bench(kind: str, frames, steps: int, tmp: Path) -> dict[str, float]:
         "bare_images_per_s": bare,
         "framework_images_per_s": framework,
         "overhead": 1.0 - framework / bare,
-        "framework_with_setup_images_per_s": whole,
+        "rounds": ROUNDS,
         "encode_ms_median": statistics.median(lat),
         "encode_ms_p95": float(np.percentile(lat, 95)),
     }
@@ -108,7 +115,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         frames = _frames(tmp)
-        rows = [bench(kind, frames, 40, tmp) for kind in ("cae", "spatial")]
+        rows = [bench(kind, frames, 30, tmp) for kind in ("cae", "spatial")]
     print("| encoder | batch | bare images/s | framework images/s | overhead | encode 1 image median | p95 |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:

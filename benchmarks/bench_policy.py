@@ -25,6 +25,7 @@ from visuomotor.policies.train import SequenceBatches, Sequences
 from visuomotor.training.loop import TrainConfig, fit
 
 RESULTS = Path(__file__).parent / "results"
+ROUNDS = 5
 
 
 def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
@@ -63,36 +64,35 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     torch.manual_seed(0)
     model = AttractorLSTM(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    rates = []
-    for _ in range(2):  # the first pass warms allocator and thread pool; keep the faster
+    torch.manual_seed(0)
+    fw_model = AttractorLSTM(cfg)
+    # Interleave the two (bare pass, framework epoch, ...) so that drift of this shared machine hits both.
+    bare_rates, fw_rates = [], []
+    for r in range(1, ROUNDS + 1):
         t0 = time.perf_counter()
         for b in mats:
             loss, _ = model.loss(b)
             opt.zero_grad()
             loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # as fit() does
             opt.step()
-        rates.append(n / (time.perf_counter() - t0))
-    bare = max(rates)
-
-    torch.manual_seed(0)
-    model = AttractorLSTM(cfg)
-    t0 = time.perf_counter()
-    result = fit(
-        model,
-        lambda e: SequenceBatches(seqs, batch, 0, e),
-        lambda: [mats[0]],
-        TrainConfig(epochs=3, lr=3e-3),
-        tmp / name,
-        progress=False,
-    )
-    whole = 3 * n / (time.perf_counter() - t0)
-    # Steady state: an epoch after the first (its batches, one validation batch and the checkpoint).
-    epoch = n / min(h["seconds"] for h in result["history"][1:])
+        bare_rates.append(n / (time.perf_counter() - t0))
+        result = fit(
+            fw_model,
+            lambda e: SequenceBatches(seqs, batch, 0, e),
+            lambda: [mats[0]],
+            TrainConfig(epochs=r, lr=3e-3),
+            tmp / name,
+            resume=r > 1,
+            progress=False,
+        )
+        fw_rates.append(n / result["history"][-1]["seconds"])  # one epoch, setup of the call excluded
+    bare, epoch = statistics.median(bare_rates[1:]), statistics.median(fw_rates[1:])
     return {
         "bare_sequences_per_s": bare,
         "framework_sequences_per_s": epoch,
         "overhead": 1 - epoch / bare,
-        "framework_with_setup_sequences_per_s": whole,
+        "rounds": ROUNDS,
     }
 
 
@@ -101,7 +101,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        for name, hidden, joints, t, batch, n in (("default", 64, 5, 50, 64, 640), ("peer", 50, 8, 187, 5, 100)):
+        for name, hidden, joints, t, batch, n in (("default", 64, 5, 50, 64, 1920), ("peer", 50, 8, 187, 5, 100)):
             row = {"shapes": name, "hidden": hidden, "joints": joints, "T": t, "batch": batch}
             row.update({f"control_{k}": v for k, v in control_step(hidden, joints).items()})
             row.update(training(hidden, joints, t, batch, n, tmp, name))
