@@ -39,6 +39,8 @@ format: install
 
 bench: install
 	$(PY) benchmarks/bench_env.py
+	$(PY) benchmarks/bench_encoders.py
+	$(PY) benchmarks/bench_policy.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
