@@ -31,6 +31,7 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     assert summary["demos"] == 6 and summary["unit_counts"]["push"] >= 6
     assert summary["unit_counts"]["recover"] == 1 and summary["fps"] == 10.0
     assert summary["task_graph"]["name"] == "compound-push"
+    assert summary["collect_config"]["max_pushes"] == 1 and summary["collect_config"]["seed"] == 3
     assert video.stat().st_size > 1000
 
     run_json = tmp_path / "r.json"

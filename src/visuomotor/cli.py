@@ -4,22 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from visuomotor.envs import CONDITIONS, TASKS
-
-
-def _write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+from visuomotor.training.checkpoint import atomic_write_json
 
 
 def _position(text: str) -> tuple[float, float]:
@@ -58,7 +48,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     summary = summarize(args.file)
     print(format_summary(summary))
     if args.json:
-        _write_json(args.json, summary)
+        atomic_write_json(args.json, summary)
     if args.video:
         print(f"video: {demo_video(args.file, args.demo, args.video)}")
     return 0
@@ -83,7 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"episodes (95% CI {lo * 100:.1f}-{hi * 100:.1f}%)"
     )
     if args.json:
-        _write_json(args.json, doc)
+        atomic_write_json(args.json, doc)
     return 0
 
 
@@ -118,7 +108,7 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
     doc = evaluate_encoder(args.encoder, args.data, fit_data=args.fit_data, video=args.video)
     print(format_encoder_eval(doc))
     if args.json:
-        _write_json(args.json, doc)
+        atomic_write_json(args.json, doc)
     return 0
 
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import h5py
 from tqdm import tqdm
 
 from visuomotor.data.episodes import EpisodeWriter
@@ -86,10 +84,9 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
         fps=base.task.control_hz,
         task_graph=base.task_graph,
         overwrite=config.overwrite,
+        attrs={"collect_config": asdict(config)},
     )
     try:
-        with h5py.File(config.out, "a") as f:
-            f["data"].attrs["collect_config"] = json.dumps(asdict(config), sort_keys=True)
         bar = tqdm(plan, desc="collect", unit="demo", disable=not progress)
         for item in bar:
             result = rollout(env, expert, item["seed"], item["options"], record=True)

@@ -119,6 +119,7 @@ class EpisodeWriter:
         fps: float,
         task_graph: TaskGraph | None = None,
         overwrite: bool = False,
+        attrs: dict[str, Any] | None = None,
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
@@ -138,6 +139,8 @@ class EpisodeWriter:
             g.attrs["total"] = 0
             if task_graph is not None:
                 g.attrs["task_graph"] = task_graph.to_json()
+            for key, value in (attrs or {}).items():
+                g.attrs[key] = json.dumps(value, sort_keys=True)  # extra metadata, JSON like the rest
         self._publish()
 
     def append(self, episode: Episode) -> str:
@@ -234,6 +237,9 @@ class EpisodeDataset:
             self.total = int(attrs["total"])
         except (KeyError, ValueError) as exc:
             raise DatasetError(self.path, f"missing or malformed /data attribute ({exc})") from exc
+        self.collect_config: dict[str, Any] | None = (
+            json.loads(attrs["collect_config"]) if "collect_config" in attrs else None
+        )
         graph = attrs.get("task_graph")
         try:
             self.task_graph: TaskGraph | None = TaskGraph.from_json(graph) if graph is not None else None

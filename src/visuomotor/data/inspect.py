@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
 from visuomotor.data.episodes import EpisodeDataset
@@ -39,8 +37,7 @@ def summarize(path: str | Path) -> dict[str, Any]:
                 "actions": list(ep.actions.shape[1:]),
                 "states": list(ep.states.shape[1:]),
             }
-        with h5py.File(path, "r") as f:
-            collect_config = json.loads(f["data"].attrs.get("collect_config", "null"))
+        collect_config = ds.collect_config
         graph = ds.task_graph
         return {
             "file": str(path),

@@ -69,7 +69,8 @@ def evaluate_encoder(
     for fs in (fit, test):
         if np.isnan(fs.block_xy).any():
             raise ValueError(f"{fs.source}: no block positions (not a compound-push file)")
-    f_fit = encoder.normalise(encode_all(encoder, fit.images)).numpy()
+    raw_fit_t = encode_all(encoder, fit.images)
+    f_fit = encoder.normalise(raw_fit_t).numpy()
     raw_test = encode_all(encoder, test.images)
     f_test = encoder.normalise(raw_test).numpy()
     home_test, all_test = arm_home_mask(test), np.ones(len(test), bool)
@@ -93,7 +94,7 @@ def evaluate_encoder(
         kept = encoder.kept_indices
         doc["kept_points"] = kept
         best: tuple[float, int, LinearProbe] | None = None
-        raw_fit = encode_all(encoder, fit.images).numpy()
+        raw_fit = raw_fit_t.numpy()
         for k in kept:
             p = LinearProbe().fit(raw_fit[:, 2 * k : 2 * k + 2], fit.block_xy)
             e = float(np.linalg.norm(p.predict(raw_fit[:, 2 * k : 2 * k + 2]) - fit.block_xy, axis=1).mean())

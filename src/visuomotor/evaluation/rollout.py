@@ -42,21 +42,15 @@ class EpisodeResult:
             "steps": self.steps,
         }
         if self.decoded is not None:
-            doc["states"] = _collapse(self.decoded)
+            from visuomotor.policies.runner import collapse_states
+
+            doc["states"] = collapse_states(self.decoded)
             if self.latencies:
                 lat = np.asarray(self.latencies) * 1e3
                 doc["latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
         if self.stopped:
             doc["stopped"] = self.stopped
         return doc
-
-
-def _collapse(states: list[str]) -> list[str]:
-    out: list[str] = []
-    for s in states:
-        if not out or out[-1] != s:
-            out.append(s)
-    return out
 
 
 def rollout(

@@ -68,6 +68,16 @@ class AttractorLSTMConfig:
         return 1 if self.constraint == "single" else len(self.states)
 
 
+def boundary_states(
+    states: torch.Tensor, bounds: torch.Tensor, bound_state: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """States at unit boundaries of chained sequences: ``states [B, T, 2H]``, ``bounds [B, K]`` step
+    indices (-1 = padding), ``bound_state [B, K]`` attractor indices -> ``[M, 2H]`` and ``[M]``."""
+    valid = bounds >= 0
+    rows = torch.arange(len(valid))[:, None].expand_as(valid)[valid]
+    return states[rows, bounds[valid]], bound_state[valid]
+
+
 class AttractorLSTM(nn.Module):
     """``x_t [B, D] -> x_{t+1} [B, D]`` with learnable initial states ``H0 [S, 2, hidden]``."""
 
@@ -165,10 +175,8 @@ class AttractorLSTM(nn.Module):
         if self.config.constraint == "none" or self.config.lam == 0:
             return l_pred, metrics
         if "bounds" in batch:  # chained units: the constraint at every boundary of the carried state
-            valid = batch["bounds"] >= 0
-            rows = torch.arange(len(valid))[:, None].expand_as(valid)[valid]
-            at = states[rows, batch["bounds"][valid]]
-            l_con = ((at - self.attractors()[batch["bound_state"][valid]]) ** 2).sum(-1).mean()
+            at, state = boundary_states(states, batch["bounds"], batch["bound_state"])
+            l_con = ((at - self.attractors()[state]) ** 2).sum(-1).mean()
         else:
             target = self.attractors()[batch["end"]]
             l_con = ((final - target) ** 2).sum(-1).mean()

@@ -39,6 +39,15 @@ class AttractorDecoder:
         return (self.names[k] if d[k] <= self.threshold else UNDEFINED), float(d[k])
 
 
+def collapse_states(states: list[str]) -> list[str]:
+    """A per-step state list with consecutive repeats collapsed."""
+    out: list[str] = []
+    for s in states:
+        if not out or out[-1] != s:
+            out.append(s)
+    return out
+
+
 def units_from_states(states: list[str], graph: TaskGraph, start: str) -> list[UnitSegment]:
     """Units from a decoded state sequence: each passage between two attractor visits is one unit.
 
@@ -115,11 +124,7 @@ class AttractorPolicy:
 
     def state_sequence(self) -> list[str]:
         """Decoded states with repeats collapsed, e.g. ``HOME undefined READY undefined READY ...``."""
-        out: list[str] = []
-        for s in self.states:
-            if not out or out[-1] != s:
-                out.append(s)
-        return out
+        return collapse_states(self.states)
 
 
 def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:

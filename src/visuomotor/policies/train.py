@@ -24,7 +24,7 @@ from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.train import split_demos
 from visuomotor.envs.task_graph import TaskGraph
-from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig
+from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
 from visuomotor.training.checkpoint import save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit
 
@@ -233,9 +233,8 @@ def calibrate_decoding(model: AttractorLSTM, seqs: Sequences) -> dict[str, Any]:
     _, states, final = model.rollout(b["x"], b["start"], b["lengths"])
     att = model.attractors()
     if seqs.bounds is not None:
-        valid = b["bounds"] >= 0
-        rows = torch.arange(len(valid))[:, None].expand_as(valid)[valid]
-        d_end = (states[rows, b["bounds"][valid]] - att[b["bound_state"][valid]]).norm(dim=1).numpy()
+        at, state = boundary_states(states, b["bounds"], b["bound_state"])
+        d_end = (at - att[state]).norm(dim=1).numpy()
     else:
         d_end = (final - att[b["end"]]).norm(dim=1).numpy()
     pair = torch.cdist(att, att).numpy()

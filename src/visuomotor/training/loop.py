@@ -111,7 +111,8 @@ def fit(
     start_epoch = state["epoch"] + 1
     if start_epoch == 1:
         metrics_path.unlink(missing_ok=True)
-    total_steps = sum(len(train_batches(e)) for e in range(start_epoch, config.epochs + 1))
+    # Epochs hold (nearly) the same number of batches; building them all up front only to count is waste.
+    total_steps = len(train_batches(start_epoch)) * max(0, config.epochs - start_epoch + 1)
     bar = tqdm(total=total_steps, desc=desc, unit="step", disable=not progress)
     try:
         for epoch in range(start_epoch, config.epochs + 1):
