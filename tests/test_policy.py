@@ -155,7 +155,13 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
 
     def cfg(out, epochs):
         return PolicyTrainConfig(
-            data=str(small_dataset), encoder=str(small_encoder), out=str(out), epochs=epochs, hidden=16, val_share=0.25
+            data=str(small_dataset),
+            encoder=str(small_encoder),
+            out=str(out),
+            epochs=epochs,
+            hidden=16,
+            val_share=0.25,
+            lr_schedule="constant",  # resuming with more epochs: a cosine schedule would stretch
         )
 
     train_policy(cfg(tmp_path / "straight", 4), progress=False)

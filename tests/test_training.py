@@ -52,6 +52,27 @@ def test_nan_loss_stops_without_touching_the_last_checkpoint(tmp_path):
     assert (tmp_path / "train_state" / "best.safetensors").read_bytes() == best
 
 
+def test_cosine_schedule_resumes_bit_exact_after_a_crash(tmp_path):
+    cfg = TrainConfig(epochs=5, lr=0.1, lr_schedule="cosine")
+    assert cfg.lr_at(1) == pytest.approx(0.1) and cfg.lr_at(5) == pytest.approx(0.1 * cfg.lr_final)
+    torch.manual_seed(0)
+    straight = _Regression()
+    fit(straight, _batches, lambda: _batches(0), cfg, tmp_path / "a", progress=False)
+
+    def crash_at_3(epoch):
+        if epoch == 3:
+            raise KeyboardInterrupt  # the process dies in epoch 3
+        return _batches(epoch)
+
+    torch.manual_seed(0)
+    with pytest.raises(KeyboardInterrupt):
+        fit(_Regression(), crash_at_3, lambda: _batches(0), cfg, tmp_path / "b", progress=False)
+    resumed = _Regression()
+    fit(resumed, _batches, lambda: _batches(0), cfg, tmp_path / "b", resume=True, progress=False)
+    for x, y in zip(straight.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+
+
 def test_existing_run_needs_resume(tmp_path):
     fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
     with pytest.raises(FileExistsError, match="--resume"):

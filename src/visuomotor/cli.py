@@ -121,7 +121,9 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         out=args.out,
         constraint=args.constraint,
         whole_episodes=args.whole_episodes,
-        chain=args.chain,
+        chain=args.chain or args.chain_units > 0,
+        chain_units=args.chain_units,
+        batch_size=args.batch_size,
         lam=args.lam,
         hidden=args.hidden,
         epochs=args.epochs,
@@ -156,6 +158,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
     results = json.loads((Path(args.out) / "results.json").read_text())
     print(success_table(results))
     print(f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+def cmd_rl(args: argparse.Namespace) -> int:
+    from visuomotor.rl.pipeline import JSON_KEYS, run_rl
+    from visuomotor.rl.run import config_for_env
+
+    config = config_for_env(
+        args.env,
+        state=args.state,
+        out=args.out,
+        iterations=args.iterations,
+        samples=args.samples,
+        initial_conditions=args.initial_conditions,
+        seed=args.seed,
+    )
+    doc = run_rl(config, encoder_dir=args.encoder, video=args.video, progress=not args.quiet)
+    d = doc["final_distance_cm"]
+    print(
+        f"rl {args.env} {args.state}: final distance {d['mean']:.2f} +- {d['std']:.2f} cm over "
+        f"{config.test_rollouts} test rollouts x {config.initial_conditions} conditions, "
+        f"{doc['trials_per_condition']} trials per condition -> {args.out}"
+    )
+    if args.json:
+        atomic_write_json(args.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
     return 0
 
 
@@ -233,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="train whole demos with the state carried across units and the constraint at each boundary",
     )
+    tp.add_argument(
+        "--chain-units",
+        type=int,
+        default=0,
+        help="with --chain: windows of this many consecutive units instead of whole demos (implies --chain)",
+    )
+    tp.add_argument("--batch-size", type=int, default=64)
     tp.add_argument("--lambda", dest="lam", type=float, default=1.0, help="weight of the attractor constraint")
     tp.add_argument("--hidden", type=int, default=64)
     tp.add_argument("--epochs", type=int, default=300)
@@ -253,6 +287,20 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--data", required=True)
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_analyze)
+
+    rl = sub.add_parser("rl", help="trajectory-centric RL (linear-Gaussian controllers, GMM-prior dynamics, LQR)")
+    rl.add_argument("--env", choices=("Pusher-v5", "Reacher-v5"), default="Pusher-v5")
+    rl.add_argument("--state", choices=("oracle", "vision", "blind"), default="oracle")
+    rl.add_argument("--encoder", default=None, help="encoder folder for --state vision (else the pipeline trains one)")
+    rl.add_argument("--out", required=True, help="run folder")
+    rl.add_argument("--iterations", type=int, default=10)
+    rl.add_argument("--samples", type=int, default=5, help="rollouts per condition and iteration")
+    rl.add_argument("--initial-conditions", type=int, default=4)
+    rl.add_argument("--seed", type=int, default=0)
+    rl.add_argument("--json", default=None, help="write final distance, trials and cost curve here")
+    rl.add_argument("--video", default=None, help="video of the final controllers (.mp4 or .gif)")
+    rl.add_argument("--quiet", action="store_true", help="no progress bar")
+    rl.set_defaults(func=cmd_rl)
 
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
     d.add_argument("--out", default="runs/demo")

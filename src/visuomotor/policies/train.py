@@ -41,11 +41,14 @@ class PolicyTrainConfig:
     constraint: str = "multi"
     whole_episodes: bool = False
     chain: bool = False
+    chain_units: int = 0
+    drop_holds: bool = True
     lam: float = 1.0
     hidden: int = 64
     epochs: int = 300
     batch_size: int = 64
     lr: float = 3e-3
+    lr_schedule: str = "cosine"
     seed: int = 0
     val_share: float = 0.1
     blend_joints: float = 0.0
@@ -56,6 +59,8 @@ class PolicyTrainConfig:
             raise ValueError(
                 f"PolicyTrainConfig.constraint must be one of {list(CONSTRAINTS)}, got {self.constraint!r}"
             )
+        if self.chain_units < 0:
+            raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
             raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)
@@ -152,59 +157,70 @@ def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], 
                     "features": demo_features(encoder, ep.images),
                     "joints": torch.from_numpy(ep.joints),
                     "units": ep.units,
+                    "actions": ep.actions,
                     "index": i,
                 }
             )
         return demos, ds.task_graph
 
 
-def arrival_boundaries(units: list, actions: np.ndarray) -> list:
-    """Move each boundary between two units back to the step the first unit *arrives* at its attractor.
+def drop_holds(demo: dict[str, Any], actions: np.ndarray) -> dict[str, Any]:
+    """Remove the steps where the demonstrator holds still (a repeated command) and re-index its units.
 
-    Demonstrations end a unit with a few steps of holding still in the attractor posture. Trained as the
-    end of the unit, those steps teach the network that "near the attractor, arm at rest" means "stay",
-    and closed loop it never leaves the attractor; trained as the start of the next unit, they teach it
-    to wait briefly and go on. **(design choice; docs/policy.md gives the figures.)** A hold is a repeated
-    command (``actions[t] == actions[t - 1]``).
+    The expert ends every unit with 2-4 steps of holding the attractor posture. Kept in training, those
+    steps teach "near the attractor with the arm at rest, stay", and closed loop the network's state
+    settles into the attractor as a fixed point and the next unit never starts (docs/policy.md, v4).
+    Without them every training step moves, and a unit flows straight into the next.
+    **(design choice; docs/policy.md gives the figures.)**
     """
     from visuomotor.envs.task_graph import UnitSegment
 
-    out = [units[0]]
-    for nxt in units[1:]:
-        prev = out[-1]
-        end = prev.t_end
-        while end - 1 > prev.t_start + 1 and np.array_equal(actions[end - 1], actions[end - 2]):
-            end -= 1
-        out[-1] = UnitSegment(prev.name, prev.from_state, prev.to_state, prev.t_start, end)
-        out.append(UnitSegment(nxt.name, nxt.from_state, nxt.to_state, end, nxt.t_end))
-    return out
+    keep = np.ones(len(actions), dtype=bool)
+    keep[1:] = ~np.all(actions[1:] == actions[:-1], axis=1)
+    new_index = np.concatenate([[0], np.cumsum(keep)])  # row t -> count of kept rows before t
+
+    def remap(t: int) -> int:
+        return int(new_index[min(t, len(keep))])
+
+    units = [UnitSegment(u.name, u.from_state, u.to_state, remap(u.t_start), remap(u.t_end)) for u in demo["units"]]
+    rows = torch.from_numpy(np.nonzero(keep)[0])
+    return {**demo, "features": demo["features"][rows], "joints": demo["joints"][rows], "units": units}
 
 
-def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False) -> Sequences:
-    """Unit sequences (default), whole demos (``whole``), or whole demos with every unit boundary marked
-    (``chain``: the state is carried across units and the constraint applies at each boundary)."""
+def build_sequences(
+    demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False, chain_units: int = 0
+) -> Sequences:
+    """Unit sequences (default), whole demos (``whole``), or chained units (``chain``: the state is carried
+    across units and the constraint applies at each boundary). With ``chain_units = K > 0`` a chained
+    sequence is a window of K consecutive units starting at every unit (starting from ``H0`` of the first
+    unit's start state); with 0 it is the whole demo."""
     rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
     bounds: list[list[tuple[int, int]]] = []
     for d in demos:
         x = torch.cat([d["features"], model.normalise_joints(d["joints"])], dim=1)
         n = len(x)
-        spans = (
-            [(0, n - 1, d["units"][0].from_state, d["units"][-1].to_state, "episode")]
-            if whole or chain
-            else [(u.t_start, min(u.t_end, n - 1), u.from_state, u.to_state, u.name) for u in d["units"]]
-        )
+        units = d["units"]
         if chain:
-            # The state after input row b - 1 is H at the unit's end (row b, its arrival posture).
-            bounds.append([(min(u.t_end, n - 1) - 1, model.state_index(u.to_state)) for u in d["units"]])
-        for a, b, s0, s1, name in spans:
+            k = chain_units or len(units)
+            windows = [units[i : i + k] for i in (range(len(units) - k + 1) if k < len(units) else [0])]
+        elif whole:
+            windows = [units]
+        else:
+            windows = [[u] for u in units]
+        for w in windows:
+            a, b = w[0].t_start, min(w[-1].t_end, n - 1)
             if b - a < 1:
                 continue
+            name = w[0].name if len(w) == 1 and not whole else "episode" if len(w) == len(units) else "chain"
             rows.append(x[a : b + 1])
             lengths.append(b - a)
-            start.append(model.state_index(s0))
-            end.append(model.state_index(s1))
+            start.append(model.state_index(w[0].from_state))
+            end.append(model.state_index(w[-1].to_state))
             names.append(name)
             demo_ids.append(d["index"])
+            if chain:
+                # The state after input row t_end - 1 is H at the unit's end (row t_end, its arrival posture).
+                bounds.append([(min(u.t_end, n - 1) - 1 - a, model.state_index(u.to_state)) for u in w])
     t = max(lengths)
     x = torch.zeros(len(rows), t + 1, rows[0].shape[1])
     for i, r in enumerate(rows):
@@ -255,6 +271,8 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
     demos, graph = load_demos(config.data, encoder)
+    if config.drop_holds:
+        demos = [drop_holds(d, d["actions"]) for d in demos]
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(
@@ -271,14 +289,15 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     joints = torch.cat([demos[i]["joints"] for i in train_ids])
     model.joint_min.copy_(joints.min(0).values)
     model.joint_max.copy_(joints.max(0).values)
-    train = build_sequences([demos[i] for i in train_ids], model, config.whole_episodes, config.chain)
-    val = build_sequences([demos[i] for i in val_ids], model, config.whole_episodes, config.chain) if val_ids else train
+    seq_args = (model, config.whole_episodes, config.chain, config.chain_units)
+    train = build_sequences([demos[i] for i in train_ids], *seq_args)
+    val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
     result = fit(
         model,
         lambda e: SequenceBatches(train, config.batch_size, config.seed, e, mcfg.start_noise, 2 * mcfg.hidden),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
-        TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
+        TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule),
         out,
         resume=resume,
         progress=progress,

@@ -39,6 +39,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float = 1.0
     seed: int = 0
+    #: ``"constant"`` or ``"cosine"`` (per epoch, from ``lr`` down to ``lr_final * lr`` at the last epoch).
+    lr_schedule: str = "constant"
+    lr_final: float = 0.02
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -47,6 +50,15 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.lr must be positive, got {self.lr}")
         if self.grad_clip <= 0:
             raise ValueError(f"TrainConfig.grad_clip must be positive, got {self.grad_clip}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"TrainConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+
+    def lr_at(self, epoch: int) -> float:
+        """Learning rate of ``epoch`` (1-based); a pure function of the epoch, so resume needs no state."""
+        if self.lr_schedule == "constant" or self.epochs == 1:
+            return self.lr
+        frac = (epoch - 1) / (self.epochs - 1)
+        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 class NonFiniteLossError(RuntimeError):
@@ -118,6 +130,8 @@ def fit(
         for epoch in range(start_epoch, config.epochs + 1):
             t0 = time.perf_counter()
             model.train()
+            for group in opt.param_groups:
+                group["lr"] = config.lr_at(epoch)
             rows = []
             for step, batch in enumerate(train_batches(epoch)):
                 loss, metrics = model.loss(batch)

@@ -1,0 +1,161 @@
+"""Linear-Gaussian dynamics fitted per time step with a GMM prior (Finn et al. 2016, sec. IV-A;
+METHODS B2; the prior of Levine et al.'s guided policy search).
+
+Per time step t the samples' tuples ``z = [x_t, u_t, x_{t+1}]`` give an empirical mean and covariance;
+a normal-inverse-Wishart prior ``(mu0, Phi, m, n0)`` read off a Gaussian mixture over *all* tuples seen
+so far regularises them (the conjugate update)::
+
+    Sigma = (Phi + N S + N m / (N + m) (mu - mu0)(mu - mu0)^T) / (N + n0)
+
+and conditioning ``Sigma`` on ``[x_t, u_t]`` gives ``F_t``, ``f_t`` and the noise covariance. With many
+samples the data dominate; with few, the prior (what the robot did elsewhere in state space) fills in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import logsumexp
+
+from visuomotor.rl.controller import LinearDynamics
+
+
+@dataclass
+class GMM:
+    """A full-covariance Gaussian mixture fitted by EM, warm-started from its previous fit."""
+
+    max_clusters: int = 20
+    min_points_per_cluster: int = 40
+    iterations: int = 100
+    tol: float = 1e-5
+    reg: float = 1e-6
+    mu: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+    logw: np.ndarray | None = None
+    log_likelihood: list[float] = field(default_factory=list)
+
+    def _log_gauss(self, X: np.ndarray) -> np.ndarray:
+        """``log N(X_i | mu_k, sigma_k)`` -> ``[N, K]``."""
+        assert self.mu is not None and self.sigma is not None
+        L = np.linalg.cholesky(self.sigma)
+        diff = X[None] - self.mu[:, None]  # [K, N, D]
+        sol = np.linalg.solve(L, np.swapaxes(diff, 1, 2))  # [K, D, N]
+        maha = (sol**2).sum(1)  # [K, N]
+        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(1)
+        d = X.shape[1]
+        return (-0.5 * (maha + logdet[:, None] + d * np.log(2 * np.pi))).T
+
+    def fit(self, X: np.ndarray, rng: np.random.Generator) -> GMM:
+        """EM on ``X [N, D]``. Starts from the previous clusters when their number still fits the data
+        (warm start), else from a random assignment."""
+        n, d = X.shape
+        k = int(max(1, min(self.max_clusters, n // self.min_points_per_cluster)))
+        scale = np.diag(np.cov(X, rowvar=False)).mean() if n > 1 else 1.0
+        reg = self.reg * max(scale, 1e-12) * np.eye(d)
+        if self.mu is None or len(self.mu) != k or self.mu.shape[1] != d:
+            resp = np.zeros((n, k))
+            resp[np.arange(n), rng.integers(0, k, n)] = 1.0
+        else:
+            logp = self._log_gauss(X) + self.logw[None]
+            resp = np.exp(logp - logsumexp(logp, axis=1, keepdims=True))
+        self.log_likelihood = []
+        prev = -np.inf
+        for _ in range(self.iterations):
+            # M step
+            nk = resp.sum(0) + 1e-10
+            self.logw = np.log(nk / n)
+            self.mu = (resp.T @ X) / nk[:, None]
+            diff = X[None] - self.mu[:, None]
+            self.sigma = np.einsum("nk,kni,knj->kij", resp, diff, diff) / nk[:, None, None] + reg
+            self.sigma = 0.5 * (self.sigma + np.swapaxes(self.sigma, 1, 2))
+            # E step
+            logp = self._log_gauss(X) + self.logw[None]
+            norm = logsumexp(logp, axis=1, keepdims=True)
+            ll = float(norm.sum())
+            self.log_likelihood.append(ll)
+            resp = np.exp(logp - norm)
+            if abs(ll - prev) <= self.tol * max(abs(ll), 1.0):
+                break
+            prev = ll
+        return self
+
+    def moments(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance of the mixture re-weighted by the points ``X``: the cluster weights are
+        the average posterior responsibility of ``X`` (the clusters those tuples belong to)."""
+        assert self.mu is not None and self.sigma is not None
+        logp = self._log_gauss(X) + self.logw[None]
+        logr = logp - logsumexp(logp, axis=1, keepdims=True)
+        w = np.exp(logsumexp(logr, axis=0) - np.log(len(X)))
+        w = w / w.sum()
+        mu0 = w @ self.mu
+        diff = self.mu - mu0
+        phi = np.einsum("k,kij->ij", w, self.sigma) + np.einsum("k,ki,kj->ij", w, diff, diff)
+        return mu0, phi
+
+
+@dataclass
+class DynamicsPrior:
+    """The GMM prior over ``[x, u, x']`` tuples of the last ``max_samples`` trajectories.
+
+    ``strength`` is the prior's weight in pseudo-samples (``m = n0 = strength``, ``Phi = strength *
+    Sigma_prior``): 1 means the prior counts like one extra trajectory at each time step.
+    """
+
+    max_samples: int = 20
+    strength: float = 1.0
+    gmm: GMM = field(default_factory=GMM)
+    X: np.ndarray | None = None
+    U: np.ndarray | None = None
+
+    def update(self, X: np.ndarray, U: np.ndarray, rng: np.random.Generator) -> None:
+        """Add trajectories ``X [N, T, dx]``, ``U [N, T, du]`` and refit the mixture (warm start)."""
+        self.X = X if self.X is None else np.concatenate([self.X, X])[-self.max_samples :]
+        self.U = U if self.U is None else np.concatenate([self.U, U])[-self.max_samples :]
+        self.gmm.fit(tuples(self.X, self.U), rng)
+
+    def evaluate(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """NIW parameters ``(mu0, Phi, m, n0)`` for the tuples ``pts [N, D]`` of one time step."""
+        mu0, phi = self.gmm.moments(pts)
+        return mu0, self.strength * phi, self.strength, self.strength
+
+
+def tuples(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """``[x_t, u_t, x_{t+1}]`` rows of every sample and step: ``[N * (T - 1), 2 dx + du]``."""
+    n, t, _ = X.shape
+    return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2).reshape(n * (t - 1), -1)
+
+
+def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = None, reg: float = 1e-6) -> LinearDynamics:
+    """Per-time-step linear-Gaussian dynamics from samples ``X [N, T, dx]``, ``U [N, T, du]``.
+
+    With ``prior`` the NIW posterior covariance (module docstring) replaces the empirical one; ``reg`` is
+    added to the ``[x, u]`` block before conditioning. Vectorised over time.
+    """
+    n, T, dx = X.shape
+    du = U.shape[2]
+    nxu = dx + du
+    Z = np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2)  # [N, T-1, D]
+    mu = Z.mean(0)  # [T-1, D]
+    diff = Z - mu[None]
+    emp = np.einsum("nti,ntj->tij", diff, diff) / n
+    if prior is not None:
+        sig = np.empty_like(emp)
+        for t in range(T - 1):
+            mu0, phi, m, n0 = prior.evaluate(Z[:, t])
+            d0 = mu[t] - mu0
+            sig[t] = (phi + n * emp[t] + (n * m) / (n + m) * np.outer(d0, d0)) / (n + n0)
+    else:
+        sig = emp
+    sig = 0.5 * (sig + np.swapaxes(sig, 1, 2))
+    sig[:, :nxu, :nxu] += reg * np.eye(nxu)
+    s_in = sig[:, :nxu, :nxu]
+    s_cross = sig[:, :nxu, nxu:]
+    F = np.swapaxes(np.linalg.solve(s_in, s_cross), 1, 2)  # [T-1, dx, nxu]
+    f = mu[:, nxu:] - np.einsum("tij,tj->ti", F, mu[:, :nxu])
+    cov = sig[:, nxu:, nxu:] - np.einsum("tij,tjk,tlk->til", F, s_in, F)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    x0 = X[:, 0]
+    x0_mu = x0.mean(0)
+    x0_cov = np.cov(x0, rowvar=False, bias=True).reshape(dx, dx) + 1e-6 * np.eye(dx) if n > 1 else 1e-6 * np.eye(dx)
+    return LinearDynamics(F, f, cov, x0_mu, x0_cov)

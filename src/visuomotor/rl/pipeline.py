@@ -1,0 +1,216 @@
+"""The spatial-autoencoder RL pipeline (Finn et al. 2016, sec. V; METHODS B2 steps 1-4).
+
+``OUT/oracle/`` (1) controllers without vision (object position given) -> ``OUT/images.h5`` (2) their
+rollouts with camera images, stored as episodes -> ``OUT/encoder/`` (3) the encoder trained on them with
+``train-encoder``'s code, unchanged -> ``OUT/vision/`` (4) controllers with the feature points in their
+state and cost, started from the stage-1 controllers. A stage whose output exists is not rerun, so a stage
+can be redone alone by deleting its output. Trials per condition count every rollout of every stage
+(image collection included).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from visuomotor.rl.controller import LinearGaussianController
+from visuomotor.rl.run import (
+    RLConfig,
+    load_controllers,
+    push_tip_target,
+    rollout,
+    train_stage,
+)
+from visuomotor.rl.state import StateBuilder
+from visuomotor.rl.tasks import GymTask
+from visuomotor.training.checkpoint import atomic_write_json
+
+JSON_KEYS = ("final_distance_cm", "trials_per_condition", "cost_per_iteration")
+
+
+def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
+    out = Path(config.out) / name
+    if (out / "results.json").is_file() and (out / "controllers.safetensors").is_file():
+        import json
+
+        return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers.safetensors")
+    doc = train_stage(replace(config, out=str(out)), task, builder, **kw)
+    return doc, load_controllers(out / "controllers.safetensors")
+
+
+def collect_images(
+    config: RLConfig,
+    task: GymTask,
+    builder: StateBuilder,
+    controllers: list[LinearGaussianController],
+    path: Path,
+    per_condition: int,
+) -> None:
+    """Stage 2: rollouts of ``controllers`` (with their exploration noise) with camera images, as episodes."""
+    from visuomotor.data.episodes import Episode, EpisodeWriter
+
+    if path.is_file():
+        return
+    rng = np.random.default_rng([config.seed, 3])
+    tmp = path.with_name(path.name + ".partial")
+    writer = EpisodeWriter(
+        tmp, config.env, {"render_mode": "rgb_array", "width": 64, "height": 64}, 1 / task.dt, overwrite=True
+    )
+    n = task.spec.arm_joints
+    for c, ctrl in enumerate(controllers):
+        for _ in range(per_condition):
+            r = rollout(task, builder, ctrl, c, rng, config.perturbation, images=True)
+            states = np.concatenate([r.object_xy, r.tip], axis=1)
+            writer.append(
+                Episode(
+                    images=r.images,
+                    joints=r.X[:, :n].astype(np.float32),
+                    actions=r.U.astype(np.float32),
+                    states=states,
+                    seed=0,
+                    reset_options={"condition": c, "offset": r.offset.tolist()},
+                )
+            )
+    tmp.replace(path)
+
+
+def goal_features(task: GymTask, builder: StateBuilder, condition: int) -> np.ndarray:
+    """Feature-point targets: the encoder's features of an image of the goal configuration (object at
+    the goal, the tip where a push ends; Reacher: the tip on the target)."""
+    n = task.spec.arm_joints
+    task.reset(condition, np.zeros(2), seed=0)
+    if task.spec.goal_xy is not None:
+        goal = np.asarray(task.spec.goal_xy)
+        off = goal - np.asarray(task.spec.conditions[condition])
+        tip = push_tip_target(task, condition, off)
+        direction = np.append(goal - np.asarray(task.spec.conditions[condition]), 0.0)
+        q = task.joint_target(tip, forward=direction)
+        task.reset(condition, off, seed=0)
+    else:
+        target = np.asarray(task.spec.conditions[condition])
+        q = task.joint_target(np.append(target, 0.0))
+    qpos = task.data.qpos.copy()
+    qpos[:n] = q
+    task.base.set_state(qpos, np.zeros_like(task.data.qvel))
+    return builder.features(task.render())
+
+
+def vision_init(
+    oracle: LinearGaussianController, oracle_layout: dict[str, slice], vision: StateBuilder, object_mean: np.ndarray
+) -> LinearGaussianController:
+    """Start stage 4 from the stage-1 controller: the same gains on joints and tip, none on the feature
+    points, and the object feedback folded into the bias at the object's mean trajectory."""
+    T, du, _ = oracle.K.shape
+    K = np.zeros((T, du, vision.dim))
+    for name in ("joints", "joint_velocities", "tip", "tip_velocity"):
+        K[:, :, vision.layout[name]] = oracle.K[:, :, oracle_layout[name]]
+    obj = oracle_layout["object"]
+    k = oracle.k + np.einsum("tuk,tk->tu", oracle.K[:, :, obj], object_mean)
+    return LinearGaussianController(K, k, oracle.cov)
+
+
+def run_rl(
+    config: RLConfig,
+    encoder_dir: str | None = None,
+    encoder_kind: str = "spatial",
+    smoothness: bool = True,
+    image_rollouts: int = 10,
+    encoder_epochs: int = 10,
+    video: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4)."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    task = GymTask(config.env, render=config.state == "vision" or video is not None)
+    try:
+        if config.state != "vision":
+            builder = StateBuilder(task, config.state)
+            doc = train_stage(config, task, builder, progress=progress)
+            controllers = load_controllers(out / "controllers.safetensors")
+        else:
+            oracle_builder = StateBuilder(task, "oracle")
+            oracle_doc, oracle_ctrl = _stage(config, task, oracle_builder, "oracle", progress=progress)
+            images = out / "images.h5"
+            collect_images(config, task, oracle_builder, oracle_ctrl, images, image_rollouts)
+            enc_dir = Path(encoder_dir) if encoder_dir else out / "encoder"
+            if encoder_dir is None and not (enc_dir / "model.safetensors").is_file():
+                from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+
+                train_encoder(
+                    EncoderTrainConfig(
+                        data=str(images),
+                        out=str(enc_dir),
+                        model=encoder_kind,
+                        smoothness=smoothness,
+                        epochs=encoder_epochs,
+                        seed=config.seed,
+                    ),
+                    progress=progress,
+                )
+            from visuomotor.encoders import load_encoder
+
+            builder = StateBuilder(task, "vision", load_encoder(enc_dir))
+            targets = [goal_features(task, builder, c) for c in range(task.n_conditions)]
+            rng = np.random.default_rng([config.seed, 4])
+            inits = []
+            for c, ctrl in enumerate(oracle_ctrl):
+                objs = np.stack(
+                    [
+                        rollout(task, oracle_builder, ctrl, c, rng, config.perturbation, noise=False).X[
+                            :, oracle_builder.layout["object"]
+                        ]
+                        for _ in range(1)
+                    ]
+                ).mean(0)
+                inits.append(vision_init(ctrl, oracle_builder.layout, builder, objs))
+            vision_doc, controllers = _stage(
+                config, task, builder, "vision", controllers=inits, feature_targets=targets, progress=progress
+            )
+            # Image collection used image_rollouts per condition; the object trajectory for the start one.
+            doc = dict(vision_doc)
+            doc["trials_per_condition"] = (
+                oracle_doc["trials_per_condition"] + image_rollouts + 1 + vision_doc["trials_per_condition"]
+            )
+            doc["stages"] = {
+                "oracle": {k: oracle_doc[k] for k in JSON_KEYS},
+                "image_rollouts_per_condition": image_rollouts,
+                "encoder": str(enc_dir),
+                "vision": {k: vision_doc[k] for k in JSON_KEYS},
+            }
+            doc["feature_targets"] = [t.tolist() for t in targets]
+            atomic_write_json(out / "results.json", doc)
+        atomic_write_json(
+            out / "run_config.json",
+            {"config": asdict(config), "encoder": encoder_dir, "encoder_kind": encoder_kind, "smoothness": smoothness},
+        )
+        if video is not None:
+            write_rollout_video(config, task, builder, controllers, video)
+    finally:
+        task.close()
+    return doc
+
+
+def write_rollout_video(
+    config: RLConfig, task: GymTask, builder: StateBuilder, controllers: list[LinearGaussianController], path: str
+) -> None:
+    """The final controller of every condition (noise-free), with the feature points drawn (vision)."""
+    from visuomotor.evaluation.video import write_video
+
+    rng = np.random.default_rng([config.seed, 5])
+    frames = []
+    for c, ctrl in enumerate(controllers):
+        r = rollout(task, builder, ctrl, c, rng, config.perturbation, noise=False, images=True)
+        for t, img in enumerate(r.images):
+            img = np.kron(img, np.ones((4, 4, 1), dtype=np.uint8))
+            if builder.kind == "vision":
+                pts = r.X[t, builder.layout["features"]].reshape(-1, 2)
+                for x, y in pts:  # features in [-1, 1] image coordinates
+                    px = int(np.clip((x + 1) / 2 * (img.shape[1] - 1), 2, img.shape[1] - 3))
+                    py = int(np.clip((y + 1) / 2 * (img.shape[0] - 1), 2, img.shape[0] - 3))
+                    img[py - 2 : py + 3, px - 2 : px + 3] = (255, 255, 0)
+            frames.append(img)
+    write_video(path, frames)

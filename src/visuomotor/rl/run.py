@@ -1,0 +1,358 @@
+"""``visuomotor rl``: the learner on a Gymnasium task with an oracle, vision or blind state (METHODS B2).
+
+Each stage trains one linear-Gaussian controller per initial condition and writes a folder with its
+``config.json``, ``controllers.safetensors`` (no pickle), ``results.json`` and plots. Every rollout
+(training and test) perturbs the object (Reacher: the target) uniformly within ``perturbation`` metres
+of its condition, so a controller must react to what its state shows.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from visuomotor.rl.controller import LinearGaussianController
+from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost
+from visuomotor.rl.learner import LearnerConfig, new_condition_state, update_condition
+from visuomotor.rl.state import StateBuilder
+from visuomotor.rl.tasks import STATES, GymTask, Rollout
+from visuomotor.training.checkpoint import atomic_write_json
+
+
+@dataclass
+class CostWeights:
+    """Weights of the cost terms (``0.5 l2 d^2 + 0.5 l1 log(alpha + d^2)`` each, distances in metres;
+    feature points in the encoder's [-1, 1] units)."""
+
+    tip_object: float = 1.0
+    object_goal: float = 10.0
+    tip_target: float = 1.0
+    features: float = 1.0
+    torque: float = 1e-2
+    l1: float = 1.0
+    alpha: float = 1e-4
+    final_weight: float = 5.0
+
+
+@dataclass
+class RLConfig:
+    env: str = "Pusher-v5"
+    state: str = "oracle"
+    out: str = "runs/rl"
+    iterations: int = 10
+    samples: int = 5
+    initial_conditions: int = 4
+    seed: int = 0
+    test_rollouts: int = 10
+    perturbation: float = 0.02
+    init_variance: float = 0.1
+    kp: float = 2.0
+    kd: float = 0.5
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    costs: CostWeights = field(default_factory=CostWeights)
+
+    def __post_init__(self) -> None:
+        if self.state not in STATES:
+            raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
+        if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
+            raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
+        if isinstance(self.learner, dict):
+            self.learner = LearnerConfig(**self.learner)
+        if isinstance(self.costs, dict):
+            self.costs = CostWeights(**self.costs)
+        self.learner.samples = self.samples
+        LearnerConfig(**asdict(self.learner))
+
+
+#: Per-environment defaults of the initial controller (``RLConfig.for_env``): PD gains on the joints
+#: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]).
+ENV_DEFAULTS: dict[str, dict[str, float]] = {
+    "Reacher-v5": {"kp": 2.0, "kd": 0.5, "init_variance": 1.0},
+    "Pusher-v5": {"kp": 4.0, "kd": 1.0, "init_variance": 0.3},
+}
+
+
+def config_for_env(env: str, **overrides: Any) -> RLConfig:
+    """An :class:`RLConfig` with the environment's defaults, then ``overrides`` (``None`` values skipped)."""
+    kw = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
+    return RLConfig(env=env, **kw)
+
+
+def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
+    """A point uniform in the disc of ``radius`` around 0."""
+    r = radius * np.sqrt(rng.uniform())
+    a = rng.uniform(0, 2 * np.pi)
+    return np.array([r * np.cos(a), r * np.sin(a)])
+
+
+def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: float = 0.0) -> np.ndarray:
+    """Where the tip stands to push an object at ``conditions[condition] + offset`` towards the goal:
+    ``0.08 - depth`` m behind it along the push direction (from the nominal object to the goal), at the
+    object's height."""
+    nominal = np.asarray(task.spec.conditions[condition], dtype=np.float64)
+    goal = task.goal_xy(condition, np.zeros(2))
+    direction = (goal - nominal) / max(np.linalg.norm(goal - nominal), 1e-9)
+    xy = nominal + offset - (0.08 - depth) * direction
+    return np.array([xy[0], xy[1], -0.275])
+
+
+def rollout(
+    task: GymTask,
+    builder: StateBuilder,
+    controller: LinearGaussianController,
+    condition: int,
+    rng: np.random.Generator,
+    perturbation: float,
+    noise: bool = True,
+    images: bool = False,
+) -> Rollout:
+    """Run one rollout of ``controller``; the object (target) perturbed within ``perturbation``."""
+    offset = disc_offset(rng, perturbation)
+    task.reset(condition, offset, seed=int(rng.integers(2**31)))
+    builder.reset()
+    T = controller.T
+    X = np.zeros((T, builder.dim))
+    U = np.zeros((T, controller.du))
+    obj = np.zeros((T, 2))
+    tip = np.zeros((T, task.spec.tip_dims))
+    frames = []
+    for t in range(T):
+        X[t] = builder()
+        obj[t] = task.object_xy() if task.spec.goal_xy is not None else task.tip()[:2]
+        tip[t] = task.tip()
+        if images:
+            frames.append(
+                builder.last_image if builder.last_image is not None and builder.kind == "vision" else task.render()
+            )
+        eps = rng.standard_normal(controller.du) if noise else None
+        U[t] = task.step(controller.act(t, X[t], eps))
+    return Rollout(
+        X, U, obj, tip, task.goal_xy(condition, offset), condition, offset, np.stack(frames) if images else None
+    )
+
+
+def make_cost(
+    task: GymTask,
+    builder: StateBuilder,
+    condition: int,
+    weights: CostWeights,
+    T: int,
+    feature_target: np.ndarray | None,
+) -> SumCost:
+    """The cost of one condition and state kind (sec. V of the paper; METHODS B2):
+
+    - oracle: tip to object + object to goal (Reacher: tip to target) + torque;
+    - vision: feature points to their goal-image values + tip to the push-end position + torque;
+    - blind: tip to the push-end position + torque.
+    """
+    w = weights
+    du = task.du
+    terms: list[Any] = [ActionCost(weight=w.torque, per_dim=np.ones(du))]
+    tip_xy = builder.select("tip")[:2]
+    dist = {"l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
+    pusher = task.spec.goal_xy is not None
+    if builder.kind == "oracle":
+        obj = builder.select("object")
+        if pusher:
+            terms.append(DistanceCost(tip_xy - obj, np.zeros(2), weight=w.tip_object, name="tip_object", **dist))
+            goal = np.asarray(task.spec.goal_xy)
+            terms.append(DistanceCost(obj, goal, weight=w.object_goal, name="object_goal", **dist))
+        else:
+            terms.append(DistanceCost(tip_xy - obj, np.zeros(2), weight=w.object_goal, name="tip_target", **dist))
+        return SumCost(terms)
+    # Vision and blind: the tip's target is where a push towards the goal ends (Reacher: the nominal target).
+    if pusher:
+        end = push_tip_target(
+            task, condition, np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
+        )
+        target = end[:2]
+    else:
+        target = np.asarray(task.spec.conditions[condition])
+    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", **dist))
+    if builder.kind == "vision":
+        if feature_target is None:
+            raise ValueError("the vision cost needs feature-point targets (from an image of the goal)")
+        terms.append(
+            DistanceCost(builder.select("features"), feature_target, weight=w.features, name="features", **dist)
+        )
+    return SumCost(terms)
+
+
+def initial_controller(
+    task: GymTask, builder: StateBuilder, condition: int, config: RLConfig
+) -> LinearGaussianController:
+    """PD control in joint space along inverse-kinematics waypoints of a tip path.
+
+    Pusher: the tip moves in straight lines to 15 cm behind the object (nominal position, on the line
+    to the goal; 30% of the horizon), to 8 cm behind it (40%), then along the push direction until the
+    object would reach the goal (90%), and holds — so the first rollouts touch the object and the fitted
+    dynamics see it move. Reacher: hold the start posture (the learner has to find the reach).
+    """
+    T = task.spec.horizon
+    n = task.spec.arm_joints
+    task.reset(condition, np.zeros(2), seed=0)
+    if task.spec.goal_xy is not None:
+        zero = np.zeros(2)
+        start = task.tip()
+        far = push_tip_target(task, condition, zero, depth=-0.07)
+        behind = push_tip_target(task, condition, zero)
+        goal_off = np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
+        end = push_tip_target(task, condition, goal_off)
+        keys = [(0, start), (int(0.3 * T), far), (int(0.4 * T), behind), (int(0.9 * T), end), (T - 1, end)]
+        path = np.zeros((T, 3))
+        for (t0, p0), (t1, p1) in itertools.pairwise(keys):
+            s = np.linspace(0.0, 1.0, t1 - t0 + 1)[:, None]
+            path[t0 : t1 + 1] = p0[None] + s * (p1 - p0)[None]
+        direction = np.append(end[:2] - behind[:2], 0.0)
+        q_target = np.zeros((T, n))
+        for t in range(T):  # each solve starts from the previous one: a smooth joint path
+            q_target[t] = task.joint_target(path[t], forward=direction)
+            task.data.qpos[:n] = q_target[t]
+        task.reset(condition, np.zeros(2), seed=0)
+    else:
+        q_target = np.zeros((T, n))
+    K = np.zeros((T, task.du, builder.dim))
+    jq, jv = builder.layout["joints"], builder.layout["joint_velocities"]
+    K[:, :, jq] = -config.kp * np.eye(n)
+    K[:, :, jv] = -config.kd * np.eye(n)
+    k = config.kp * q_target
+    cov = np.repeat(config.init_variance * np.eye(task.du)[None], T, axis=0)
+    return LinearGaussianController(K, k, cov)
+
+
+def save_controllers(path: Path, controllers: list[LinearGaussianController]) -> None:
+    from safetensors.numpy import save_file
+
+    tensors = {}
+    for i, c in enumerate(controllers):
+        tensors.update({f"c{i}.K": c.K, f"c{i}.k": c.k, f"c{i}.cov": c.cov})
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(path)
+
+
+def load_controllers(path: str | Path) -> list[LinearGaussianController]:
+    from safetensors.numpy import load_file
+
+    t = load_file(str(path))
+    n = len({k.split(".")[0] for k in t})
+    return [LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"]) for i in range(n)]
+
+
+def train_stage(
+    config: RLConfig,
+    task: GymTask,
+    builder: StateBuilder,
+    controllers: list[LinearGaussianController] | None = None,
+    feature_targets: list[np.ndarray] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the learner for ``config.iterations`` on every condition, then the test rollouts."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([config.seed, 1])
+    conds = list(range(min(config.initial_conditions, task.n_conditions)))
+    T = task.spec.horizon
+    states = [
+        new_condition_state(
+            controllers[c] if controllers else initial_controller(task, builder, c, config), config.learner
+        )
+        for c in conds
+    ]
+    costs = [
+        make_cost(task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c])
+        for c in conds
+    ]
+    trials = dict.fromkeys(conds, 0)
+    cost_curve: list[float] = []
+    distance_curve: list[float] = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(config.iterations), desc=f"rl {config.env} {config.state}", unit="it", disable=not progress)
+    for _ in bar:
+        it_costs, it_dist = [], []
+        for c, st, cost in zip(conds, states, costs, strict=True):
+            rolls = [rollout(task, builder, st.controller, c, rng, config.perturbation) for _ in range(config.samples)]
+            trials[c] += len(rolls)
+            X = np.stack([r.X for r in rolls])
+            U = np.stack([r.U for r in rolls])
+            update_condition(st, X, U, cost, config.learner, rng)
+            it_costs.append(st.history[-1]["cost"])
+            it_dist.append(float(np.mean([r.final_distance for r in rolls])))
+        cost_curve.append(float(np.mean(it_costs)))
+        distance_curve.append(float(np.mean(it_dist)))
+        bar.set_postfix(
+            cost=f"{cost_curve[-1]:.3g}",
+            dist_cm=f"{100 * distance_curve[-1]:.1f}",
+            kl_step=f"{np.mean([s.step_mult for s in states]):.2g}",
+        )
+    train_seconds = time.perf_counter() - t0
+    final = [s.controller for s in states]
+    test = evaluate(config, task, builder, final)
+    save_controllers(out / "controllers.safetensors", final)
+    doc = {
+        "final_distance_cm": {"mean": test["mean_cm"], "std": test["std_cm"]},
+        "trials_per_condition": int(max(trials.values())),
+        "cost_per_iteration": cost_curve,
+        "train_distance_cm_per_iteration": [100 * d for d in distance_curve],
+        "per_condition_cm": test["per_condition_cm"],
+        "test_rollouts_per_condition": config.test_rollouts,
+        "env": config.env,
+        "state": config.state,
+        "state_dim": builder.dim,
+        "seconds": train_seconds,
+        "history": [s.history for s in states],
+    }
+    atomic_write_json(out / "config.json", {"kind": "rl_stage", "config": asdict(config), "layout": _layout(builder)})
+    atomic_write_json(out / "results.json", doc)
+    _plots(out, doc)
+    return doc
+
+
+def evaluate(
+    config: RLConfig, task: GymTask, builder: StateBuilder, controllers: list[LinearGaussianController]
+) -> dict[str, Any]:
+    """Final distances of ``test_rollouts`` noise-free rollouts per condition (own seeded perturbations)."""
+    rng = np.random.default_rng([config.seed, 2])
+    per = []
+    for c, ctrl in enumerate(controllers):
+        d = [
+            rollout(task, builder, ctrl, c, rng, config.perturbation, noise=False).final_distance
+            for _ in range(config.test_rollouts)
+        ]
+        per.append([100 * v for v in d])
+    flat = np.array(per).reshape(-1)
+    return {"mean_cm": float(flat.mean()), "std_cm": float(flat.std()), "per_condition_cm": per}
+
+
+def _layout(builder: StateBuilder) -> dict[str, list[int]]:
+    return {k: [v.start, v.stop] for k, v in builder.layout.items()}
+
+
+def _plots(out: Path, doc: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    it = np.arange(1, len(doc["cost_per_iteration"]) + 1)
+    axes[0].plot(it, doc["cost_per_iteration"], marker="o")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("mean sample cost")
+    axes[1].plot(it, doc["train_distance_cm_per_iteration"], marker="o")
+    axes[1].set_xlabel("iteration")
+    axes[1].set_ylabel("final distance (cm)")
+    fig.suptitle(f"{doc['env']} {doc['state']}")
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=100)
+    plt.close(fig)
+
+
+__all__ = ["CostWeights", "RLConfig", "evaluate", "json", "load_controllers", "rollout", "train_stage"]

@@ -1,0 +1,76 @@
+"""State vectors of ``visuomotor rl`` (METHODS B2): what the learner sees at each step."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from visuomotor.encoders.keypoints import KalmanFilter
+from visuomotor.rl.tasks import STATES, GymTask
+
+
+class StateBuilder:
+    """Builds ``x_t`` for one state kind; :attr:`layout` names each part's slice.
+
+    ``vision`` encodes the rendered image with ``encoder`` and filters its features pairwise (x, y of a
+    point) with a constant-velocity Kalman filter: the state holds the filtered positions and velocities.
+    """
+
+    def __init__(self, task: GymTask, kind: str, encoder: Any | None = None) -> None:
+        if kind not in STATES:
+            raise ValueError(f"unknown state {kind!r}; choose one of {list(STATES)}")
+        if kind == "vision" and encoder is None:
+            raise ValueError("the vision state needs an encoder")
+        self.task, self.kind, self.encoder = task, kind, encoder
+        n, d = task.spec.arm_joints, task.spec.tip_dims
+        parts = [("joints", n), ("joint_velocities", n), ("tip", d), ("tip_velocity", d)]
+        if kind == "oracle":
+            parts += [("object", 2), ("object_velocity", 2)]
+        elif kind == "vision":
+            self.n_features = int(encoder.feature_dim)
+            if self.n_features % 2:
+                raise ValueError(f"vision features come in (x, y) pairs; the encoder gives {self.n_features}")
+            parts += [("features", self.n_features), ("feature_velocities", self.n_features)]
+            self.kalman = KalmanFilter(self.n_features // 2, task.dt)
+        self.layout: dict[str, slice] = {}
+        i = 0
+        for name, width in parts:
+            self.layout[name] = slice(i, i + width)
+            i += width
+        self.dim = i
+        self._prev_tip: np.ndarray | None = None
+        self.last_image: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev_tip = None
+        if self.kind == "vision":
+            self.kalman.reset()
+
+    @torch.no_grad()
+    def features(self, image: np.ndarray) -> np.ndarray:
+        chw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
+        return self.encoder.encode(chw)[0].numpy().astype(np.float64)
+
+    def __call__(self) -> np.ndarray:
+        """The state now (renders and encodes the camera image for ``vision``)."""
+        task = self.task
+        tip = task.tip()
+        tip_vel = np.zeros_like(tip) if self._prev_tip is None else (tip - self._prev_tip) / task.dt
+        self._prev_tip = tip
+        parts = [task.proprio(), tip, tip_vel]
+        if self.kind == "oracle":
+            parts += [task.object_xy(), task.object_velocity()]
+        elif self.kind == "vision":
+            self.last_image = task.render()
+            pos, vel = self.kalman.step(self.features(self.last_image).reshape(-1, 2))
+            parts += [pos.reshape(-1), vel.reshape(-1)]
+        return np.concatenate(parts)
+
+    def select(self, name: str) -> np.ndarray:
+        """Selection matrix ``[width, dim]`` of one part of the state."""
+        sl = self.layout[name]
+        A = np.zeros((sl.stop - sl.start, self.dim))
+        A[np.arange(sl.stop - sl.start), np.arange(sl.start, sl.stop)] = 1.0
+        return A

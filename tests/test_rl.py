@@ -1,0 +1,193 @@
+"""The trajectory-centric learner (METHODS B2): LQR, KL bound, dynamics with GMM prior, costs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from visuomotor.rl.controller import LinearDynamics, LinearGaussianController, controller_kl, trajectory_distribution
+from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost, quadratic_approximation
+from visuomotor.rl.dynamics import GMM, DynamicsPrior, fit_dynamics
+from visuomotor.rl.lqr import QuadraticCost, backward_pass, kl_constrained_update
+
+
+def _linear_system(T: int = 20, dx: int = 4, du: int = 2, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    A = np.eye(dx) + 0.1 * rng.standard_normal((dx, dx))
+    B = 0.5 * rng.standard_normal((dx, du))
+    F = np.repeat(np.hstack([A, B])[None], T - 1, axis=0)
+    f = np.repeat((0.05 * rng.standard_normal(dx))[None], T - 1, axis=0)
+    dyn = LinearDynamics(F, f, np.repeat(1e-4 * np.eye(dx)[None], T - 1, 0), rng.standard_normal(dx), 1e-3 * np.eye(dx))
+    Q, R = np.diag(rng.uniform(0.5, 2.0, dx)), np.diag(rng.uniform(0.1, 1.0, du))
+    Cm = np.zeros((T, dx + du, dx + du))
+    Cm[:, :dx, :dx], Cm[:, dx:, dx:] = Q, R
+    cost = QuadraticCost(Cm, np.zeros((T, dx + du)), np.zeros(T))
+    return dyn, cost, A, B, Q, R, f[0]
+
+
+def test_lqr_equals_riccati_solution():
+    T, dx, du = 20, 4, 2
+    dyn, cost, A, B, Q, R, c = _linear_system(T, dx, du)
+    ctrl = backward_pass(cost, dyn)
+    # Textbook finite-horizon discrete Riccati recursion with an affine term.
+    P, p = np.zeros((dx, dx)), np.zeros(dx)
+    for t in range(T - 1, -1, -1):
+        if t == T - 1:
+            Kt, kt = np.zeros((du, dx)), np.zeros(du)
+            P_new, p_new = Q, np.zeros(dx)
+        else:
+            S = R + B.T @ P @ B
+            Kt = -np.linalg.solve(S, B.T @ P @ A)
+            kt = -np.linalg.solve(S, B.T @ (P @ c + p))
+            Acl = A + B @ Kt
+            P_new = Q + Kt.T @ R @ Kt + Acl.T @ P @ Acl
+            p_new = Kt.T @ R @ kt + Acl.T @ (P @ (B @ kt + c) + p)
+        np.testing.assert_allclose(ctrl.K[t], Kt, atol=1e-8)
+        np.testing.assert_allclose(ctrl.k[t], kt, atol=1e-8)
+        P, p = P_new, p_new
+    # Stationary limit: a long horizon converges to the discrete algebraic Riccati equation.
+    dyn_l, cost_l, *_ = _linear_system(200, dx, du)
+    P_inf = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K_inf = -np.linalg.solve(R + B.T @ P_inf @ B, B.T @ P_inf @ A)
+    np.testing.assert_allclose(backward_pass(cost_l, dyn_l).K[0], K_inf, atol=1e-6)
+
+
+def _old_controller(T: int, dx: int, du: int, var: float = 1.0) -> LinearGaussianController:
+    return LinearGaussianController(np.zeros((T, du, dx)), np.zeros((T, du)), np.repeat(var * np.eye(du)[None], T, 0))
+
+
+@pytest.mark.parametrize("bound", [0.5, 5.0])
+def test_kl_bound_is_met_when_active(bound):
+    T, dx, du = 20, 4, 2
+    dyn, cost, *_ = _linear_system(T, dx, du)
+    old = _old_controller(T, dx, du)
+    unconstrained = backward_pass(cost, dyn)
+    mu, sig = trajectory_distribution(unconstrained, dyn)
+    assert controller_kl(unconstrained, old, mu, sig).sum() > bound  # the bound is active
+    res = kl_constrained_update(cost, dyn, old, bound)
+    assert 0.8 * bound <= res.kl <= 1.2 * bound
+    mu_n, sig_n = trajectory_distribution(res.controller, dyn)
+    mu_o, sig_o = trajectory_distribution(old, dyn)
+    assert cost.expected(mu_n, sig_n) < cost.expected(mu_o, sig_o)
+
+
+def test_non_positive_definite_quu_gives_positive_definite_update():
+    T, dx, du = 10, 3, 2
+    dyn, cost, *_ = _linear_system(T, dx, du)
+    cost.Cm[:, dx, dx] = -5.0  # Q_uu with a negative eigenvalue
+    old = _old_controller(T, dx, du)
+    res = kl_constrained_update(cost, dyn, old, 1.0)
+    assert np.all(np.linalg.eigvalsh(res.controller.cov) > 0)
+    assert np.isfinite(res.controller.K).all() and res.eta > 1.0
+
+
+def test_dynamics_fit_recovers_known_linear_dynamics_and_prior_pulls_with_few_samples():
+    rng = np.random.default_rng(0)
+    dx, du, T = 3, 2, 12
+    A = np.array([[1.0, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 0.95]])
+    B = np.array([[0.0, 0.1], [0.5, 0.0], [0.0, 0.3]])
+
+    def simulate(n, A, B):
+        X, U = np.zeros((n, T, dx)), rng.standard_normal((n, T, du))
+        X[:, 0] = rng.standard_normal((n, dx))
+        for t in range(T - 1):
+            X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T + 1e-3 * rng.standard_normal((n, dx))
+        return X, U
+
+    X, U = simulate(200, A, B)
+    dyn = fit_dynamics(X, U)
+    np.testing.assert_allclose(dyn.F[3], np.hstack([A, B]), atol=0.02)
+    # Few samples (fewer than dimensions): a prior fitted on plenty of data of the same system fills in.
+    prior = DynamicsPrior(strength=10.0, gmm=GMM(max_clusters=1))
+    prior.update(*simulate(50, A, B), rng)
+    Xf, Uf = simulate(3, A, B)
+    err_plain = np.abs(fit_dynamics(Xf, Uf).F - np.hstack([A, B])).mean()
+    err_prior = np.abs(fit_dynamics(Xf, Uf, prior).F - np.hstack([A, B])).mean()
+    assert err_prior < 0.5 * err_plain
+    # A strong prior from a *different* system pulls the estimate towards that system.
+    A2 = A + 0.3
+    strong = DynamicsPrior(strength=1e4, gmm=GMM(max_clusters=1))
+    strong.update(*simulate(50, A2, B), rng)
+    F_strong = fit_dynamics(Xf, Uf, strong).F
+    assert np.abs(F_strong[:, :, :dx] - A2).mean() < np.abs(F_strong[:, :, :dx] - A).mean()
+
+
+def test_gmm_separates_well_separated_clusters():
+    rng = np.random.default_rng(1)
+    centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    X = np.concatenate([c + 0.3 * rng.standard_normal((200, 2)) for c in centres])
+    gmm = GMM(max_clusters=3, min_points_per_cluster=10).fit(X, rng)
+    found = gmm.mu[np.argsort(gmm.mu[:, 0] + 2 * gmm.mu[:, 1])]
+    np.testing.assert_allclose(found, centres[[0, 1, 2]], atol=0.1)
+    np.testing.assert_allclose(np.exp(gmm.logw), 1 / 3, atol=0.01)
+    assert all(b >= a - 1e-6 for a, b in zip(gmm.log_likelihood, gmm.log_likelihood[1:], strict=False))
+
+
+def test_cost_derivatives_match_finite_differences():
+    rng = np.random.default_rng(2)
+    T, dx, du = 4, 5, 3
+    A = rng.standard_normal((2, dx))
+    cost = SumCost(
+        [
+            DistanceCost(A, np.array([0.1, -0.2]), weight=2.0, l2=1.0, l1=0.5, alpha=1e-2, final_weight=3.0),
+            ActionCost(weight=0.1),
+        ]
+    )
+    x, u = rng.standard_normal((T, dx)), rng.standard_normal((T, du))
+    d = cost(x, u)
+    eps = 1e-6
+    for i in range(dx):
+        e = np.zeros(dx)
+        e[i] = eps
+        num = (cost(x + e, u).l - cost(x - e, u).l) / (2 * eps)
+        np.testing.assert_allclose(d.lx[:, i], num, rtol=1e-5, atol=1e-7)
+        num2 = (cost(x + e, u).lx - cost(x - e, u).lx) / (2 * eps)
+        np.testing.assert_allclose(d.lxx[:, :, i], num2, rtol=1e-4, atol=1e-6)
+    for i in range(du):
+        e = np.zeros(du)
+        e[i] = eps
+        num = (cost(x, u + e).l - cost(x, u - e).l) / (2 * eps)
+        np.testing.assert_allclose(d.lu[:, i], num, rtol=1e-5, atol=1e-7)
+    # The absolute-form expansion reproduces the cost at the point it was taken.
+    quad = quadratic_approximation(cost, x[None], u[None])
+    z = np.concatenate([x, u], 1)
+    val = 0.5 * np.einsum("ti,tij,tj->t", z, quad.Cm, z) + (quad.cv * z).sum(1) + quad.cc
+    np.testing.assert_allclose(val, d.l, atol=1e-9)
+
+
+def test_reacher_oracle_reaches_target_and_is_reproducible(tmp_path):
+    from visuomotor.cli import main
+
+    out = tmp_path / "reacher"
+    args = ["rl", "--env", "Reacher-v5", "--state", "oracle", "--out", str(out), "--iterations", "10"]
+    assert main([*args, "--json", str(tmp_path / "r.json"), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert set(doc) >= {"final_distance_cm", "trials_per_condition", "cost_per_iteration"}
+    assert doc["final_distance_cm"]["mean"] <= 2.0
+    assert doc["trials_per_condition"] == 50 and len(doc["cost_per_iteration"]) == 10
+    assert doc["cost_per_iteration"][-1] < doc["cost_per_iteration"][0]
+    assert (out / "controllers.safetensors").is_file() and (out / "curves.png").is_file()
+
+
+def test_same_seed_same_controller(tmp_path):
+    from visuomotor.rl.run import config_for_env, load_controllers, train_stage
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
+
+    task = GymTask("Reacher-v5")
+    try:
+        ctrls = []
+        for name in ("a", "b"):
+            cfg = config_for_env(
+                "Reacher-v5", out=str(tmp_path / name), iterations=2, initial_conditions=1, test_rollouts=1
+            )
+            train_stage(cfg, task, StateBuilder(task, "oracle"), progress=False)
+            ctrls.append(load_controllers(tmp_path / name / "controllers.safetensors")[0])
+    finally:
+        task.close()
+    np.testing.assert_array_equal(ctrls[0].K, ctrls[1].K)
+    np.testing.assert_array_equal(ctrls[0].k, ctrls[1].k)
+    assert not np.allclose(ctrls[0].K[0], 0)  # the learner did change the initial controller
