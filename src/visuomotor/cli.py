@@ -130,6 +130,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         seed=args.seed,
         lr=args.lr,
         blend_joints=args.blend_joints,
+        input_noise=args.input_noise,
     )
     r = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
@@ -152,7 +153,18 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.pipeline == "spatial-rl":
+        from visuomotor.rl.demo import RLDemoConfig, run_rl_demo, table
+
+        out = args.out if args.out is not None else "runs/demo_rl"
+        results = run_rl_demo(RLDemoConfig(out=out, quick=args.quick, seed=args.seed))
+        print(table(results))
+        print(f"report: {Path(out) / 'report.md'}")
+        return 0
     from visuomotor.demo import DemoConfig, run_demo, success_table
+
+    if args.out is None:
+        args.out = "runs/demo"
 
     run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed))
     results = json.loads((Path(args.out) / "results.json").read_text())
@@ -278,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="training input blend for joints: 0 = closed loop (own predictions), 1 = measured",
     )
+    tp.add_argument(
+        "--input-noise", type=float, default=0.0, help="training: noise (std) on the joint inputs, normalised units"
+    )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=cmd_train_policy)
@@ -303,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     rl.set_defaults(func=cmd_rl)
 
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
-    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--out", default=None, help="run folder (default runs/demo, or runs/demo_rl for spatial-rl)")
+    d.add_argument("--pipeline", choices=("attractor", "spatial-rl"), default="attractor")
     d.add_argument("--quick", action="store_true", help="a small but real run (CI)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)

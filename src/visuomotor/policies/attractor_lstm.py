@@ -43,6 +43,9 @@ class AttractorLSTMConfig:
     init_scale: float = 0.5
     residual: bool = True
     start_noise: float = 0.03
+    #: Training only: Gaussian noise (std, normalised units) added to the joint part of every input step,
+    #: so the network learns to steer back from states near, but off, the demonstrations.
+    input_noise: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -151,6 +154,9 @@ class AttractorLSTM(nn.Module):
         pred = x[:, 0]
         for k in range(t):
             inp = x[:, 0] if k == 0 else self.blend * x[:, k] + (1.0 - self.blend) * pred
+            if self.training and self.config.input_noise > 0:
+                noise_j = self.config.input_noise * torch.randn_like(inp[:, self.config.feature_dim :])
+                inp = torch.cat([inp[:, : self.config.feature_dim], inp[:, self.config.feature_dim :] + noise_j], 1)
             pred, hc = self.step(inp, hc)
             preds.append(pred)
             states.append(torch.cat(hc, dim=1))

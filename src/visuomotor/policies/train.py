@@ -53,6 +53,7 @@ class PolicyTrainConfig:
     val_share: float = 0.1
     blend_joints: float = 0.0
     blend_features: float = 1.0
+    input_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.constraint not in CONSTRAINTS:
@@ -284,6 +285,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         lam=config.lam,
         blend_joints=config.blend_joints,
         blend_features=config.blend_features,
+        input_noise=config.input_noise,
     )
     model = AttractorLSTM(mcfg)
     joints = torch.cat([demos[i]["joints"] for i in train_ids])

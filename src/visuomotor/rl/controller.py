@@ -112,7 +112,7 @@ def controller_kl(
     mx, sx = mu[:, :dx], sigma[:, :dx, :dx]
     dmean = np.einsum("tux,tx->tu", dK, mx) + dk
     quad = np.einsum("tu,tuv,tv->t", dmean, old.inv_cov, dmean)
-    tr_sx = np.einsum("tuv,tvx,txy,tuy->t", old.inv_cov, dK, sx, dK)
+    tr_sx = ((old.inv_cov @ dK @ sx) * dK).sum((1, 2))
     tr_cov = np.einsum("tuv,tvu->t", old.inv_cov, new.cov)
     logdet_old = 2.0 * np.log(np.diagonal(old.chol, axis1=1, axis2=2)).sum(1)
     logdet_new = 2.0 * np.log(np.diagonal(new.chol, axis1=1, axis2=2)).sum(1)

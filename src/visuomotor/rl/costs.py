@@ -106,7 +106,7 @@ class DistanceCost:
             :, None, None
         ] * np.einsum("ti,tj->tij", wr, wr)
         out.lx = tw[:, None] * (g @ A)
-        out.lxx = tw[:, None, None] * np.einsum("ik,tij,jl->tkl", A, H, A)
+        out.lxx = tw[:, None, None] * (A.T[None] @ H @ A[None])
         return out
 
 

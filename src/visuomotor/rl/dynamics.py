@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 from scipy.special import logsumexp
 
 from visuomotor.rl.controller import LinearDynamics
@@ -27,8 +28,9 @@ class GMM:
 
     max_clusters: int = 20
     min_points_per_cluster: int = 40
-    iterations: int = 100
-    tol: float = 1e-5
+    iterations: int = 50
+    warm_iterations: int = 10
+    tol: float = 1e-4
     reg: float = 1e-6
     mu: np.ndarray | None = None
     sigma: np.ndarray | None = None
@@ -36,15 +38,18 @@ class GMM:
     log_likelihood: list[float] = field(default_factory=list)
 
     def _log_gauss(self, X: np.ndarray) -> np.ndarray:
-        """``log N(X_i | mu_k, sigma_k)`` -> ``[N, K]``."""
+        """``log N(X_i | mu_k, sigma_k)`` -> ``[N, K]`` (Cholesky factors cached per fit)."""
         assert self.mu is not None and self.sigma is not None
-        L = np.linalg.cholesky(self.sigma)
-        diff = X[None] - self.mu[:, None]  # [K, N, D]
-        sol = np.linalg.solve(L, np.swapaxes(diff, 1, 2))  # [K, D, N]
-        maha = (sol**2).sum(1)  # [K, N]
-        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(1)
+        if getattr(self, "_chol_of", None) is not self.sigma:
+            self._chol = np.linalg.cholesky(self.sigma)
+            self._logdet = 2.0 * np.log(np.diagonal(self._chol, axis1=1, axis2=2)).sum(1)
+            self._chol_of = self.sigma
         d = X.shape[1]
-        return (-0.5 * (maha + logdet[:, None] + d * np.log(2 * np.pi))).T
+        out = np.empty((len(X), len(self.mu)))
+        for k in range(len(self.mu)):
+            sol = scipy.linalg.solve_triangular(self._chol[k], (X - self.mu[k]).T, lower=True, check_finite=False)
+            out[:, k] = -0.5 * ((sol**2).sum(0) + self._logdet[k] + d * np.log(2 * np.pi))
+        return out
 
     def fit(self, X: np.ndarray, rng: np.random.Generator) -> GMM:
         """EM on ``X [N, D]``. Starts from the previous clusters when their number still fits the data
@@ -61,13 +66,15 @@ class GMM:
             resp = np.exp(logp - logsumexp(logp, axis=1, keepdims=True))
         self.log_likelihood = []
         prev = -np.inf
-        for _ in range(self.iterations):
+        warm = self.mu is not None and len(self.mu) == k and self.mu.shape[1] == d
+        for _ in range(self.warm_iterations if warm else self.iterations):
             # M step
             nk = resp.sum(0) + 1e-10
             self.logw = np.log(nk / n)
             self.mu = (resp.T @ X) / nk[:, None]
-            diff = X[None] - self.mu[:, None]
-            self.sigma = np.einsum("nk,kni,knj->kij", resp, diff, diff) / nk[:, None, None] + reg
+            diff = X[None] - self.mu[:, None]  # [K, N, D]
+            weighted = diff * resp.T[:, :, None]
+            self.sigma = np.matmul(np.swapaxes(weighted, 1, 2), diff) / nk[:, None, None] + reg
             self.sigma = 0.5 * (self.sigma + np.swapaxes(self.sigma, 1, 2))
             # E step
             logp = self._log_gauss(X) + self.logw[None]
@@ -83,15 +90,21 @@ class GMM:
     def moments(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of the mixture re-weighted by the points ``X``: the cluster weights are
         the average posterior responsibility of ``X`` (the clusters those tuples belong to)."""
+        mu0, phi = self.moments_by_group(X[None])
+        return mu0[0], phi[0]
+
+    def moments_by_group(self, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`moments` for many groups of points at once: ``groups [G, n, D]`` -> ``[G, D]``, ``[G, D, D]``."""
         assert self.mu is not None and self.sigma is not None
-        logp = self._log_gauss(X) + self.logw[None]
-        logr = logp - logsumexp(logp, axis=1, keepdims=True)
-        w = np.exp(logsumexp(logr, axis=0) - np.log(len(X)))
-        w = w / w.sum()
-        mu0 = w @ self.mu
-        diff = self.mu - mu0
-        phi = np.einsum("k,kij->ij", w, self.sigma) + np.einsum("k,ki,kj->ij", w, diff, diff)
-        return mu0, phi
+        g, n, d = groups.shape
+        logp = self._log_gauss(groups.reshape(g * n, d)) + self.logw[None]
+        logr = (logp - logsumexp(logp, axis=1, keepdims=True)).reshape(g, n, -1)
+        w = np.exp(logsumexp(logr, axis=1) - np.log(n))  # [G, K]
+        w = w / w.sum(1, keepdims=True)
+        mu0 = w @ self.mu  # [G, D]
+        within = np.einsum("gk,kij->gij", w, self.sigma, optimize=True)
+        second = np.einsum("gk,ki,kj->gij", w, self.mu, self.mu, optimize=True)
+        return mu0, within + second - np.einsum("gi,gj->gij", mu0, mu0)
 
 
 @dataclass
@@ -119,6 +132,11 @@ class DynamicsPrior:
         mu0, phi = self.gmm.moments(pts)
         return mu0, self.strength * phi, self.strength, self.strength
 
+    def evaluate_steps(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """:meth:`evaluate` for every time step of ``Z [N, T, D]`` at once -> ``[T, D]``, ``[T, D, D]``."""
+        mu0, phi = self.gmm.moments_by_group(np.swapaxes(Z, 0, 1))
+        return mu0, self.strength * phi, self.strength, self.strength
+
 
 def tuples(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     """``[x_t, u_t, x_{t+1}]`` rows of every sample and step: ``[N * (T - 1), 2 dx + du]``."""
@@ -132,19 +150,17 @@ def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = Non
     With ``prior`` the NIW posterior covariance (module docstring) replaces the empirical one; ``reg`` is
     added to the ``[x, u]`` block before conditioning. Vectorised over time.
     """
-    n, T, dx = X.shape
+    n, _, dx = X.shape
     du = U.shape[2]
     nxu = dx + du
     Z = np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2)  # [N, T-1, D]
     mu = Z.mean(0)  # [T-1, D]
     diff = Z - mu[None]
-    emp = np.einsum("nti,ntj->tij", diff, diff) / n
+    emp = np.einsum("nti,ntj->tij", diff, diff, optimize=True) / n
     if prior is not None:
-        sig = np.empty_like(emp)
-        for t in range(T - 1):
-            mu0, phi, m, n0 = prior.evaluate(Z[:, t])
-            d0 = mu[t] - mu0
-            sig[t] = (phi + n * emp[t] + (n * m) / (n + m) * np.outer(d0, d0)) / (n + n0)
+        mu0, phi, m, n0 = prior.evaluate_steps(Z)
+        d0 = mu - mu0
+        sig = (phi + n * emp + (n * m) / (n + m) * np.einsum("ti,tj->tij", d0, d0)) / (n + n0)
     else:
         sig = emp
     sig = 0.5 * (sig + np.swapaxes(sig, 1, 2))
@@ -153,7 +169,7 @@ def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = Non
     s_cross = sig[:, :nxu, nxu:]
     F = np.swapaxes(np.linalg.solve(s_in, s_cross), 1, 2)  # [T-1, dx, nxu]
     f = mu[:, nxu:] - np.einsum("tij,tj->ti", F, mu[:, :nxu])
-    cov = sig[:, nxu:, nxu:] - np.einsum("tij,tjk,tlk->til", F, s_in, F)
+    cov = sig[:, nxu:, nxu:] - F @ s_in @ np.swapaxes(F, 1, 2)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     x0 = X[:, 0]
     x0_mu = x0.mean(0)

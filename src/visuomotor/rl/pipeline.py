@@ -37,7 +37,7 @@ def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **
         import json
 
         return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers.safetensors")
-    doc = train_stage(replace(config, out=str(out)), task, builder, **kw)
+    doc = train_stage(replace(config, out=str(out), state=builder.kind), task, builder, **kw)
     return doc, load_controllers(out / "controllers.safetensors")
 
 

@@ -92,6 +92,12 @@ def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
     return np.array([r * np.cos(a), r * np.sin(a)])
 
 
+#: Tip height for pushing (m): Pusher's table top is at z = -0.225 and its object, a cylinder centred
+#: at -0.275, stands in it up to that height; the gripper's palm (radius 2 cm) resting on the table
+#: catches the object's top edge.
+PUSH_HEIGHT = -0.215
+
+
 def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: float = 0.0) -> np.ndarray:
     """Where the tip stands to push an object at ``conditions[condition] + offset`` towards the goal:
     ``0.08 - depth`` m behind it along the push direction (from the nominal object to the goal), at the
@@ -100,7 +106,7 @@ def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: fl
     goal = task.goal_xy(condition, np.zeros(2))
     direction = (goal - nominal) / max(np.linalg.norm(goal - nominal), 1e-9)
     xy = nominal + offset - (0.08 - depth) * direction
-    return np.array([xy[0], xy[1], -0.275])
+    return np.array([xy[0], xy[1], PUSH_HEIGHT])
 
 
 def rollout(
@@ -191,9 +197,10 @@ def initial_controller(
     """PD control in joint space along inverse-kinematics waypoints of a tip path.
 
     Pusher: the tip moves in straight lines to 15 cm behind the object (nominal position, on the line
-    to the goal; 30% of the horizon), to 8 cm behind it (40%), then along the push direction until the
-    object would reach the goal (90%), and holds — so the first rollouts touch the object and the fitted
-    dynamics see it move. Reacher: hold the start posture (the learner has to find the reach).
+    to the goal; 20% of the horizon), to 8 cm behind it (30%), then along the push direction until the
+    object would reach the goal (95%; a slow push, Pusher's object moves at most ~5 cm/s), and holds —
+    so the first rollouts touch the object and the fitted dynamics see it move. Reacher: hold the start
+    posture (the learner has to find the reach).
     """
     T = task.spec.horizon
     n = task.spec.arm_joints
@@ -205,7 +212,7 @@ def initial_controller(
         behind = push_tip_target(task, condition, zero)
         goal_off = np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
         end = push_tip_target(task, condition, goal_off)
-        keys = [(0, start), (int(0.3 * T), far), (int(0.4 * T), behind), (int(0.9 * T), end), (T - 1, end)]
+        keys = [(0, start), (int(0.2 * T), far), (int(0.3 * T), behind), (int(0.95 * T), end), (T - 1, end)]
         path = np.zeros((T, 3))
         for (t0, p0), (t1, p1) in itertools.pairwise(keys):
             s = np.linspace(0.0, 1.0, t1 - t0 + 1)[:, None]

@@ -53,14 +53,16 @@ class TaskSpec:
 
 
 SPECS: dict[str, TaskSpec] = {
-    # Object start positions (world x, y), 22-27 cm from the goal (inside Gymnasium's own reset range).
+    # Object start positions (world x, y), 14-16 cm from the goal. Pusher's object is light and damped
+    # and its contacts soft: a steady push moves it at most ~5 cm/s, so within the 100-step (5 s)
+    # episode an object much farther away cannot reach the goal (docs/rl.md).
     "Pusher-v5": TaskSpec(
         "Pusher-v5",
         7,
         "tips_arm",
         "object",
         (0.45, -0.05),
-        ((0.35, -0.28), (0.55, -0.28), (0.45, -0.32), (0.62, -0.22)),
+        ((0.50, -0.20), (0.40, -0.20), (0.55, -0.15), (0.35, -0.15)),
         3,
         100,
     ),

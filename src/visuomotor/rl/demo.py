@@ -1,0 +1,89 @@
+"""``visuomotor demo --pipeline spatial-rl``: every state kind of the learner on one task, one table.
+
+``OUT/oracle``, ``OUT/blind`` and ``OUT/vision`` (the full pipeline: oracle stage -> images -> spatial
+encoder -> vision stage); ``OUT/vision_no_smoothness`` and ``OUT/vision_cae`` reuse the vision run's
+stage-1 controllers and images (the same trials) and train their own encoder. ``OUT/results.json`` =
+``{"states": {name: {"final_distance_cm", "trials_per_condition", "cost_per_iteration"}}}``.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from visuomotor.rl.pipeline import JSON_KEYS, run_rl
+from visuomotor.rl.run import config_for_env
+from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
+
+VARIANTS = ("oracle", "vision", "vision_no_smoothness", "vision_cae", "blind")
+
+
+@dataclass
+class RLDemoConfig:
+    out: str = "runs/demo_rl"
+    env: str = "Pusher-v5"
+    quick: bool = False
+    seed: int = 0
+
+    def settings(self) -> dict[str, Any]:
+        if self.quick:
+            return {"iterations": 3, "initial_conditions": 2, "test_rollouts": 3, "image_rollouts": 4, "epochs": 2}
+        return {"iterations": 20, "initial_conditions": 4, "test_rollouts": 10, "image_rollouts": 10, "epochs": 10}
+
+
+def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = config.settings()
+    results: dict[str, Any] = {}
+    for name in VARIANTS:
+        state = "vision" if name.startswith("vision") else name
+        folder = out / name
+        if name in ("vision_no_smoothness", "vision_cae"):  # same stage-1 controllers and images
+            folder.mkdir(parents=True, exist_ok=True)
+            if not (folder / "oracle").exists():
+                shutil.copytree(out / "vision" / "oracle", folder / "oracle")
+            if not (folder / "images.h5").exists():
+                shutil.copyfile(out / "vision" / "images.h5", folder / "images.h5")
+        rl_config = config_for_env(
+            config.env,
+            state=state,
+            out=str(folder),
+            iterations=s["iterations"],
+            initial_conditions=s["initial_conditions"],
+            test_rollouts=s["test_rollouts"],
+            seed=config.seed,
+        )
+        doc = run_rl(
+            rl_config,
+            encoder_kind="cae" if name == "vision_cae" else "spatial",
+            smoothness=name != "vision_no_smoothness",
+            image_rollouts=s["image_rollouts"],
+            encoder_epochs=s["epochs"],
+            video=str(folder / "final.mp4") if name == "vision" else None,
+            progress=progress,
+        )
+        results[name] = {k: doc[k] for k in JSON_KEYS}
+    atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})
+    atomic_write_text(out / "report.md", report(results, config))
+    return results
+
+
+def table(results: dict[str, Any]) -> str:
+    lines = ["| state | final distance (cm), mean +- std | trials per condition |", "| --- | --- | --- |"]
+    for name, r in results.items():
+        d = r["final_distance_cm"]
+        lines.append(f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} |")
+    return "\n".join(lines)
+
+
+def report(results: dict[str, Any], config: RLDemoConfig) -> str:
+    return (
+        f"# Spatial-autoencoder RL on {config.env}{' (quick)' if config.quick else ''}\n\n"
+        f"Final object-to-goal distance over the test rollouts (object perturbed within 2 cm of each initial\n"
+        f"condition), and every rollout of every stage counted per condition.\n\n{table(results)}\n\n"
+        "Cost curves: `*/curves.png` (vision: `vision/vision/curves.png`); video of the final vision "
+        "controllers with the feature points: `vision/final.mp4`.\n"
+    )
