@@ -67,6 +67,29 @@ def test_closed_loop_training_feeds_predictions_back():
     assert not torch.allclose(p1[:, 1:], p3[:, 1:])
 
 
+def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
+    from visuomotor.policies.train import SequenceBatches, Sequences
+
+    x = torch.rand(4, 7, 5) * 2 - 1
+    seqs = Sequences(
+        x,
+        torch.full((4,), 6),
+        torch.zeros(4, dtype=torch.long),
+        torch.zeros(4, dtype=torch.long),
+        ["u"] * 4,
+        np.zeros(4, int),
+    )
+    a = SequenceBatches(seqs, 2, seed=0, epoch=3, joint_noise=0.05, joint_dim=3)[1]
+    b = SequenceBatches(seqs, 2, seed=0, epoch=3, joint_noise=0.05, joint_dim=3)[1]
+    assert torch.equal(a["joint_noise"], b["joint_noise"]) and a["joint_noise"].shape == (2, 6, 3)
+    assert "joint_noise" not in SequenceBatches(seqs, 2, seed=None, epoch=0, joint_noise=0.05, joint_dim=3)[0]
+    model = _model()
+    p0, _, _ = model.rollout(a["x"], a["start"], a["lengths"])
+    p1, _, _ = model.rollout(a["x"], a["start"], a["lengths"], joint_noise=a["joint_noise"])
+    assert torch.allclose(p0[:, 0], p1[:, 0])  # step 0 reads the measured input, no noise
+    assert not torch.allclose(p0[:, 1:], p1[:, 1:])
+
+
 def test_blend_coefficient_mixes_measured_and_predicted_inputs():
     model = _model(blend_joints=0.25)
     batch = _batch(model, b=1)

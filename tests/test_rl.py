@@ -191,3 +191,29 @@ def test_same_seed_same_controller(tmp_path):
     np.testing.assert_array_equal(ctrls[0].K, ctrls[1].K)
     np.testing.assert_array_equal(ctrls[0].k, ctrls[1].k)
     assert not np.allclose(ctrls[0].K[0], 0)  # the learner did change the initial controller
+
+
+def test_vision_pipeline_stages_and_trial_count(tmp_path):
+    """Stages 1-4 on Reacher at a tiny size: every stage writes its folder, trials count every rollout,
+    and a rerun reuses the stages instead of training again."""
+    from visuomotor.data.episodes import EpisodeDataset
+    from visuomotor.rl.pipeline import run_rl
+    from visuomotor.rl.run import config_for_env
+
+    cfg = config_for_env(
+        "Reacher-v5", state="vision", out=str(tmp_path / "v"), iterations=2, initial_conditions=1, test_rollouts=2
+    )
+    doc = run_rl(cfg, image_rollouts=3, encoder_epochs=1, progress=False, video=str(tmp_path / "v.gif"))
+    out = tmp_path / "v"
+    for stage in ("oracle", "vision"):
+        assert (out / stage / "controllers.safetensors").is_file() and (out / stage / "results.json").is_file()
+    assert (out / "encoder" / "model.safetensors").is_file() and (tmp_path / "v.gif").is_file()
+    with EpisodeDataset(out / "images.h5") as ds:
+        assert len(ds) == 3 and ds.task_graph is None
+    # 2 iterations x 5 samples (stage 1) + 3 image rollouts + 1 mean-path rollout + 2 x 5 (stage 4)
+    assert doc["trials_per_condition"] == 10 + 3 + 1 + 10
+    assert doc["state_dim"] > 8  # joints, velocities, tip, tip velocity + feature points and velocities
+    stamp = (out / "vision" / "controllers.safetensors").stat().st_mtime_ns
+    again = run_rl(cfg, image_rollouts=3, encoder_epochs=1, progress=False)
+    assert again["final_distance_cm"] == doc["final_distance_cm"]
+    assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp

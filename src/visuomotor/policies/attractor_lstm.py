@@ -44,7 +44,8 @@ class AttractorLSTMConfig:
     residual: bool = True
     start_noise: float = 0.03
     #: Training only: Gaussian noise (std, normalised units) added to the joint part of every input step,
-    #: so the network learns to steer back from states near, but off, the demonstrations.
+    #: so the network learns to steer back from states near, but off, the demonstrations. The batches
+    #: carry the noise (``joint_noise``), drawn from the run's seed, so a resumed run sees the same.
     input_noise: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -137,13 +138,19 @@ class AttractorLSTM(nn.Module):
         return (x + out if self.config.residual else out), (h, c)
 
     def rollout(
-        self, x: torch.Tensor, start: torch.Tensor, lengths: torch.Tensor, noise: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        start: torch.Tensor,
+        lengths: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        joint_noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Unroll over padded sequences with the per-modality blend (METHODS A3).
 
         ``x [B, T, D]`` measured inputs, ``start [B]`` initial-state indices, ``lengths [B]`` valid steps.
         Returns predictions ``[B, T, D]``, hidden+cell states ``[B, T, 2H]`` and the final state of each
-        sequence (after its last valid step) ``[B, 2H]``. ``noise [B, 2H]`` is added to the initial states.
+        sequence (after its last valid step) ``[B, 2H]``. ``noise [B, 2H]`` is added to the initial states,
+        ``joint_noise [B, T, J]`` to the joint inputs.
         """
         b, t, _ = x.shape
         hc = self.initial_state(start)
@@ -154,9 +161,9 @@ class AttractorLSTM(nn.Module):
         pred = x[:, 0]
         for k in range(t):
             inp = x[:, 0] if k == 0 else self.blend * x[:, k] + (1.0 - self.blend) * pred
-            if self.training and self.config.input_noise > 0:
-                noise_j = self.config.input_noise * torch.randn_like(inp[:, self.config.feature_dim :])
-                inp = torch.cat([inp[:, : self.config.feature_dim], inp[:, self.config.feature_dim :] + noise_j], 1)
+            if joint_noise is not None and k > 0:  # on the fed-back joints
+                f = self.config.feature_dim
+                inp = torch.cat([inp[:, :f], inp[:, f:] + joint_noise[:, k]], 1)
             pred, hc = self.step(inp, hc)
             preds.append(pred)
             states.append(torch.cat(hc, dim=1))
@@ -172,7 +179,9 @@ class AttractorLSTM(nn.Module):
         and optionally ``noise [B, 2H]``: training starts each unit from ``H0 + noise`` (``start_noise``),
         because closed loop a unit begins wherever the previous one ended, near but not at ``H0``.
         """
-        p, states, final = self.rollout(batch["x"], batch["start"], batch["lengths"], batch.get("noise"))
+        p, states, final = self.rollout(
+            batch["x"], batch["start"], batch["lengths"], batch.get("noise"), batch.get("joint_noise")
+        )
         mask = batch["mask"].unsqueeze(-1)
         sq = ((p - batch["y"]) ** 2 * mask).sum(-1)
         l_pred = sq.sum() / mask.sum().clamp_min(1)

@@ -110,10 +110,19 @@ class SequenceBatches:
     ``(seed, epoch)`` so that a resumed run sees the same batches."""
 
     def __init__(
-        self, seqs: Sequences, batch_size: int, seed: int | None, epoch: int, noise: float = 0.0, state_dim: int = 0
+        self,
+        seqs: Sequences,
+        batch_size: int,
+        seed: int | None,
+        epoch: int,
+        noise: float = 0.0,
+        state_dim: int = 0,
+        joint_noise: float = 0.0,
+        joint_dim: int = 0,
     ) -> None:
         order = np.arange(len(seqs))
         self.noise = None
+        self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
         if seed is not None:
             rng = np.random.default_rng([seed, epoch])
             order = rng.permutation(len(seqs))
@@ -131,6 +140,10 @@ class SequenceBatches:
         batch = self.seqs.batch(idx)
         if self.noise is not None:
             batch["noise"] = self.noise[torch.from_numpy(idx)]
+        if self.seed is not None and self.joint_noise > 0:
+            rng = np.random.default_rng([self.seed, self.epoch, i, 1])
+            shape = (len(idx), batch["x"].shape[1], self.joint_dim)
+            batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
         return batch
 
 
@@ -297,7 +310,16 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     t0 = time.perf_counter()
     result = fit(
         model,
-        lambda e: SequenceBatches(train, config.batch_size, config.seed, e, mcfg.start_noise, 2 * mcfg.hidden),
+        lambda e: SequenceBatches(
+            train,
+            config.batch_size,
+            config.seed,
+            e,
+            mcfg.start_noise,
+            2 * mcfg.hidden,
+            mcfg.input_noise,
+            mcfg.joint_dim,
+        ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule),
         out,

@@ -28,9 +28,27 @@ class RLDemoConfig:
     seed: int = 0
 
     def settings(self) -> dict[str, Any]:
+        """Iterations per run (oracle and blind), of the vision pipeline's stage 1 and stage 4 (5 rollouts
+        each), image rollouts per condition: the vision pipeline's trials stay within 150 per condition."""
         if self.quick:
-            return {"iterations": 3, "initial_conditions": 2, "test_rollouts": 3, "image_rollouts": 4, "epochs": 2}
-        return {"iterations": 20, "initial_conditions": 4, "test_rollouts": 10, "image_rollouts": 10, "epochs": 10}
+            return {
+                "iterations": 3,
+                "vision_stage1": 2,
+                "vision_stage4": 2,
+                "initial_conditions": 2,
+                "test_rollouts": 3,
+                "image_rollouts": 4,
+                "epochs": 2,
+            }
+        return {
+            "iterations": 20,
+            "vision_stage1": 10,
+            "vision_stage4": 15,
+            "initial_conditions": 4,
+            "test_rollouts": 10,
+            "image_rollouts": 10,
+            "epochs": 10,
+        }
 
 
 def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
@@ -51,7 +69,7 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             config.env,
             state=state,
             out=str(folder),
-            iterations=s["iterations"],
+            iterations=s["vision_stage4"] if state == "vision" else s["iterations"],
             initial_conditions=s["initial_conditions"],
             test_rollouts=s["test_rollouts"],
             seed=config.seed,
@@ -64,6 +82,7 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             encoder_epochs=s["epochs"],
             video=str(folder / "final.mp4") if name == "vision" else None,
             progress=progress,
+            oracle_iterations=s["vision_stage1"],
         )
         results[name] = {k: doc[k] for k in JSON_KEYS}
     atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})

@@ -121,8 +121,10 @@ def run_rl(
     encoder_epochs: int = 10,
     video: str | None = None,
     progress: bool = True,
+    oracle_iterations: int | None = None,
 ) -> dict[str, Any]:
-    """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4)."""
+    """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4), its stage 1
+    for ``oracle_iterations`` (default: ``config.iterations``) and stage 4 for ``config.iterations``."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     task = GymTask(config.env, render=config.state == "vision" or video is not None)
@@ -133,7 +135,8 @@ def run_rl(
             controllers = load_controllers(out / "controllers.safetensors")
         else:
             oracle_builder = StateBuilder(task, "oracle")
-            oracle_doc, oracle_ctrl = _stage(config, task, oracle_builder, "oracle", progress=progress)
+            stage1 = replace(config, iterations=oracle_iterations or config.iterations)
+            oracle_doc, oracle_ctrl = _stage(stage1, task, oracle_builder, "oracle", progress=progress)
             images = out / "images.h5"
             collect_images(config, task, oracle_builder, oracle_ctrl, images, image_rollouts)
             enc_dir = Path(encoder_dir) if encoder_dir else out / "encoder"

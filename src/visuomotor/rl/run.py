@@ -75,7 +75,7 @@ class RLConfig:
 #: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]).
 ENV_DEFAULTS: dict[str, dict[str, float]] = {
     "Reacher-v5": {"kp": 2.0, "kd": 0.5, "init_variance": 1.0},
-    "Pusher-v5": {"kp": 4.0, "kd": 1.0, "init_variance": 0.3},
+    "Pusher-v5": {"kp": 10.0, "kd": 1.0, "init_variance": 1.0},
 }
 
 
