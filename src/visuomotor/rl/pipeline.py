@@ -201,19 +201,25 @@ def write_rollout_video(
     config: RLConfig, task: GymTask, builder: StateBuilder, controllers: list[LinearGaussianController], path: str
 ) -> None:
     """The final controller of every condition (noise-free), with the feature points drawn (vision)."""
+    import torch
+
+    from visuomotor.encoders.spatial import SpatialAutoencoder
     from visuomotor.evaluation.video import write_video
 
     rng = np.random.default_rng([config.seed, 5])
+    encoder = getattr(builder, "encoder", None)
     frames = []
     for c, ctrl in enumerate(controllers):
         r = rollout(task, builder, ctrl, c, rng, config.perturbation, noise=False, images=True)
-        for t, img in enumerate(r.images):
-            img = np.kron(img, np.ones((4, 4, 1), dtype=np.uint8))
-            if builder.kind == "vision":
-                pts = r.X[t, builder.layout["features"]].reshape(-1, 2)
-                for x, y in pts:  # features in [-1, 1] image coordinates
-                    px = int(np.clip((x + 1) / 2 * (img.shape[1] - 1), 2, img.shape[1] - 3))
-                    py = int(np.clip((y + 1) / 2 * (img.shape[0] - 1), 2, img.shape[0] - 3))
-                    img[py - 2 : py + 3, px - 2 : px + 3] = (255, 255, 0)
-            frames.append(img)
+        for img in r.images:
+            big = np.kron(img, np.ones((4, 4, 1), dtype=np.uint8))
+            if isinstance(encoder, SpatialAutoencoder):  # the kept points, in image coordinates [-1, 1]
+                with torch.no_grad():
+                    chw = encoder.preprocess(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None])
+                    pts = encoder.selected(encoder.raw_features(chw))[0].reshape(-1, 2).numpy()
+                for x, y in pts:
+                    px = int(np.clip((x + 1) / 2 * (big.shape[1] - 1), 2, big.shape[1] - 3))
+                    py = int(np.clip((y + 1) / 2 * (big.shape[0] - 1), 2, big.shape[0] - 3))
+                    big[py - 2 : py + 3, px - 2 : px + 3] = (255, 255, 0)
+            frames.append(big)
     write_video(path, frames)

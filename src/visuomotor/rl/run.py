@@ -313,6 +313,7 @@ def train_stage(
         "env": config.env,
         "state": config.state,
         "state_dim": builder.dim,
+        "samples": config.samples,
         "seconds": train_seconds,
         "history": [s.history for s in states],
     }
@@ -349,12 +350,12 @@ def _plots(out: Path, doc: dict[str, Any]) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(8, 3))
-    it = np.arange(1, len(doc["cost_per_iteration"]) + 1)
-    axes[0].plot(it, doc["cost_per_iteration"], marker="o")
-    axes[0].set_xlabel("iteration")
+    trials = np.arange(1, len(doc["cost_per_iteration"]) + 1) * doc["samples"]
+    axes[0].plot(trials, doc["cost_per_iteration"], marker="o")
+    axes[0].set_xlabel("trials per condition")
     axes[0].set_ylabel("mean sample cost")
-    axes[1].plot(it, doc["train_distance_cm_per_iteration"], marker="o")
-    axes[1].set_xlabel("iteration")
+    axes[1].plot(trials, doc["train_distance_cm_per_iteration"], marker="o")
+    axes[1].set_xlabel("trials per condition")
     axes[1].set_ylabel("final distance (cm)")
     fig.suptitle(f"{doc['env']} {doc['state']}")
     fig.tight_layout()
