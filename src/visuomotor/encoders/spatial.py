@@ -154,9 +154,13 @@ class SpatialAutoencoder(ImageEncoder):
         return self.points_and_distribution(x)[0].flatten(1)
 
     def selected(self, raw: torch.Tensor) -> torch.Tensor:
-        idx = torch.nonzero(self.kept > 0.5).flatten()
-        cols = torch.stack([2 * idx, 2 * idx + 1], dim=1).flatten()
-        return raw[:, cols]
+        # The kept columns, recomputed only when ``kept`` changes (it is in the control loop).
+        version = self.kept._version
+        if getattr(self, "_cols_version", None) != version:
+            idx = torch.nonzero(self.kept > 0.5).flatten()
+            self._cols = torch.stack([2 * idx, 2 * idx + 1], dim=1).flatten()
+            self._cols_version = version
+        return raw[:, self._cols]
 
     @property
     def kept_indices(self) -> list[int]:

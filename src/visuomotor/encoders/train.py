@@ -46,6 +46,8 @@ class EncoderTrainConfig:
     val_share: float = 0.1
     features: int = 20
     points: int = 16
+    #: Feature-point selection (:class:`~visuomotor.encoders.keypoints.SelectionConfig`): least presence.
+    min_presence: float = 0.5
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -140,7 +142,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     keypoints = None
     if isinstance(encoder, SpatialAutoencoder):
         pts, pres = points_and_presence(encoder, train.images)
-        keypoints = select_points(pts, pres, train.windows(WINDOW), SelectionConfig())
+        keypoints = select_points(pts, pres, train.windows(WINDOW), SelectionConfig(min_presence=config.min_presence))
         encoder.kept.zero_()
         encoder.kept[keypoints["kept"]] = 1.0
     encoder.fit_normalisation(encode_all(encoder, train.images))

@@ -85,6 +85,8 @@ class AttractorPolicy:
         stop_factor: float = 3.0,
     ) -> None:
         self.encoder, self.model, self.graph, self.decoder = encoder.eval(), model.eval(), graph, decoder
+        # A low-temperature spatial softmax makes float32 denormals, which CPUs process very slowly.
+        torch.set_flush_denormal(True)
         self.max_step, self.stop_factor = max_step, stop_factor
         self.start = graph.start_state
         self.reset(0)

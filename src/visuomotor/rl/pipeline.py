@@ -30,6 +30,11 @@ from visuomotor.training.checkpoint import atomic_write_json
 
 JSON_KEYS = ("final_distance_cm", "trials_per_condition", "cost_per_iteration")
 
+#: Feature points kept for the learner need only this presence (the encoder issue's default is 0.5):
+#: in Pusher's 64x64 view the object and the arm are a few pixels, their softmax maps spread, and at 0.5
+#: no point that follows them was kept (one static point instead). Moving and smooth are still required.
+RL_MIN_PRESENCE = 0.1
+
 
 def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
     out = Path(config.out) / name
@@ -151,6 +156,7 @@ def run_rl(
                         smoothness=smoothness,
                         epochs=encoder_epochs,
                         seed=config.seed,
+                        min_presence=RL_MIN_PRESENCE,
                     ),
                     progress=progress,
                 )

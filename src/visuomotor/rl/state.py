@@ -34,6 +34,7 @@ class StateBuilder:
                 raise ValueError(f"vision features come in (x, y) pairs; the encoder gives {self.n_features}")
             parts += [("features", self.n_features), ("feature_velocities", self.n_features)]
             self.kalman = KalmanFilter(self.n_features // 2, task.dt)
+            torch.set_flush_denormal(True)  # low-temperature softmax maps make slow float32 denormals
         self.layout: dict[str, slice] = {}
         i = 0
         for name, width in parts:
