@@ -29,7 +29,7 @@ class GMM:
     max_clusters: int = 20
     min_points_per_cluster: int = 40
     iterations: int = 50
-    warm_iterations: int = 10
+    warm_iterations: int = 4
     tol: float = 1e-4
     reg: float = 1e-6
     mu: np.ndarray | None = None

@@ -36,6 +36,7 @@ class CostWeights:
     tip_target: float = 1.0
     features: float = 1.0
     torque: float = 1e-2
+    l2: float = 1.0
     l1: float = 1.0
     alpha: float = 1e-4
     final_weight: float = 5.0
@@ -72,9 +73,16 @@ class RLConfig:
 
 
 #: Per-environment defaults of the initial controller (``RLConfig.for_env``): PD gains on the joints
-#: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]).
-ENV_DEFAULTS: dict[str, dict[str, float]] = {
-    "Reacher-v5": {"kp": 2.0, "kd": 0.5, "init_variance": 1.0},
+#: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]);
+#: Reacher also takes a larger KL step and quadratic distance weight (docs/rl.md has the seeds that set them).
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "Reacher-v5": {
+        "kp": 2.0,
+        "kd": 0.5,
+        "init_variance": 1.0,
+        "learner": {"kl_step": 2.0},
+        "costs": {"l2": 10.0},
+    },
     "Pusher-v5": {"kp": 10.0, "kd": 1.0, "init_variance": 1.0},
 }
 
@@ -162,7 +170,7 @@ def make_cost(
     du = task.du
     terms: list[Any] = [ActionCost(weight=w.torque, per_dim=np.ones(du))]
     tip_xy = builder.select("tip")[:2]
-    dist = {"l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
+    dist = {"l2": w.l2, "l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
     pusher = task.spec.goal_xy is not None
     if builder.kind == "oracle":
         obj = builder.select("object")
