@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
 
-.PHONY: install demo demo-quick test test-all lint format bench clean
+.PHONY: install demo demo-quick demo-rl test test-all lint format bench clean
 
 install: $(STAMP)
 
@@ -22,6 +22,9 @@ demo: install
 
 demo-quick: install
 	$(VENV)/bin/visuomotor demo --quick
+
+demo-rl: install
+	$(VENV)/bin/visuomotor demo --pipeline spatial-rl
 
 test: install
 	$(PY) -m pytest -q -m "not slow"
@@ -41,6 +44,7 @@ bench: install
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_encoders.py
 	$(PY) benchmarks/bench_policy.py
+	$(PY) benchmarks/bench_rl.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
