@@ -208,6 +208,8 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     for stage in ("oracle", "vision"):
         assert (out / stage / "controllers.safetensors").is_file() and (out / stage / "results.json").is_file()
     assert (out / "encoder" / "model.safetensors").is_file() and (tmp_path / "v.gif").is_file()
+    probe = json.loads((out / "encoder_probe.json").read_text())
+    assert len(probe["points"]) == 16 and all(r["r2_tip"] <= 1.0 for r in probe["points"])
     with EpisodeDataset(out / "images.h5") as ds:
         assert len(ds) == 3 and ds.task_graph is None
     # 2 iterations x 5 samples (stage 1) + 3 image rollouts + 1 mean-path rollout + 2 x 5 (stage 4)

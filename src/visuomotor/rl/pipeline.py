@@ -162,6 +162,9 @@ def run_rl(
                 )
             from visuomotor.encoders import load_encoder
 
+            probe_path = out / "encoder_probe.json"
+            if not probe_path.is_file():
+                atomic_write_json(probe_path, object_probe(enc_dir, images))
             builder = StateBuilder(task, "vision", load_encoder(enc_dir))
             targets = [goal_features(task, builder, c) for c in range(task.n_conditions)]
             rng = np.random.default_rng([config.seed, 4])
@@ -229,3 +232,42 @@ def write_rollout_video(
                     big[py - 2 : py + 3, px - 2 : px + 3] = (255, 255, 0)
             frames.append(big)
     write_video(path, frames)
+
+
+def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:
+    """How well each feature point of a spatial encoder follows the object and the tip in the stage-2
+    rollouts: R^2 of an affine fit of the object's (tip's) world xy from the point's image xy."""
+    import torch
+
+    from visuomotor.data.episodes import EpisodeDataset
+    from visuomotor.encoders import load_encoder
+    from visuomotor.encoders.spatial import SpatialAutoencoder
+
+    encoder = load_encoder(encoder_dir)
+    if not isinstance(encoder, SpatialAutoencoder):
+        return {"points": [], "note": "not a spatial encoder"}
+    frames, obj, tip = [], [], []
+    with EpisodeDataset(images) as ds:
+        for i in range(len(ds)):
+            ep = ds.load(i)
+            frames.append(ep.images)
+            obj.append(ep.states[:, :2])
+            tip.append(ep.states[:, 2:4])
+    imgs, o, p = np.concatenate(frames), np.concatenate(obj), np.concatenate(tip)
+    torch.set_flush_denormal(True)
+    with torch.no_grad():
+        chw = torch.from_numpy(imgs).permute(0, 3, 1, 2)
+        raw = torch.cat([encoder.raw_features(encoder.preprocess(chw[i : i + 512])) for i in range(0, len(chw), 512)])
+    pts = raw.numpy().reshape(len(raw), -1, 2)
+
+    def r2(x: np.ndarray, y: np.ndarray) -> float:
+        a = np.c_[x, np.ones(len(x))]
+        res = y - a @ np.linalg.lstsq(a, y, rcond=None)[0]
+        return float(1.0 - res.var(0).sum() / max(y.var(0).sum(), 1e-12))
+
+    kept = set(encoder.kept_indices)
+    rows = [
+        {"index": k, "kept": k in kept, "r2_object": r2(pts[:, k], o), "r2_tip": r2(pts[:, k], p)}
+        for k in range(pts.shape[1])
+    ]
+    return {"points": rows, "best_kept_r2_object": max((r["r2_object"] for r in rows if r["kept"]), default=None)}
