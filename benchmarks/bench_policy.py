@@ -36,8 +36,10 @@ def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
     return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
 
 
-def control_step(hidden: int, joints: int) -> dict[str, float]:
+def control_step(hidden: int, joints: int, kernels: tuple[int, ...] | None = None) -> dict[str, float]:
     enc_cfg = EncoderTrainConfig(data="", out="").model_config()
+    if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
+        enc_cfg["kernels"] = kernels
     encoder = build_encoder("spatial", enc_cfg).eval()
     model = AttractorLSTM(AttractorLSTMConfig(feature_dim=encoder.feature_dim, joint_dim=joints, hidden=hidden)).eval()
     image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
@@ -117,8 +119,13 @@ def main() -> None:
             f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
             f"| {r['overhead'] * 100:.1f}% |"
         )
+    # Candidate for the 1 ms target, measured beside the default in the same run (not the default yet:
+    # its encoder quality is not measured).
+    light = {"default_kernels": control_step(64, 5), "kernels_7_3_3": control_step(64, 5, (7, 3, 3))}
+    for name, r in light.items():
+        print(f"control step, encoder {name}: {r['median_ms']:.3f} ms median, {r['p95_ms']:.3f} ms p95")
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "policy.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    (RESULTS / "policy.json").write_text(json.dumps({"rows": rows, "encoder_kernels": light}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
