@@ -17,6 +17,7 @@ import numpy as np
 
 from visuomotor.rl.controller import LinearGaussianController
 from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost, quadratic_approximation
+from visuomotor.rl.dynamics import fit_dynamics
 from visuomotor.rl.learner import LearnerConfig, new_condition_state, update_condition
 from visuomotor.rl.lqr import backward_pass
 
@@ -53,8 +54,6 @@ def main() -> dict:
         t0 = time.perf_counter()
         update_condition(state, X, U, cost, config, rng)
         iteration.append(time.perf_counter() - t0)
-        from visuomotor.rl.dynamics import fit_dynamics
-
         dyn = fit_dynamics(X, U, state.prior)
         quad = quadratic_approximation(cost, X, U)
         t0 = time.perf_counter()

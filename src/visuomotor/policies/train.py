@@ -178,7 +178,7 @@ def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], 
         return demos, ds.task_graph
 
 
-def drop_holds(demo: dict[str, Any], actions: np.ndarray) -> dict[str, Any]:
+def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
     """Remove the steps where the demonstrator holds still (a repeated command) and re-index its units.
 
     The expert ends every unit with 2-4 steps of holding the attractor posture. Kept in training, those
@@ -189,6 +189,7 @@ def drop_holds(demo: dict[str, Any], actions: np.ndarray) -> dict[str, Any]:
     """
     from visuomotor.envs.task_graph import UnitSegment
 
+    actions = demo["actions"]
     keep = np.ones(len(actions), dtype=bool)
     keep[1:] = ~np.all(actions[1:] == actions[:-1], axis=1)
     new_index = np.concatenate([[0], np.cumsum(keep)])  # row t -> count of kept rows before t
@@ -198,7 +199,13 @@ def drop_holds(demo: dict[str, Any], actions: np.ndarray) -> dict[str, Any]:
 
     units = [UnitSegment(u.name, u.from_state, u.to_state, remap(u.t_start), remap(u.t_end)) for u in demo["units"]]
     rows = torch.from_numpy(np.nonzero(keep)[0])
-    return {**demo, "features": demo["features"][rows], "joints": demo["joints"][rows], "units": units}
+    return {
+        **demo,
+        "features": demo["features"][rows],
+        "joints": demo["joints"][rows],
+        "actions": actions[keep],
+        "units": units,
+    }
 
 
 def build_sequences(
@@ -286,7 +293,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     encoder = load_encoder(config.encoder)
     demos, graph = load_demos(config.data, encoder)
     if config.drop_holds:
-        demos = [drop_holds(d, d["actions"]) for d in demos]
+        demos = [drop_holds(d) for d in demos]
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(

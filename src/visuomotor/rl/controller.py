@@ -49,21 +49,6 @@ class LinearGaussianController:
         u = self.K[t] @ x + self.k[t]
         return u if noise is None else u + self.chol[t] @ noise
 
-    @classmethod
-    def feedback(
-        cls, gain: np.ndarray, target: np.ndarray, T: int, variance: float, bias: np.ndarray | None = None
-    ) -> LinearGaussianController:
-        """The same linear feedback every step: ``u = gain (target - x) + bias`` (e.g. a PD law on the
-        joints), with isotropic exploration noise ``variance``."""
-        gain = np.asarray(gain, dtype=np.float64)
-        du = gain.shape[0]
-        k = gain @ np.asarray(target, dtype=np.float64) + (0.0 if bias is None else np.asarray(bias))
-        return cls(
-            np.repeat(-gain[None], T, axis=0),
-            np.repeat(k[None], T, axis=0),
-            np.repeat(variance * np.eye(du)[None], T, 0),
-        )
-
 
 @dataclass
 class LinearDynamics:

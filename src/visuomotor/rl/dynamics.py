@@ -87,12 +87,6 @@ class GMM:
             prev = ll
         return self
 
-    def moments(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and covariance of the mixture re-weighted by the points ``X``: the cluster weights are
-        the average posterior responsibility of ``X`` (the clusters those tuples belong to)."""
-        mu0, phi = self.moments_by_group(X[None])
-        return mu0[0], phi[0]
-
     def moments_by_group(self, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`moments` for many groups of points at once: ``groups [G, n, D]`` -> ``[G, D]``, ``[G, D, D]``."""
         assert self.mu is not None and self.sigma is not None
@@ -125,12 +119,8 @@ class DynamicsPrior:
         """Add trajectories ``X [N, T, dx]``, ``U [N, T, du]`` and refit the mixture (warm start)."""
         self.X = X if self.X is None else np.concatenate([self.X, X])[-self.max_samples :]
         self.U = U if self.U is None else np.concatenate([self.U, U])[-self.max_samples :]
-        self.gmm.fit(tuples(self.X, self.U), rng)
-
-    def evaluate(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """NIW parameters ``(mu0, Phi, m, n0)`` for the tuples ``pts [N, D]`` of one time step."""
-        mu0, phi = self.gmm.moments(pts)
-        return mu0, self.strength * phi, self.strength, self.strength
+        z = tuples(self.X, self.U)
+        self.gmm.fit(z.reshape(-1, z.shape[2]), rng)
 
     def evaluate_steps(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         """:meth:`evaluate` for every time step of ``Z [N, T, D]`` at once -> ``[T, D]``, ``[T, D, D]``."""
@@ -139,9 +129,8 @@ class DynamicsPrior:
 
 
 def tuples(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """``[x_t, u_t, x_{t+1}]`` rows of every sample and step: ``[N * (T - 1), 2 dx + du]``."""
-    n, t, _ = X.shape
-    return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2).reshape(n * (t - 1), -1)
+    """``[x_t, u_t, x_{t+1}]`` of every sample and step: ``[N, T - 1, 2 dx + du]``."""
+    return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2)
 
 
 def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = None, reg: float = 1e-6) -> LinearDynamics:
@@ -153,7 +142,7 @@ def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = Non
     n, _, dx = X.shape
     du = U.shape[2]
     nxu = dx + du
-    Z = np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2)  # [N, T-1, D]
+    Z = tuples(X, U)
     mu = Z.mean(0)  # [T-1, D]
     diff = Z - mu[None]
     emp = np.einsum("nti,ntj->tij", diff, diff, optimize=True) / n

@@ -8,9 +8,7 @@ adapt the KL step from the predicted versus the actual cost improvement.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,7 +22,6 @@ from visuomotor.rl.lqr import DualResult, kl_constrained_update
 class LearnerConfig:
     """Settings of the learner (defaults follow the guided-policy-search code's where it has them)."""
 
-    samples: int = 5
     kl_step: float = 1.0
     min_step_mult: float = 0.01
     max_step_mult: float = 10.0
@@ -34,8 +31,6 @@ class LearnerConfig:
     gmm_min_points: int = 40
 
     def __post_init__(self) -> None:
-        if self.samples < 2:
-            raise ValueError(f"LearnerConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
         if not self.kl_step > 0:
             raise ValueError(f"LearnerConfig.kl_step must be positive, got {self.kl_step}")
 
@@ -110,10 +105,3 @@ def new_condition_state(controller: LinearGaussianController, config: LearnerCon
     return ConditionState(
         controller, DynamicsPrior(max_samples=config.prior_max_samples, strength=config.prior_strength, gmm=gmm)
     )
-
-
-def config_dict(config: LearnerConfig) -> dict[str, Any]:
-    return asdict(config)
-
-
-SampleFn = Callable[[int, LinearGaussianController, int], tuple[np.ndarray, np.ndarray]]

@@ -10,6 +10,7 @@ can be redone alone by deleting its output. Trials per condition count every rol
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -39,8 +40,6 @@ RL_MIN_PRESENCE = 0.1
 def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
     out = Path(config.out) / name
     if (out / "results.json").is_file() and (out / "controllers.safetensors").is_file():
-        import json
-
         return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers.safetensors")
     doc = train_stage(replace(config, out=str(out), state=builder.kind), task, builder, **kw)
     return doc, load_controllers(out / "controllers.safetensors")

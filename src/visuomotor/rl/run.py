@@ -64,11 +64,12 @@ class RLConfig:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
+        if self.samples < 2:
+            raise ValueError(f"RLConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
         if isinstance(self.learner, dict):
             self.learner = LearnerConfig(**self.learner)
         if isinstance(self.costs, dict):
             self.costs = CostWeights(**self.costs)
-        self.learner.samples = self.samples
         LearnerConfig(**asdict(self.learner))
 
 
