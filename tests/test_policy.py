@@ -90,6 +90,41 @@ def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
     assert not torch.allclose(p0[:, 1:], p1[:, 1:])
 
 
+def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
+    from visuomotor.policies.train import SequenceBatches, Sequences, hold_spans
+
+    idx = hold_spans(np.random.default_rng(0), (3, 50), 0.2, (2, 4))
+    t = np.arange(50)
+    assert np.all(idx <= t) and np.all(idx[:, 0] == 0) and np.any(idx != t)
+    # a held step shows what the step before it showed
+    for row in idx:
+        for k in np.nonzero(row != t)[0]:
+            assert row[k] == row[k - 1]
+    assert np.array_equal(hold_spans(np.random.default_rng(0), (3, 50), 0.0, (2, 4)), np.tile(t, (3, 1)))
+
+    x = torch.rand(4, 31, 5) * 2 - 1
+    seqs = Sequences(
+        x,
+        torch.full((4,), 30),
+        torch.zeros(4, dtype=torch.long),
+        torch.zeros(4, dtype=torch.long),
+        ["u"] * 4,
+        np.zeros(4, int),
+    )
+    hold = (0.3, (3, 6), 2)
+    a = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
+    b = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
+    plain = SequenceBatches(seqs, 2, seed=0, epoch=1)[0]
+    assert torch.equal(a["x"], b["x"])  # seeded: a resumed run sees the same batches
+    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:])  # joints untouched
+    assert torch.equal(a["y"], plain["y"])  # targets stay measured
+    assert not torch.equal(a["x"][..., :2], plain["x"][..., :2])
+    diffs = (a["x"][:, 1:, :2] - a["x"][:, :-1, :2]).abs().sum(-1)
+    assert (diffs == 0).float().mean() > 0.3  # frozen steps repeat the previous features exactly
+    assert "x" in SequenceBatches(seqs, 2, seed=None, epoch=0, feature_hold=hold)[0]
+    assert torch.equal(SequenceBatches(seqs, 4, seed=None, epoch=0, feature_hold=hold)[0]["x"], seqs.x[:, :-1])
+
+
 def test_blend_coefficient_mixes_measured_and_predicted_inputs():
     model = _model(blend_joints=0.25)
     batch = _batch(model, b=1)

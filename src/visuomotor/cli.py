@@ -131,6 +131,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         lr=args.lr,
         blend_joints=args.blend_joints,
         input_noise=args.input_noise,
+        feature_hold=args.feature_hold,
     )
     r = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
@@ -292,6 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tp.add_argument(
         "--input-noise", type=float, default=0.0, help="training: noise (std) on the joint inputs, normalised units"
+    )
+    tp.add_argument(
+        "--feature-hold",
+        type=float,
+        default=0.0,
+        help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
     )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")

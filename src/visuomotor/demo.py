@@ -13,12 +13,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
-from visuomotor.envs import CONDITIONS
+from visuomotor.envs import CONDITIONS, make_task_env
 from visuomotor.evaluation.analyze import analyze
-from visuomotor.evaluation.run import RunConfig, run_episodes
+from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
+from visuomotor.evaluation.trajectory import trajectory_rmse
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 
@@ -92,6 +95,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
         results["conditions"][condition] = {k: doc[k] for k in ("success_rate", "success_ci95", "episodes")}
         results["conditions"][condition]["control_latency_ms"] = doc.get("control_latency_ms")
     times["evaluate"] = time.perf_counter() - t
+    results["trajectory"] = trajectory_check(str(pol_dir), config)
     analysis = analyze(str(pol_dir), str(data), str(out / "analysis"))
     times["total"] = time.perf_counter() - t0
     results["seconds"] = times
@@ -99,6 +103,19 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     report = _report(config, collected, summary, results, analysis, times)
     atomic_write_text(out / "report.md", report)
     return report
+
+
+def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:
+    """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions,
+    relative to holding the start posture (:mod:`visuomotor.evaluation.trajectory`)."""
+    env = make_task_env("compound-push")
+    try:
+        policy = load_policy(pol_dir, env)
+    finally:
+        env.close()
+    run = RunConfig(policy=pol_dir, condition="trained", seed=config.seed)
+    rows = [trajectory_rmse(policy, config.seed + i, run.episode_options(i)["position"]) for i in range(episodes)]
+    return {"episodes": rows, "median_ratio": float(np.median([r["ratio"] for r in rows]))}
 
 
 def _fresh(folder: Path) -> None:
@@ -130,6 +147,17 @@ def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, a
         success_table(results),
         "",
         (f"Control step (encode + LSTM step): median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms." if lat else ""),
+        "",
+        "Closed-loop joint trajectory against the expert's from the same start (RMSE over the expert's "
+        "episode; `hold` = standing still at the start posture):",
+        "",
+        "| seed | position (cm) | policy RMSE (rad) | hold RMSE (rad) | ratio |",
+        "| --- | --- | --- | --- | --- |",
+        *(
+            f"| {r['seed']} | ({r['position'][0] * 100:.0f}, {r['position'][1] * 100:.0f}) | "
+            f"{r['policy_rmse_rad']:.3f} | {r['hold_rmse_rad']:.3f} | {r['ratio']:.2f} |"
+            for r in results["trajectory"]["episodes"]
+        ),
         "",
         "## Attractors",
         "",

@@ -54,8 +54,19 @@ class PolicyTrainConfig:
     blend_joints: float = 0.0
     blend_features: float = 1.0
     input_noise: float = 0.0
+    #: Training only: the chance per step that the image features entering the network freeze at their
+    #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
+    #: :func:`hold_spans`; 0 = off.
+    feature_hold: float = 0.0
+    feature_hold_steps: tuple[int, int] = (5, 20)
 
     def __post_init__(self) -> None:
+        self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
+        if not 0.0 <= self.feature_hold < 1.0:
+            raise ValueError(f"PolicyTrainConfig.feature_hold must lie in [0, 1), got {self.feature_hold}")
+        lo, hi = self.feature_hold_steps
+        if lo < 1 or hi < lo:
+            raise ValueError(f"PolicyTrainConfig.feature_hold_steps must be (lo >= 1, hi >= lo), got {(lo, hi)}")
         if self.constraint not in CONSTRAINTS:
             raise ValueError(
                 f"PolicyTrainConfig.constraint must be one of {list(CONSTRAINTS)}, got {self.constraint!r}"
@@ -104,10 +115,38 @@ class Sequences:
         }
 
 
+def hold_spans(rng: np.random.Generator, shape: tuple[int, int], rate: float, steps: tuple[int, int]) -> np.ndarray:
+    """Sample-and-hold indices ``[B, T]``: step t reads the features of step ``idx[b, t] <= t``.
+
+    Each step starts a hold with probability ``rate``; a hold of ``L ~ U{steps}`` steps repeats the
+    features the network saw at the step before it. Why (**design choice**, docs/policy.md "causal confusion"): with the
+    joints closed loop and the features open loop, the block's measured motion during a push tells the
+    network the demonstrator's timing, which its own closed-loop joints cannot; trained on that, the
+    network *follows* the block instead of moving it, and in closed loop — where the block moves only
+    when pushed — it never starts a push. With held features the network has to carry its motion by
+    itself for a while, and the features keep telling it where things are.
+    """
+    b, t = shape
+    idx = np.tile(np.arange(t), (b, 1))
+    if rate <= 0:
+        return idx
+    for row in range(b):
+        k = 1
+        while k < t:
+            if rng.random() < rate:
+                length = int(rng.integers(steps[0], steps[1] + 1))
+                idx[row, k : k + length] = idx[row, k - 1]
+                k += length
+            else:
+                k += 1
+    return idx
+
+
 class SequenceBatches:
     """One epoch's batches; with a seed (training) shuffled, and each unit's start state perturbed by
     ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
-    ``(seed, epoch)`` so that a resumed run sees the same batches."""
+    ``(seed, epoch)`` so that a resumed run sees the same batches. ``feature_hold`` (rate, (lo, hi),
+    feature width) freezes the feature inputs over random spans (:func:`hold_spans`)."""
 
     def __init__(
         self,
@@ -119,7 +158,9 @@ class SequenceBatches:
         state_dim: int = 0,
         joint_noise: float = 0.0,
         joint_dim: int = 0,
+        feature_hold: tuple[float, tuple[int, int], int] | None = None,
     ) -> None:
+        self.feature_hold = feature_hold
         order = np.arange(len(seqs))
         self.noise = None
         self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
@@ -144,6 +185,13 @@ class SequenceBatches:
             rng = np.random.default_rng([self.seed, self.epoch, i, 1])
             shape = (len(idx), batch["x"].shape[1], self.joint_dim)
             batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
+        if self.seed is not None and self.feature_hold is not None and self.feature_hold[0] > 0:
+            rate, steps, f = self.feature_hold
+            rng = np.random.default_rng([self.seed, self.epoch, i, 2])
+            x = batch["x"]
+            idx = torch.from_numpy(hold_spans(rng, (x.shape[0], x.shape[1]), rate, steps))
+            held = torch.gather(x[..., :f], 1, idx[..., None].expand(-1, -1, f))
+            batch["x"] = torch.cat([held, x[..., f:]], dim=-1)
         return batch
 
 
@@ -326,6 +374,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
             2 * mcfg.hidden,
             mcfg.input_noise,
             mcfg.joint_dim,
+            (config.feature_hold, config.feature_hold_steps, mcfg.feature_dim),
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule),

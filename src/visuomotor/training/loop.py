@@ -66,8 +66,11 @@ class NonFiniteLossError(RuntimeError):
 
 
 def _without_epochs(run_config: dict[str, Any] | None) -> dict[str, Any] | None:
-    """What must match on resume: everything but the epoch count (resuming may train longer)."""
-    return None if run_config is None else {k: v for k, v in run_config.items() if k != "epochs"}
+    """What must match on resume: everything but the epoch count (resuming may train longer), compared
+    as JSON sees it (a tuple saved is a list read back)."""
+    if run_config is None:
+        return None
+    return json.loads(json.dumps({k: v for k, v in run_config.items() if k != "epochs"}, sort_keys=True))
 
 
 def _mean(rows: list[dict[str, float]]) -> dict[str, float]:

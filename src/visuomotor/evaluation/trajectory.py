@@ -1,0 +1,50 @@
+"""How closely a policy's closed-loop joint trajectory follows the expert's from the same start.
+
+The policy and the scripted expert each run one episode from the same seed and start position; the
+joint trajectories are compared step by step over the expert's episode (a trajectory that ends early is
+held at its last posture). The reference is a policy that never moves (it holds the start posture):
+``ratio = rmse(policy) / rmse(hold)`` is 0 for a perfect copy of the expert and 1 for a robot that stands
+still. Step-by-step comparison also charges timing differences, so it is a strict measure.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.evaluation.rollout import rollout
+from visuomotor.policies.base import Policy
+
+
+def _rmse(a: np.ndarray, ref: np.ndarray) -> float:
+    n = len(ref)
+    if len(a) < n:  # an episode that stopped early holds its last posture
+        a = np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
+    return float(np.sqrt(np.mean((a[:n] - ref) ** 2)))
+
+
+def trajectory_rmse(
+    env: gym.Env, policy: Policy, seed: int, position: tuple[float, float], condition: str = "trained"
+) -> dict[str, Any]:
+    """Joint RMSE (rad) of ``policy`` and of holding the start posture, against the expert's episode on
+    ``env`` (a ``compound-push`` environment) from the same seed and start position."""
+    options = {"condition": condition, "position": (float(position[0]), float(position[1]))}
+    expert = rollout(env, ScriptedExpert(env.unwrapped), seed, options, record=True).episode
+    run = rollout(env, policy, seed, options, record=True).episode
+    assert expert is not None and run is not None
+    ref = expert.joints.astype(np.float64)
+    hold = np.repeat(ref[:1], len(ref), axis=0)
+    policy_rmse = _rmse(run.joints.astype(np.float64), ref)
+    hold_rmse = _rmse(hold, ref)
+    return {
+        "seed": int(seed),
+        "position": [float(position[0]), float(position[1])],
+        "expert_steps": len(ref),
+        "policy_steps": len(run.joints),
+        "policy_rmse_rad": policy_rmse,
+        "hold_rmse_rad": hold_rmse,
+        "ratio": policy_rmse / max(hold_rmse, 1e-12),
+    }
