@@ -243,6 +243,30 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     an = json.loads((tmp_path / "an" / "analysis.json").read_text())
     assert an["distances"]["in_E"] >= 0 and (tmp_path / "an" / "pca_2d.png").is_file()
     assert (tmp_path / "an" / "pca_3d.png").is_file()
+    assert all(v["demo_rad"] > 0 and v["ratio"] >= 0 for v in an["feature_freeze"].values())
+
+
+def test_feature_freeze_probe_sees_whether_features_drive_the_motion():
+    from visuomotor.evaluation.analyze import feature_freeze
+    from visuomotor.policies.train import Sequences
+
+    model = _model()
+    x = torch.rand(3, 9, 5) * 2 - 1
+    seqs = Sequences(
+        x,
+        torch.full((3,), 8),
+        torch.zeros(3, dtype=torch.long),
+        torch.ones(3, dtype=torch.long),
+        ["push", "push", "finish"],
+        np.zeros(3, int),
+    )
+    batch = seqs.batch(np.arange(3))
+    with torch.no_grad():
+        probe = feature_freeze(model, seqs, batch)
+        assert set(probe) == {"push", "finish"} and probe["push"]["ratio"] != 1.0
+        model.cell.weight_ih[:, :2] = 0.0  # the network ignores the image: freezing it changes nothing
+        probe = feature_freeze(model, seqs, batch)
+    assert all(v["ratio"] == 1.0 for v in probe.values())
 
 
 def test_whole_episode_and_single_baselines_train(small_dataset, small_encoder, tmp_path):

@@ -115,23 +115,13 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
 def cmd_train_policy(args: argparse.Namespace) -> int:
     from visuomotor.policies.train import PolicyTrainConfig, train_policy
 
+    knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
+    knobs += ("blend_joints", "input_noise", "feature_hold")
+    given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
+    if given.get("chain_units"):
+        given["chain"] = True
     config = PolicyTrainConfig(
-        data=args.data,
-        encoder=args.encoder,
-        out=args.out,
-        constraint=args.constraint,
-        whole_episodes=args.whole_episodes,
-        chain=args.chain or args.chain_units > 0,
-        chain_units=args.chain_units,
-        batch_size=args.batch_size,
-        lam=args.lam,
-        hidden=args.hidden,
-        epochs=args.epochs,
-        seed=args.seed,
-        lr=args.lr,
-        blend_joints=args.blend_joints,
-        input_noise=args.input_noise,
-        feature_hold=args.feature_hold,
+        data=args.data, encoder=args.encoder, out=args.out, whole_episodes=args.whole_episodes, **given
     )
     r = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
@@ -266,38 +256,35 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--data", required=True, help="episode file with unit labels")
     tp.add_argument("--encoder", required=True, help="encoder checkpoint folder (copied into the policy)")
     tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
-    tp.add_argument("--constraint", choices=("multi", "single", "none"), default="multi")
+    # Training knobs default to None here: PolicyTrainConfig holds the defaults (one place).
+    tp.add_argument("--constraint", choices=("multi", "single", "none"), help="default: multi")
     tp.add_argument("--whole-episodes", action="store_true", help="train on whole demos (no segmentation)")
     tp.add_argument(
         "--chain",
-        action="store_true",
-        help="train whole demos with the state carried across units and the constraint at each boundary",
+        action=argparse.BooleanOptionalAction,
+        help="whole demos with the state carried across units and the constraint at each boundary (the "
+        "default); --no-chain: each unit its own sequence, started from its initial state",
     )
     tp.add_argument(
         "--chain-units",
         type=int,
-        default=0,
-        help="with --chain: windows of this many consecutive units instead of whole demos (implies --chain)",
+        help="windows of this many consecutive units instead of whole demos (implies --chain)",
     )
-    tp.add_argument("--batch-size", type=int, default=64)
-    tp.add_argument("--lambda", dest="lam", type=float, default=1.0, help="weight of the attractor constraint")
-    tp.add_argument("--hidden", type=int, default=64)
-    tp.add_argument("--epochs", type=int, default=300)
-    tp.add_argument("--lr", type=float, default=3e-3)
-    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--batch-size", type=int)
+    tp.add_argument("--lambda", dest="lam", type=float, help="weight of the attractor constraint")
+    tp.add_argument("--hidden", type=int)
+    tp.add_argument("--epochs", type=int)
+    tp.add_argument("--lr", type=float)
+    tp.add_argument("--seed", type=int)
     tp.add_argument(
         "--blend-joints",
         type=float,
-        default=0.0,
-        help="training input blend for joints: 0 = closed loop (own predictions), 1 = measured",
+        help="training input blend for joints: 0 = closed loop (own predictions, the default), 1 = measured",
     )
-    tp.add_argument(
-        "--input-noise", type=float, default=0.0, help="training: noise (std) on the joint inputs, normalised units"
-    )
+    tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
     tp.add_argument(
         "--feature-hold",
         type=float,
-        default=0.0,
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
     )
     tp.add_argument("--resume", action="store_true")

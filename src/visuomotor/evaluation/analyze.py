@@ -4,6 +4,12 @@ Principal components of the LSTM's hidden and cell states over every unit sequen
 coloured by unit, with the learned initial states (attractors) marked; and the mean distance
 ``||H_p(T_p) - H_q(0)||`` over the pairs ``(p, q)`` in the constraint set E versus pairs not in E. A
 model with attractors has the first much smaller than the second.
+
+It also probes for *causal confusion* (docs/policy.md): every unit is generated closed loop on the
+joints twice, once with its measured image features and once with the features frozen at the unit's
+first step (a world that does not react). ``feature_freeze`` gives, per unit, the joint path length of
+the demonstration and of both generations; a ratio ``frozen / measured`` near 0 means the network moves
+only when the image moves — it follows the block instead of pushing it, and in closed loop it stalls.
 """
 
 from __future__ import annotations
@@ -25,6 +31,38 @@ def pca(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
     var = s**2 / max(1, len(x) - 1)
     return mean, vt[:k], var[:k] / var.sum()
+
+
+@torch.no_grad()
+def feature_freeze(model: Any, seqs: Any, batch: dict[str, torch.Tensor]) -> dict[str, dict[str, float]]:
+    """Per unit: mean joint path length (rad) of the demos, of the closed-loop generation with measured
+    features and with the features frozen at the unit's first step, and ``ratio`` = frozen / measured."""
+    f = model.config.feature_dim
+    x = batch["x"]
+    frozen = x.clone()
+    frozen[:, :, :f] = x[:, :1, :f]
+    pred, _, _ = model.rollout(x, batch["start"], batch["lengths"])
+    pred_frozen, _, _ = model.rollout(frozen, batch["start"], batch["lengths"])
+    mask = batch["mask"].numpy().astype(bool)
+
+    def path(seq: torch.Tensor) -> np.ndarray:
+        j = model.denormalise_joints(torch.cat([x[:, :1, f:], seq[:, :, f:]], dim=1)).numpy()
+        steps = np.abs(np.diff(j, axis=1)).sum(-1)
+        return (steps * mask).sum(1)
+
+    demo, measured, still = path(batch["y"]), path(pred), path(pred_frozen)
+    out: dict[str, dict[str, float]] = {}
+    names = np.array(seqs.names)
+    for name in sorted(set(seqs.names)):
+        rows = names == name
+        m = float(measured[rows].mean())
+        out[name] = {
+            "demo_rad": float(demo[rows].mean()),
+            "measured_rad": m,
+            "frozen_rad": float(still[rows].mean()),
+            "ratio": float(still[rows].mean() / m) if m > 0 else float("nan"),
+        }
+    return out
 
 
 @torch.no_grad()
@@ -50,6 +88,8 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
             (in_e if (p, q.name) in e_set else not_e).append(d)
     distances = {"in_E": float(np.mean(in_e)), "not_in_E": float(np.mean(not_e)) if not_e else float("nan")}
     distances["ratio"] = distances["in_E"] / distances["not_in_E"] if not_e else float("nan")
+
+    freeze = feature_freeze(model, seqs, b)
 
     valid = np.concatenate([states[i, : lengths[i]].numpy() for i in range(len(seqs))])
     mean, axes, ratio = pca(np.concatenate([valid, att]), 3)
@@ -93,6 +133,7 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
         "sequences": len(seqs),
         "explained_variance": ratio.tolist(),
         "distances": distances,
+        "feature_freeze": freeze,
         "units": sorted(unit_of),
     }
     atomic_write_json(out_dir / "analysis.json", doc)

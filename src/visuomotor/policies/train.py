@@ -40,15 +40,19 @@ class PolicyTrainConfig:
     out: str
     constraint: str = "multi"
     whole_episodes: bool = False
-    chain: bool = False
+    chain: bool = True
     chain_units: int = 0
     drop_holds: bool = True
     lam: float = 1.0
     hidden: int = 64
     epochs: int = 300
-    batch_size: int = 64
-    lr: float = 3e-3
+    batch_size: int = 8
+    lr: float = 6e-3
     lr_schedule: str = "cosine"
+    #: ``"last"``: keep the final epoch's weights (the cosine schedule ends at 2% of the rate); ``"best"``:
+    #: the epoch with the lowest validation loss. The validation loss is measured with the measured image
+    #: features and did not predict closed-loop success (docs/policy.md).
+    keep: str = "last"
     seed: int = 0
     val_share: float = 0.1
     blend_joints: float = 0.0
@@ -57,7 +61,7 @@ class PolicyTrainConfig:
     #: Training only: the chance per step that the image features entering the network freeze at their
     #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
     #: :func:`hold_spans`; 0 = off.
-    feature_hold: float = 0.0
+    feature_hold: float = 0.1
     feature_hold_steps: tuple[int, int] = (5, 20)
 
     def __post_init__(self) -> None:
@@ -75,7 +79,7 @@ class PolicyTrainConfig:
             raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
             raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
-        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)
+        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep)
 
     @property
     def effective_constraint(self) -> str:
@@ -359,7 +363,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     joints = torch.cat([demos[i]["joints"] for i in train_ids])
     model.joint_min.copy_(joints.min(0).values)
     model.joint_max.copy_(joints.max(0).values)
-    seq_args = (model, config.whole_episodes, config.chain, config.chain_units)
+    seq_args = (model, config.whole_episodes, config.chain and not config.whole_episodes, config.chain_units)
     train = build_sequences([demos[i] for i in train_ids], *seq_args)
     val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
@@ -377,7 +381,9 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
             (config.feature_hold, config.feature_hold_steps, mcfg.feature_dim),
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
-        TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule),
+        TrainConfig(
+            epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule, keep=config.keep
+        ),
         out,
         resume=resume,
         progress=progress,

@@ -42,8 +42,13 @@ class TrainConfig:
     #: ``"constant"`` or ``"cosine"`` (per epoch, from ``lr`` down to ``lr_final * lr`` at the last epoch).
     lr_schedule: str = "constant"
     lr_final: float = 0.02
+    #: Which weights the model holds on return: ``"best"`` by validation loss, or ``"last"`` (the final
+    #: epoch's; the policy uses it, docs/policy.md says why).
+    keep: str = "best"
 
     def __post_init__(self) -> None:
+        if self.keep not in ("best", "last"):
+            raise ValueError(f"TrainConfig.keep must be 'best' or 'last', got {self.keep!r}")
         if self.epochs < 1:
             raise ValueError(f"TrainConfig.epochs must be >= 1, got {self.epochs}")
         if not self.lr > 0:
@@ -92,7 +97,8 @@ def fit(
     """Train ``model`` for ``config.epochs`` epochs; return ``{"history", "best_epoch", "best_val"}``.
 
     ``train_batches(epoch)`` gives that epoch's batches (deterministic in the epoch); ``val_batches()``
-    the validation batches. On return the model holds the **best** weights by validation loss.
+    the validation batches. On return the model holds the **best** weights by validation loss (or the
+    last epoch's, ``config.keep``).
     ``run_config`` (the full run configuration) must match on resume, except ``epochs``.
     """
     run_dir = Path(run_dir)
@@ -175,7 +181,7 @@ def fit(
     finally:
         bar.close()
         tb.close()
-    if best_path.exists():
+    if config.keep == "best" and best_path.exists():
         from safetensors.torch import load_file
 
         load_state_into(model, load_file(str(best_path)), str(best_path))
