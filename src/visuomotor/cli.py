@@ -65,6 +65,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         seed=args.seed,
         image_size=args.image_size,
         position=args.position,
+        min_pushes=args.min_pushes,
     )
     doc = run_episodes(config, video=args.video, progress=not args.quiet)
     lo, hi = doc["success_ci95"]
@@ -223,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--image-size", type=int, default=64)
     r.add_argument("--position", type=_position, default=None, help="fix the block start X,Y (m) for every episode")
+    r.add_argument(
+        "--min-pushes", type=int, default=None, help="only start positions that need at least N push strokes"
+    )
     r.add_argument("--json", help="write the results as JSON here")
     r.add_argument("--video", help="write a video of the first episode here")
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -108,14 +108,20 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
 def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:
     """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions,
     relative to holding the start posture (:mod:`visuomotor.evaluation.trajectory`)."""
+    run = RunConfig(policy=pol_dir, condition="trained", seed=config.seed)
     env = make_task_env("compound-push")
     try:
         policy = load_policy(pol_dir, env)
+        rows = [
+            trajectory_rmse(env, policy, config.seed + i, run.episode_options(i)["position"]) for i in range(episodes)
+        ]
     finally:
         env.close()
-    run = RunConfig(policy=pol_dir, condition="trained", seed=config.seed)
-    rows = [trajectory_rmse(policy, config.seed + i, run.episode_options(i)["position"]) for i in range(episodes)]
-    return {"episodes": rows, "median_ratio": float(np.median([r["ratio"] for r in rows]))}
+    return {
+        "episodes": rows,
+        "median_ratio": float(np.median([r["ratio"] for r in rows])),
+        "median_dtw_ratio": float(np.median([r["dtw_ratio"] for r in rows])),
+    }
 
 
 def _fresh(folder: Path) -> None:
@@ -148,14 +154,15 @@ def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, a
         "",
         (f"Control step (encode + LSTM step): median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms." if lat else ""),
         "",
-        "Closed-loop joint trajectory against the expert's from the same start (RMSE over the expert's "
-        "episode; `hold` = standing still at the start posture):",
+        "Closed-loop joint trajectory against the expert's from the same start (RMSE step by step over the "
+        "expert's episode, and after time alignment by dynamic time warping; `hold` = standing still at the "
+        "start posture; ratio = policy / hold):",
         "",
-        "| seed | position (cm) | policy RMSE (rad) | hold RMSE (rad) | ratio |",
-        "| --- | --- | --- | --- | --- |",
+        "| seed | position (cm) | policy RMSE (rad) | hold RMSE (rad) | ratio | time-aligned ratio |",
+        "| --- | --- | --- | --- | --- | --- |",
         *(
             f"| {r['seed']} | ({r['position'][0] * 100:.0f}, {r['position'][1] * 100:.0f}) | "
-            f"{r['policy_rmse_rad']:.3f} | {r['hold_rmse_rad']:.3f} | {r['ratio']:.2f} |"
+            f"{r['policy_rmse_rad']:.3f} | {r['hold_rmse_rad']:.3f} | {r['ratio']:.2f} | {r['dtw_ratio']:.2f} |"
             for r in results["trajectory"]["episodes"]
         ),
         "",

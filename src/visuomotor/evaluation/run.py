@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from visuomotor.envs import CONDITIONS, TASKS, condition_positions, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
 from visuomotor.evaluation.video import annotate, write_video
 from visuomotor.policies.base import Policy
@@ -30,8 +31,13 @@ class RunConfig:
     seed: int = 0
     image_size: int = 64
     position: tuple[float, float] | None = None
+    #: Keep only the condition's start positions that need at least this many push strokes (the
+    #: composition test: ``--min-pushes 3`` on a policy trained with ``collect --max-pushes 2``).
+    min_pushes: int | None = None
 
     def __post_init__(self) -> None:
+        if self.min_pushes is not None and not self.positions():
+            raise ValueError(f"RunConfig.min_pushes: no {self.condition} start position needs {self.min_pushes} pushes")
         if self.task not in TASKS:
             raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
         if self.condition not in CONDITIONS:
@@ -39,8 +45,17 @@ class RunConfig:
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
 
+    def positions(self) -> list[tuple[float, float]]:
+        """The start positions episodes cycle through."""
+        if self.position is not None:
+            return [self.position]
+        positions = condition_positions(self.condition)
+        if self.min_pushes is not None:
+            positions = [p for p in positions if DEFAULT_TASK.pushes_needed(p[1]) >= self.min_pushes]
+        return positions
+
     def episode_options(self, i: int) -> dict[str, Any]:
-        positions = [self.position] if self.position is not None else condition_positions(self.condition)
+        positions = self.positions()
         x, y = positions[i % len(positions)]
         return {"condition": self.condition, "position": (float(x), float(y))}
 

@@ -4,7 +4,11 @@ The policy and the scripted expert each run one episode from the same seed and s
 joint trajectories are compared step by step over the expert's episode (a trajectory that ends early is
 held at its last posture). The reference is a policy that never moves (it holds the start posture):
 ``ratio = rmse(policy) / rmse(hold)`` is 0 for a perfect copy of the expert and 1 for a robot that stands
-still. Step-by-step comparison also charges timing differences, so it is a strict measure.
+still. Step-by-step comparison also charges timing differences (a policy that pushes in one
+continuous stroke finishes earlier than the expert and is charged for it), so the time-aligned RMSE
+(dynamic time warping: each step of the expert's matched, in order, to a step of the policy's; see
+:func:`dtw_rmse`) is reported beside it: ``dtw_ratio`` compares the path, ``ratio`` the path and
+its timing.
 """
 
 from __future__ import annotations
@@ -26,6 +30,19 @@ def _rmse(a: np.ndarray, ref: np.ndarray) -> float:
     return float(np.sqrt(np.mean((a[:n] - ref) ** 2)))
 
 
+def dtw_rmse(a: np.ndarray, ref: np.ndarray) -> float:
+    """Time-aligned RMSE of ``a [M, J]`` against ``ref [N, J]``: every reference step is matched to one
+    step of ``a``, in order (monotone, a step of ``a`` may serve several reference steps and steps of
+    ``a`` may go unmatched), minimising the summed squared distance (dynamic time warping with the
+    reference as the time axis); the mean is over the reference's steps and joints, so a trajectory that
+    stands still scores the same whatever its length."""
+    cost = ((ref[:, None, :] - a[None, :, :]) ** 2).sum(-1)  # [N, M]
+    total = cost[0].copy()
+    for i in range(1, len(ref)):
+        total = cost[i] + np.minimum.accumulate(total)
+    return float(np.sqrt(total.min() / (len(ref) * ref.shape[1])))
+
+
 def trajectory_rmse(
     env: gym.Env, policy: Policy, seed: int, position: tuple[float, float], condition: str = "trained"
 ) -> dict[str, Any]:
@@ -37,8 +54,10 @@ def trajectory_rmse(
     assert expert is not None and run is not None
     ref = expert.joints.astype(np.float64)
     hold = np.repeat(ref[:1], len(ref), axis=0)
-    policy_rmse = _rmse(run.joints.astype(np.float64), ref)
+    joints = run.joints.astype(np.float64)
+    policy_rmse = _rmse(joints, ref)
     hold_rmse = _rmse(hold, ref)
+    policy_dtw, hold_dtw = dtw_rmse(joints, ref), dtw_rmse(hold[:1], ref)
     return {
         "seed": int(seed),
         "position": [float(position[0]), float(position[1])],
@@ -47,4 +66,7 @@ def trajectory_rmse(
         "policy_rmse_rad": policy_rmse,
         "hold_rmse_rad": hold_rmse,
         "ratio": policy_rmse / max(hold_rmse, 1e-12),
+        "policy_dtw_rmse_rad": policy_dtw,
+        "hold_dtw_rmse_rad": hold_dtw,
+        "dtw_ratio": policy_dtw / max(hold_dtw, 1e-12),
     }
