@@ -103,7 +103,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        for name, hidden, joints, t, batch, n in (("default", 64, 5, 50, 64, 1920), ("peer", 50, 8, 187, 5, 100)):
+        for name, hidden, joints, t, batch, n in (("default", 64, 5, 130, 8, 240), ("peer", 50, 8, 187, 5, 100)):
             row = {"shapes": name, "hidden": hidden, "joints": joints, "T": t, "batch": batch}
             row.update({f"control_{k}": v for k, v in control_step(hidden, joints).items()})
             row.update(training(hidden, joints, t, batch, n, tmp, name))

@@ -73,3 +73,19 @@ def test_cli_errors_are_one_clear_line(tmp_path, capsys):
     assert "no such policy folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["collect", "--out", "x.h5", "--condition", "windy"])
+
+
+def test_train_policy_flags_default_to_the_config_and_override_it():
+    from visuomotor.cli import build_parser, policy_config
+    from visuomotor.policies.train import PolicyTrainConfig
+
+    base = ["train-policy", "--data", "d.h5", "--encoder", "e", "--out", "o"]
+    default = policy_config(build_parser().parse_args(base))
+    ref = PolicyTrainConfig(data="d.h5", encoder="e", out="o")
+    assert default == ref and default.chain and default.feature_hold == ref.feature_hold > 0
+    args = build_parser().parse_args(
+        [*base, "--no-chain", "--feature-hold", "0", "--batch-size", "32", "--constraint", "single"]
+    )
+    cfg = policy_config(args)
+    assert not cfg.chain and cfg.feature_hold == 0 and cfg.batch_size == 32 and cfg.constraint == "single"
+    assert policy_config(build_parser().parse_args([*base, "--chain-units", "2"])).chain

@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from visuomotor.envs import CONDITIONS, TASKS
 from visuomotor.training.checkpoint import atomic_write_json
@@ -113,17 +114,24 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_train_policy(args: argparse.Namespace) -> int:
-    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+def policy_config(args: argparse.Namespace) -> Any:
+    """The :class:`PolicyTrainConfig` of ``train-policy``'s flags; a flag left out keeps the config's default."""
+    from visuomotor.policies.train import PolicyTrainConfig
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
     knobs += ("blend_joints", "input_noise", "feature_hold")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
-    config = PolicyTrainConfig(
+    return PolicyTrainConfig(
         data=args.data, encoder=args.encoder, out=args.out, whole_episodes=args.whole_episodes, **given
     )
+
+
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from visuomotor.policies.train import train_policy
+
+    config = policy_config(args)
     r = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
         f"policy ({config.effective_constraint}) -> {r['out']}: best epoch {r['best_epoch']}, val loss "
