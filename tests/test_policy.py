@@ -121,7 +121,11 @@ def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
     assert not torch.equal(a["x"][..., :2], plain["x"][..., :2])
     diffs = (a["x"][:, 1:, :2] - a["x"][:, :-1, :2]).abs().sum(-1)
     assert (diffs == 0).float().mean() > 0.3  # frozen steps repeat the previous features exactly
-    assert "x" in SequenceBatches(seqs, 2, seed=None, epoch=0, feature_hold=hold)[0]
+    noisy = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=(0.0, (3, 6), 2), feature_noise=0.05)[0]
+    again = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=(0.0, (3, 6), 2), feature_noise=0.05)[0]
+    assert torch.equal(noisy["x"], again["x"]) and torch.equal(noisy["y"], plain["y"])
+    assert torch.equal(noisy["x"][..., 2:], plain["x"][..., 2:])
+    assert 0.03 < (noisy["x"][..., :2] - plain["x"][..., :2]).std() < 0.07
     assert torch.equal(SequenceBatches(seqs, 4, seed=None, epoch=0, feature_hold=hold)[0]["x"], seqs.x[:, :-1])
 
 

@@ -119,7 +119,7 @@ def policy_config(args: argparse.Namespace) -> Any:
     from visuomotor.policies.train import PolicyTrainConfig
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("blend_joints", "input_noise", "feature_hold")
+    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
@@ -298,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--feature-hold",
         type=float,
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
+    )
+    tp.add_argument(
+        "--feature-noise", type=float, help="training: noise (std) on the image-feature inputs, normalised units"
     )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")

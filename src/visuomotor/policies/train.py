@@ -63,9 +63,14 @@ class PolicyTrainConfig:
     #: :func:`hold_spans`; 0 = off.
     feature_hold: float = 0.1
     feature_hold_steps: tuple[int, int] = (5, 20)
+    #: Training only: Gaussian noise (std, normalised units) on the image-feature inputs of every step
+    #: (the targets stay clean), drawn from the run's seed; 0 = off.
+    feature_noise: float = 0.0
 
     def __post_init__(self) -> None:
         self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
+        if self.feature_noise < 0:
+            raise ValueError(f"PolicyTrainConfig.feature_noise must be >= 0, got {self.feature_noise}")
         if not 0.0 <= self.feature_hold < 1.0:
             raise ValueError(f"PolicyTrainConfig.feature_hold must lie in [0, 1), got {self.feature_hold}")
         lo, hi = self.feature_hold_steps
@@ -163,8 +168,9 @@ class SequenceBatches:
         joint_noise: float = 0.0,
         joint_dim: int = 0,
         feature_hold: tuple[float, tuple[int, int], int] | None = None,
+        feature_noise: float = 0.0,
     ) -> None:
-        self.feature_hold = feature_hold
+        self.feature_hold, self.feature_noise = feature_hold, feature_noise
         order = np.arange(len(seqs))
         self.noise = None
         self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
@@ -196,6 +202,12 @@ class SequenceBatches:
             idx = torch.from_numpy(hold_spans(rng, (x.shape[0], x.shape[1]), rate, steps))
             held = torch.gather(x[..., :f], 1, idx[..., None].expand(-1, -1, f))
             batch["x"] = torch.cat([held, x[..., f:]], dim=-1)
+        if self.seed is not None and self.feature_noise > 0 and self.feature_hold is not None:
+            f = self.feature_hold[2]
+            rng = np.random.default_rng([self.seed, self.epoch, i, 3])
+            x = batch["x"]
+            noise = torch.from_numpy(rng.normal(0.0, self.feature_noise, (*x.shape[:2], f)).astype(np.float32))
+            batch["x"] = torch.cat([x[..., :f] + noise, x[..., f:]], dim=-1)
         return batch
 
 
@@ -379,6 +391,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
             mcfg.input_noise,
             mcfg.joint_dim,
             (config.feature_hold, config.feature_hold_steps, mcfg.feature_dim),
+            config.feature_noise,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(
