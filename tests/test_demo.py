@@ -23,6 +23,10 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
         "run_trained.mp4",
     ):
         assert (out / path).is_file(), path
+    # The closed-loop joint path on training positions follows the expert's: time-aligned RMSE below
+    # 0.3 x that of a robot standing still (a stalled policy scores 0.4-0.7, the full demo's 0.06-0.07).
+    traj = results["trajectory"]
+    assert len(traj["episodes"]) == 3 and traj["median_dtw_ratio"] < 0.3, traj
     report = (out / "report.md").read_text()
     assert "| trained |" in report and "pairs in E" in report
     assert "| trained |" in capsys.readouterr().out

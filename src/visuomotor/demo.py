@@ -39,7 +39,7 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         if self.quick:
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 120, 5
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 250, 5
 
     @property
     def demos_per_position(self) -> int:
