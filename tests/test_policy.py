@@ -67,18 +67,19 @@ def test_closed_loop_training_feeds_predictions_back():
     assert not torch.allclose(p1[:, 1:], p3[:, 1:])
 
 
-def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
-    from visuomotor.policies.train import SequenceBatches, Sequences
+def _unit_sequences(n: int, t: int):
+    """``n`` random sequences of ``t`` steps (2 features + 3 joints), all starting and ending in state 0."""
+    from visuomotor.policies.train import Sequences
 
-    x = torch.rand(4, 7, 5) * 2 - 1
-    seqs = Sequences(
-        x,
-        torch.full((4,), 6),
-        torch.zeros(4, dtype=torch.long),
-        torch.zeros(4, dtype=torch.long),
-        ["u"] * 4,
-        np.zeros(4, int),
-    )
+    x = torch.rand(n, t + 1, 5) * 2 - 1
+    zeros = torch.zeros(n, dtype=torch.long)
+    return Sequences(x, torch.full((n,), t), zeros, zeros.clone(), ["u"] * n, np.zeros(n, int))
+
+
+def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
+    from visuomotor.policies.train import SequenceBatches
+
+    seqs = _unit_sequences(4, 6)
     a = SequenceBatches(seqs, 2, seed=0, epoch=3, joint_noise=0.05, joint_dim=3)[1]
     b = SequenceBatches(seqs, 2, seed=0, epoch=3, joint_noise=0.05, joint_dim=3)[1]
     assert torch.equal(a["joint_noise"], b["joint_noise"]) and a["joint_noise"].shape == (2, 6, 3)
@@ -91,7 +92,7 @@ def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
 
 
 def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
-    from visuomotor.policies.train import SequenceBatches, Sequences, hold_spans
+    from visuomotor.policies.train import SequenceBatches, hold_spans
 
     idx = hold_spans(np.random.default_rng(0), (3, 50), 0.2, (2, 4))
     t = np.arange(50)
@@ -102,15 +103,7 @@ def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
             assert row[k] == row[k - 1]
     assert np.array_equal(hold_spans(np.random.default_rng(0), (3, 50), 0.0, (2, 4)), np.tile(t, (3, 1)))
 
-    x = torch.rand(4, 31, 5) * 2 - 1
-    seqs = Sequences(
-        x,
-        torch.full((4,), 30),
-        torch.zeros(4, dtype=torch.long),
-        torch.zeros(4, dtype=torch.long),
-        ["u"] * 4,
-        np.zeros(4, int),
-    )
+    seqs = _unit_sequences(4, 30)
     hold = (0.3, (3, 6), 2)
     a = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
     b = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
