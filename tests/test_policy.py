@@ -104,9 +104,9 @@ def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
     assert np.array_equal(hold_spans(np.random.default_rng(0), (3, 50), 0.0, (2, 4)), np.tile(t, (3, 1)))
 
     seqs = _unit_sequences(4, 30)
-    hold = (0.3, (3, 6), 2)
-    a = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
-    b = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=hold)[0]
+    hold = {"feature_dim": 2, "feature_hold": 0.3, "feature_hold_steps": (3, 6)}
+    a = SequenceBatches(seqs, 2, seed=0, epoch=1, **hold)[0]
+    b = SequenceBatches(seqs, 2, seed=0, epoch=1, **hold)[0]
     plain = SequenceBatches(seqs, 2, seed=0, epoch=1)[0]
     assert torch.equal(a["x"], b["x"])  # seeded: a resumed run sees the same batches
     assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:])  # joints untouched
@@ -114,12 +114,12 @@ def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
     assert not torch.equal(a["x"][..., :2], plain["x"][..., :2])
     diffs = (a["x"][:, 1:, :2] - a["x"][:, :-1, :2]).abs().sum(-1)
     assert (diffs == 0).float().mean() > 0.3  # frozen steps repeat the previous features exactly
-    noisy = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=(0.0, (3, 6), 2), feature_noise=0.05)[0]
-    again = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_hold=(0.0, (3, 6), 2), feature_noise=0.05)[0]
+    noisy = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_dim=2, feature_noise=0.05)[0]
+    again = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_dim=2, feature_noise=0.05)[0]
     assert torch.equal(noisy["x"], again["x"]) and torch.equal(noisy["y"], plain["y"])
     assert torch.equal(noisy["x"][..., 2:], plain["x"][..., 2:])
     assert 0.03 < (noisy["x"][..., :2] - plain["x"][..., :2]).std() < 0.07
-    assert torch.equal(SequenceBatches(seqs, 4, seed=None, epoch=0, feature_hold=hold)[0]["x"], seqs.x[:, :-1])
+    assert torch.equal(SequenceBatches(seqs, 4, seed=None, epoch=0, **hold)[0]["x"], seqs.x[:, :-1])
 
 
 def test_blend_coefficient_mixes_measured_and_predicted_inputs():
@@ -259,10 +259,12 @@ def test_feature_freeze_probe_sees_whether_features_drive_the_motion():
     )
     batch = seqs.batch(np.arange(3))
     with torch.no_grad():
-        probe = feature_freeze(model, seqs, batch)
+        pred = model.rollout(batch["x"], batch["start"], batch["lengths"])[0]
+        probe = feature_freeze(model, seqs.names, batch, pred)
         assert set(probe) == {"push", "finish"} and probe["push"]["ratio"] != 1.0
         model.cell.weight_ih[:, :2] = 0.0  # the network ignores the image: freezing it changes nothing
-        probe = feature_freeze(model, seqs, batch)
+        pred = model.rollout(batch["x"], batch["start"], batch["lengths"])[0]
+        probe = feature_freeze(model, seqs.names, batch, pred)
     assert all(v["ratio"] == 1.0 for v in probe.values())
 
 

@@ -34,14 +34,16 @@ def pca(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @torch.no_grad()
-def feature_freeze(model: Any, seqs: Any, batch: dict[str, torch.Tensor]) -> dict[str, dict[str, float]]:
+def feature_freeze(
+    model: Any, names: list[str], batch: dict[str, torch.Tensor], pred: torch.Tensor
+) -> dict[str, dict[str, float]]:
     """Per unit: mean joint path length (rad) of the demos, of the closed-loop generation with measured
-    features and with the features frozen at the unit's first step, and ``ratio`` = frozen / measured."""
+    features (``pred``, the model's rollout of ``batch``) and with the features frozen at the unit's first
+    step, and ``ratio`` = frozen / measured. ``names [B]``: the unit of each sequence."""
     f = model.config.feature_dim
     x = batch["x"]
     frozen = x.clone()
     frozen[:, :, :f] = x[:, :1, :f]
-    pred, _, _ = model.rollout(x, batch["start"], batch["lengths"])
     pred_frozen, _, _ = model.rollout(frozen, batch["start"], batch["lengths"])
     mask = batch["mask"].numpy().astype(bool)
 
@@ -52,9 +54,9 @@ def feature_freeze(model: Any, seqs: Any, batch: dict[str, torch.Tensor]) -> dic
 
     demo, measured, still = path(batch["y"]), path(pred), path(pred_frozen)
     out: dict[str, dict[str, float]] = {}
-    names = np.array(seqs.names)
-    for name in sorted(set(seqs.names)):
-        rows = names == name
+    unit = np.array(names)
+    for name in sorted(set(names)):
+        rows = unit == name
         m = float(measured[rows].mean())
         out[name] = {
             "demo_rad": float(demo[rows].mean()),
@@ -74,7 +76,7 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
     demos, _ = load_demos(data, policy.encoder)
     seqs = build_sequences(demos, model, whole=False)
     b = seqs.batch(np.arange(len(seqs)))
-    _, states, final = model.rollout(b["x"], b["start"], b["lengths"])
+    pred, states, final = model.rollout(b["x"], b["start"], b["lengths"])
     att = model.attractors().numpy()
     final = final.numpy()
     lengths = b["lengths"].numpy()
@@ -89,7 +91,7 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
     distances = {"in_E": float(np.mean(in_e)), "not_in_E": float(np.mean(not_e)) if not_e else float("nan")}
     distances["ratio"] = distances["in_E"] / distances["not_in_E"] if not_e else float("nan")
 
-    freeze = feature_freeze(model, seqs, b)
+    freeze = feature_freeze(model, seqs.names, b, pred)
 
     valid = np.concatenate([states[i, : lengths[i]].numpy() for i in range(len(seqs))])
     mean, axes, ratio = pca(np.concatenate([valid, att]), 3)

@@ -36,14 +36,14 @@ class RunConfig:
     min_pushes: int | None = None
 
     def __post_init__(self) -> None:
-        if self.min_pushes is not None and not self.positions():
-            raise ValueError(f"RunConfig.min_pushes: no {self.condition} start position needs {self.min_pushes} pushes")
         if self.task not in TASKS:
             raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
         if self.condition not in CONDITIONS:
             raise ValueError(f"RunConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
+        if self.min_pushes is not None and not self.positions():
+            raise ValueError(f"RunConfig.min_pushes: no {self.condition} start position needs {self.min_pushes} pushes")
 
     def positions(self) -> list[tuple[float, float]]:
         """The start positions episodes cycle through."""

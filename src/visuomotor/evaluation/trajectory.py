@@ -53,11 +53,10 @@ def trajectory_rmse(
     run = rollout(env, policy, seed, options, record=True).episode
     assert expert is not None and run is not None
     ref = expert.joints.astype(np.float64)
-    hold = np.repeat(ref[:1], len(ref), axis=0)
     joints = run.joints.astype(np.float64)
-    policy_rmse = _rmse(joints, ref)
-    hold_rmse = _rmse(hold, ref)
-    policy_dtw, hold_dtw = dtw_rmse(joints, ref), dtw_rmse(hold[:1], ref)
+    policy_rmse, policy_dtw = _rmse(joints, ref), dtw_rmse(joints, ref)
+    # Standing still is one posture: any alignment matches it to every step, so both RMSEs agree.
+    hold_rmse = hold_dtw = _rmse(ref[:1], ref)
     return {
         "seed": int(seed),
         "position": [float(position[0]), float(position[1])],

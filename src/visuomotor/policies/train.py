@@ -154,8 +154,9 @@ def hold_spans(rng: np.random.Generator, shape: tuple[int, int], rate: float, st
 class SequenceBatches:
     """One epoch's batches; with a seed (training) shuffled, and each unit's start state perturbed by
     ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
-    ``(seed, epoch)`` so that a resumed run sees the same batches. ``feature_hold`` (rate, (lo, hi),
-    feature width) freezes the feature inputs over random spans (:func:`hold_spans`)."""
+    ``(seed, epoch)`` so that a resumed run sees the same batches. The first ``feature_dim`` input
+    columns are image features: ``feature_hold`` freezes them over random spans (:func:`hold_spans`,
+    span lengths ``feature_hold_steps``), ``feature_noise`` adds Gaussian noise to them."""
 
     def __init__(
         self,
@@ -167,10 +168,13 @@ class SequenceBatches:
         state_dim: int = 0,
         joint_noise: float = 0.0,
         joint_dim: int = 0,
-        feature_hold: tuple[float, tuple[int, int], int] | None = None,
+        feature_dim: int = 0,
+        feature_hold: float = 0.0,
+        feature_hold_steps: tuple[int, int] = (5, 20),
         feature_noise: float = 0.0,
     ) -> None:
-        self.feature_hold, self.feature_noise = feature_hold, feature_noise
+        self.feature_dim, self.feature_hold, self.feature_hold_steps = feature_dim, feature_hold, feature_hold_steps
+        self.feature_noise = feature_noise
         order = np.arange(len(seqs))
         self.noise = None
         self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
@@ -195,19 +199,18 @@ class SequenceBatches:
             rng = np.random.default_rng([self.seed, self.epoch, i, 1])
             shape = (len(idx), batch["x"].shape[1], self.joint_dim)
             batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
-        if self.seed is not None and self.feature_hold is not None and self.feature_hold[0] > 0:
-            rate, steps, f = self.feature_hold
-            rng = np.random.default_rng([self.seed, self.epoch, i, 2])
+        f = self.feature_dim
+        if self.seed is not None and f > 0 and (self.feature_hold > 0 or self.feature_noise > 0):
             x = batch["x"]
-            idx = torch.from_numpy(hold_spans(rng, (x.shape[0], x.shape[1]), rate, steps))
-            held = torch.gather(x[..., :f], 1, idx[..., None].expand(-1, -1, f))
-            batch["x"] = torch.cat([held, x[..., f:]], dim=-1)
-        if self.seed is not None and self.feature_noise > 0 and self.feature_hold is not None:
-            f = self.feature_hold[2]
-            rng = np.random.default_rng([self.seed, self.epoch, i, 3])
-            x = batch["x"]
-            noise = torch.from_numpy(rng.normal(0.0, self.feature_noise, (*x.shape[:2], f)).astype(np.float32))
-            batch["x"] = torch.cat([x[..., :f] + noise, x[..., f:]], dim=-1)
+            feats = x[..., :f]
+            if self.feature_hold > 0:
+                rng = np.random.default_rng([self.seed, self.epoch, i, 2])
+                idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
+                feats = torch.gather(feats, 1, torch.from_numpy(idx)[..., None].expand(-1, -1, f))
+            if self.feature_noise > 0:
+                rng = np.random.default_rng([self.seed, self.epoch, i, 3])
+                feats = feats + torch.from_numpy(rng.normal(0.0, self.feature_noise, feats.shape).astype(np.float32))
+            batch["x"] = torch.cat([feats, x[..., f:]], dim=-1)
         return batch
 
 
@@ -390,7 +393,9 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
             2 * mcfg.hidden,
             mcfg.input_noise,
             mcfg.joint_dim,
-            (config.feature_hold, config.feature_hold_steps, mcfg.feature_dim),
+            mcfg.feature_dim,
+            config.feature_hold,
+            config.feature_hold_steps,
             config.feature_noise,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),

@@ -88,7 +88,8 @@ class GMM:
         return self
 
     def moments_by_group(self, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`moments` for many groups of points at once: ``groups [G, n, D]`` -> ``[G, D]``, ``[G, D, D]``."""
+        """Mean and covariance of the mixture re-weighted by each group of points (the cluster weights are
+        the group's average posterior responsibility): ``groups [G, n, D]`` -> ``[G, D]``, ``[G, D, D]``."""
         assert self.mu is not None and self.sigma is not None
         g, n, d = groups.shape
         logp = self._log_gauss(groups.reshape(g * n, d)) + self.logw[None]
@@ -123,7 +124,8 @@ class DynamicsPrior:
         self.gmm.fit(z.reshape(-1, z.shape[2]), rng)
 
     def evaluate_steps(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """:meth:`evaluate` for every time step of ``Z [N, T, D]`` at once -> ``[T, D]``, ``[T, D, D]``."""
+        """NIW parameters ``(mu0, Phi, m, n0)`` of every time step of the tuples ``Z [N, T, D]`` at once:
+        ``[T, D]``, ``[T, D, D]`` and the prior strength twice."""
         mu0, phi = self.gmm.moments_by_group(np.swapaxes(Z, 0, 1))
         return mu0, self.strength * phi, self.strength, self.strength
 

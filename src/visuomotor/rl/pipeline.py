@@ -241,27 +241,26 @@ def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:
     from visuomotor.data.episodes import EpisodeDataset
     from visuomotor.encoders import load_encoder
     from visuomotor.encoders.spatial import SpatialAutoencoder
+    from visuomotor.encoders.train import encode_all
+    from visuomotor.evaluation.encoder_eval import LinearProbe
 
     encoder = load_encoder(encoder_dir)
     if not isinstance(encoder, SpatialAutoencoder):
         return {"points": [], "note": "not a spatial encoder"}
-    frames, obj, tip = [], [], []
+    frames, states = [], []
     with EpisodeDataset(images) as ds:
         for i in range(len(ds)):
             ep = ds.load(i)
             frames.append(ep.images)
-            obj.append(ep.states[:, :2])
-            tip.append(ep.states[:, 2:4])
-    imgs, o, p = np.concatenate(frames), np.concatenate(obj), np.concatenate(tip)
+            states.append(ep.states[:, :4])
+    obs = np.concatenate(states)
+    o, p = obs[:, :2], obs[:, 2:4]  # object and tip xy
     torch.set_flush_denormal(True)
-    with torch.no_grad():
-        chw = torch.from_numpy(imgs).permute(0, 3, 1, 2)
-        raw = torch.cat([encoder.raw_features(encoder.preprocess(chw[i : i + 512])) for i in range(0, len(chw), 512)])
+    raw = encode_all(encoder, torch.from_numpy(np.concatenate(frames)).permute(0, 3, 1, 2))
     pts = raw.numpy().reshape(len(raw), -1, 2)
 
     def r2(x: np.ndarray, y: np.ndarray) -> float:
-        a = np.c_[x, np.ones(len(x))]
-        res = y - a @ np.linalg.lstsq(a, y, rcond=None)[0]
+        res = y - LinearProbe().fit(x, y).predict(x)
         return float(1.0 - res.var(0).sum() / max(y.var(0).sum(), 1e-12))
 
     kept = set(encoder.kept_indices)
