@@ -36,7 +36,11 @@ def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
     return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
 
 
-def control_step(hidden: int, joints: int, kernels: tuple[int, ...] | None = None) -> dict[str, float]:
+def control_step(
+    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, folded: bool = True
+) -> dict[str, float]:
+    """Median and p95 of encode + one LSTM step. ``folded=False`` runs the encoder's convolutions as
+    trained (separate batch norm, contiguous layout) instead of its inference path: the baseline."""
     enc_cfg = EncoderTrainConfig(data="", out="").model_config()
     if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
         enc_cfg["kernels"] = kernels
@@ -49,7 +53,11 @@ def control_step(hidden: int, joints: int, kernels: tuple[int, ...] | None = Non
     with torch.no_grad():
         for i in range(520):
             t0 = time.perf_counter()
-            x = torch.cat([encoder.encode(image), model.normalise_joints(j)], dim=1)
+            if folded:
+                f = encoder.encode(image)
+            else:
+                f = encoder.normalise(encoder.points_and_distribution(encoder.preprocess(image))[0].flatten(1))
+            x = torch.cat([f, model.normalise_joints(j)], dim=1)
             _, hc = model.step(x, hc)
             if i >= 20:
                 lat.append((time.perf_counter() - t0) * 1e3)
@@ -119,9 +127,13 @@ def main() -> None:
             f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
             f"| {r['overhead'] * 100:.1f}% |"
         )
-    # Candidate for the 1 ms target, measured beside the default in the same run (not the default yet:
-    # its encoder quality is not measured).
-    light = {"default_kernels": control_step(64, 5), "kernels_7_3_3": control_step(64, 5, (7, 3, 3))}
+    # The inference path against the modules as trained, and a lighter candidate (3x3 kernels; its
+    # encoder quality is not measured), all measured in this run.
+    light = {
+        "default_kernels": control_step(64, 5),
+        "default_kernels_unfolded": control_step(64, 5, folded=False),
+        "kernels_7_3_3": control_step(64, 5, (7, 3, 3)),
+    }
     for name, r in light.items():
         print(f"control step, encoder {name}: {r['median_ms']:.3f} ms median, {r['p95_ms']:.3f} ms p95")
     RESULTS.mkdir(exist_ok=True)

@@ -204,3 +204,25 @@ def test_spatial_autoencoder_learns_to_track_a_moving_dot():
         errs[c] = float(np.linalg.norm(a @ w - truth, axis=1).mean())
     best = min(errs, key=errs.get)
     assert errs[best] < pix, f"best kept point error {errs[best] / pix:.2f} px"
+
+
+def test_spatial_inference_path_equals_the_training_path_and_follows_weight_changes():
+    torch.manual_seed(0)
+    enc = ENCODERS[1]()
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    enc.train()
+    for _ in range(3):  # non-trivial batch-norm statistics
+        enc.loss({"images": imgs})
+    enc.eval()
+    x = enc.preprocess(imgs)
+    with torch.enable_grad():
+        reference = enc.raw_features(x).detach()  # the training path (autograd on)
+    with torch.no_grad():
+        fast = enc.raw_features(x)  # folded batch norm, channels-last
+    assert torch.allclose(fast, reference, atol=1e-5) and not torch.equal(fast, torch.zeros_like(fast))
+    with torch.no_grad():
+        enc.conv[0].weight.mul_(-1.0)  # a weight change must not be served from the folded cache
+        changed = enc.raw_features(x)
+    with torch.enable_grad():
+        assert torch.allclose(changed, enc.raw_features(x).detach(), atol=1e-5)
+    assert not torch.allclose(changed, fast, atol=1e-3)

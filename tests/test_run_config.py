@@ -12,3 +12,22 @@ def test_min_pushes_keeps_the_positions_the_composition_test_needs():
     assert len(RunConfig().positions()) == 25
     with pytest.raises(ValueError, match="min_pushes"):
         RunConfig(min_pushes=4)
+    top = RunConfig(max_pushes=1).positions()
+    assert len(top) == 5 and {y for _, y in top} == {0.04}
+    assert len(RunConfig(condition="heldout", max_pushes=1).positions()) > 0
+
+
+def test_collect_plan_shares():
+    from collections import Counter
+
+    from visuomotor.data.collect import CollectConfig
+    plan = CollectConfig(out="x", distractor_share=0.2).plan()
+    counts = Counter(item["options"]["condition"] for item in plan)
+    assert counts == {"trained": 75, "disturbed": 25, "distractor": 25}  # 20% + 20% of 125
+    assert [item["seed"] for item in plan] == list(range(125))
+    assert len(CollectConfig(out="x").plan()) == 94  # the default: 75 + 19 disturbed, unchanged
+
+    plan = CollectConfig(out="x", max_pushes=1, demos_per_position=5).plan()  # demo --quick's data
+    assert {item["options"]["position"][1] for item in plan} == {0.04} and len(plan) == 25 + 6
+    with pytest.raises(ValueError, match="leave room beside recover_share"):
+        CollectConfig(out="x", recover_share=0.5, distractor_share=0.5)

@@ -31,6 +31,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         positions=args.positions,
         demos_per_position=args.demos_per_position,
         recover_share=args.recover_share,
+        distractor_share=args.distractor_share,
         max_pushes=args.max_pushes,
         image_size=args.image_size,
         seed=args.seed,
@@ -67,6 +68,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         position=args.position,
         min_pushes=args.min_pushes,
+        max_pushes=args.max_pushes,
     )
     doc = run_episodes(config, video=args.video, progress=not args.quiet)
     lo, hi = doc["success_ci95"]
@@ -210,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--positions", choices=("grid", "heldout"), default="grid")
     c.add_argument("--demos-per-position", type=int, default=3)
     c.add_argument("--recover-share", type=float, default=0.2, help="share of the file that is disturbed episodes")
+    c.add_argument(
+        "--distractor-share", type=float, default=0.0, help="share of the file that is episodes with a distractor"
+    )
     c.add_argument("--max-pushes", type=int, default=None, help="keep start positions needing at most N pushes")
     c.add_argument("--image-size", type=int, default=64)
     c.add_argument("--seed", type=int, default=0)
@@ -234,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--position", type=_position, default=None, help="fix the block start X,Y (m) for every episode")
     r.add_argument(
         "--min-pushes", type=int, default=None, help="only start positions that need at least N push strokes"
+    )
+    r.add_argument(
+        "--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes"
     )
     r.add_argument("--json", help="write the results as JSON here")
     r.add_argument("--video", help="write a video of the first episode here")

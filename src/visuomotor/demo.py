@@ -28,7 +28,8 @@ from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 
 @dataclass
 class DemoConfig:
-    """``quick``: one demo per position, short training, 5 episodes per condition (what CI runs)."""
+    """``quick``: 5 demos at each start position one stroke from the goal (the top row), short training,
+    5 episodes per condition on those positions (what CI runs)."""
 
     out: str = "runs/demo"
     quick: bool = False
@@ -43,7 +44,18 @@ class DemoConfig:
 
     @property
     def demos_per_position(self) -> int:
-        return 1 if self.quick else 3
+        return 5 if self.quick else 3
+
+    @property
+    def max_pushes(self) -> int | None:
+        """The quick run records and evaluates only the start positions one stroke from the goal (the
+        grid's top row): short demos, so a few hundred training steps suffice."""
+        return 1 if self.quick else None
+
+    def run_config(self, policy: str, condition: str) -> RunConfig:
+        return RunConfig(
+            policy=policy, condition=condition, episodes=self.episodes, seed=self.seed, max_pushes=self.max_pushes
+        )
 
 
 def run_demo(config: DemoConfig, progress: bool = True) -> str:
@@ -55,7 +67,13 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     t0 = time.perf_counter()
     data = out / "data.h5"
     collected = collect(
-        CollectConfig(out=str(data), demos_per_position=config.demos_per_position, seed=config.seed, overwrite=True),
+        CollectConfig(
+            out=str(data),
+            demos_per_position=config.demos_per_position,
+            max_pushes=config.max_pushes,
+            seed=config.seed,
+            overwrite=True,
+        ),
         progress=progress,
     )
     times["collect"] = time.perf_counter() - t0
@@ -87,7 +105,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     results: dict[str, Any] = {"conditions": {}}
     for condition in CONDITIONS:
         doc = run_episodes(
-            RunConfig(policy=str(pol_dir), condition=condition, episodes=config.episodes, seed=config.seed),
+            config.run_config(str(pol_dir), condition),
             video=str(out / f"run_{condition}.mp4"),
             progress=progress,
         )
@@ -108,7 +126,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
 def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:
     """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions,
     relative to holding the start posture (:mod:`visuomotor.evaluation.trajectory`)."""
-    run = RunConfig(policy=pol_dir, condition="trained", seed=config.seed)
+    run = config.run_config(pol_dir, "trained")
     env = make_task_env("compound-push")
     try:
         policy = load_policy(pol_dir, env)

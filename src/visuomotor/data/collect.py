@@ -21,7 +21,8 @@ POSITION_SETS = ("grid", "heldout")
 class CollectConfig:
     """What ``collect`` records. Defaults: the paper-sized set (25 grid positions x 3 demos, Kase et al.
     2019, sec. IV-A) plus disturbed episodes making up ``recover_share`` of the file, so that every unit
-    of the task graph, ``recover`` included, is demonstrated."""
+    of the task graph, ``recover`` included, is demonstrated. ``distractor_share`` adds episodes with a
+    random extra object (the distractor condition's scenes, new objects every episode) the same way."""
 
     out: str
     task: str = "compound-push"
@@ -29,6 +30,7 @@ class CollectConfig:
     positions: str = "grid"
     demos_per_position: int = 3
     recover_share: float = 0.2
+    distractor_share: float = 0.0
     max_pushes: int | None = None
     image_size: int = 64
     seed: int = 0
@@ -45,6 +47,11 @@ class CollectConfig:
             raise ValueError(f"CollectConfig.demos_per_position must be >= 1, got {self.demos_per_position}")
         if not 0.0 <= self.recover_share < 1.0:
             raise ValueError(f"CollectConfig.recover_share must lie in [0, 1), got {self.recover_share}")
+        if not 0.0 <= self.distractor_share < 1.0 or self.recover_share + self.distractor_share >= 1.0:
+            raise ValueError(
+                "CollectConfig.distractor_share must lie in [0, 1) and leave room beside recover_share, got "
+                f"{self.distractor_share} (recover_share {self.recover_share})"
+            )
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
 
@@ -57,8 +64,11 @@ class CollectConfig:
         if not base:
             raise ValueError(f"no start position needs at most {self.max_pushes} pushes")
         plan = [(self.condition, p) for p in base for _ in range(self.demos_per_position)]
-        n_disturbed = round(len(plan) * self.recover_share / (1.0 - self.recover_share))
+        rest = 1.0 - self.recover_share - self.distractor_share
+        n_disturbed = round(len(plan) * self.recover_share / rest)
+        n_distractor = round(len(plan) * self.distractor_share / rest)
         plan += [("disturbed", base[i % len(base)]) for i in range(n_disturbed)]
+        plan += [("distractor", base[i % len(base)]) for i in range(n_distractor)]
         return [
             {"seed": self.seed + i, "options": {"condition": c, "position": [float(p[0]), float(p[1])]}}
             for i, (c, p) in enumerate(plan)

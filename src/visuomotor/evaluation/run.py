@@ -34,6 +34,8 @@ class RunConfig:
     #: Keep only the condition's start positions that need at least this many push strokes (the
     #: composition test: ``--min-pushes 3`` on a policy trained with ``collect --max-pushes 2``).
     min_pushes: int | None = None
+    #: ... and at most this many (``demo --quick`` trains and evaluates on the one-stroke top row).
+    max_pushes: int | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -42,8 +44,11 @@ class RunConfig:
             raise ValueError(f"RunConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
-        if self.min_pushes is not None and not self.positions():
-            raise ValueError(f"RunConfig.min_pushes: no {self.condition} start position needs {self.min_pushes} pushes")
+        if (self.min_pushes is not None or self.max_pushes is not None) and not self.positions():
+            raise ValueError(
+                f"RunConfig.min_pushes / max_pushes: no {self.condition} start position needs between "
+                f"{self.min_pushes} and {self.max_pushes} pushes"
+            )
 
     def positions(self) -> list[tuple[float, float]]:
         """The start positions episodes cycle through."""
@@ -52,6 +57,8 @@ class RunConfig:
         positions = condition_positions(self.condition)
         if self.min_pushes is not None:
             positions = [p for p in positions if DEFAULT_TASK.pushes_needed(p[1]) >= self.min_pushes]
+        if self.max_pushes is not None:
+            positions = [p for p in positions if DEFAULT_TASK.pushes_needed(p[1]) <= self.max_pushes]
         return positions
 
     def episode_options(self, i: int) -> dict[str, Any]:

@@ -354,7 +354,21 @@ def calibrate_decoding(model: AttractorLSTM, seqs: Sequences) -> dict[str, Any]:
 
 
 def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train the LSTM and write the policy folder (holding its encoder as ``encoder/``)."""
+    """Train the LSTM and write the policy folder (holding its encoder as ``encoder/``).
+
+    Runs on one PyTorch thread: a step of this small recurrent model is Python and kernel-launch
+    overhead, so a second thread only slows it (docs/policy.md), and the result then does not depend on
+    the machine's core count.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train_policy(config, resume, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> dict[str, Any]:
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
