@@ -226,3 +226,26 @@ def test_spatial_inference_path_equals_the_training_path_and_follows_weight_chan
     with torch.enable_grad():
         assert torch.allclose(changed, enc.raw_features(x).detach(), atol=1e-5)
     assert not torch.allclose(changed, fast, atol=1e-3)
+
+
+def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
+    from visuomotor.data.frames import FrameSet
+    from visuomotor.encoders.train import WindowBatches
+
+    n = 12
+    images = torch.full((n, 3, 8, 8), 128, dtype=torch.uint8)
+    images[0, 0] = 250  # clipped at 255, not wrapped
+    frames = FrameSet(images, np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, int), np.arange(n), "x")
+    plain = WindowBatches(frames, 2, seed=0, epoch=1)[0]["images"]
+    a = WindowBatches(frames, 2, seed=0, epoch=1, jitter=0.1)[0]["images"]
+    assert torch.equal(a, WindowBatches(frames, 2, seed=0, epoch=1, jitter=0.1)[0]["images"])  # seeded
+    assert not torch.equal(a, WindowBatches(frames, 2, seed=0, epoch=2, jitter=0.1)[0]["images"])
+    shift = a.to(torch.int16) - plain.to(torch.int16)
+    windows = shift.view(2, 3, 3, 8, 8)
+    unclipped = plain.view(2, 3, 3, 8, 8) < 200
+    for w in range(2):  # one offset per window and channel, within +-0.1 * 255
+        for c in range(3):
+            values = windows[w, :, c][unclipped[w, :, c]].unique()
+            assert len(values) == 1 and abs(int(values[0])) <= 26
+    assert a.dtype == torch.uint8 and int(a.max()) <= 255
+    assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, jitter=0.1)[0]["images"], images[:6])  # val

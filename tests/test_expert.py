@@ -28,10 +28,13 @@ def task_env():
 
 def test_expert_succeeds_on_every_grid_position(task_env):
     failures = []
+    task = task_env.unwrapped.task
+    margin = ScriptedExpert(task_env.unwrapped).config.goal_margin
     for i, pos in enumerate(condition_positions("trained")):
         info, units, _ = _run(task_env, "trained", i, pos)
         if not info["is_success"]:
             failures.append(pos)
+        assert info["block_pose"][1] >= task.goal_min_y + margin - 0.002  # well inside, not on the edge
         names = [u.name for u in units]
         on_line = abs(pos[0]) <= 0.005
         assert names[0] == ("approach" if on_line else "approach_relocate")

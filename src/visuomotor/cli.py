@@ -96,6 +96,7 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         val_share=args.val_share,
         features=args.features,
         points=args.points,
+        colour_jitter=args.colour_jitter,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -240,9 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--min-pushes", type=int, default=None, help="only start positions that need at least N push strokes"
     )
-    r.add_argument(
-        "--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes"
-    )
+    r.add_argument("--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes")
     r.add_argument("--json", help="write the results as JSON here")
     r.add_argument("--video", help="write a video of the first episode here")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -260,6 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("--val-share", type=float, default=0.1, help="share of demos held out for validation")
     te.add_argument("--features", type=int, default=20, help="cae: bottleneck size")
     te.add_argument("--points", type=int, default=16, help="spatial: feature points (last conv channels)")
+    te.add_argument(
+        "--colour-jitter",
+        type=float,
+        default=0.0,
+        help="augment: a random offset per colour channel and window, up to this share of the range",
+    )
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")
     te.set_defaults(func=cmd_train_encoder)

@@ -48,6 +48,9 @@ class EncoderTrainConfig:
     points: int = 16
     #: Feature-point selection (:class:`~visuomotor.encoders.keypoints.SelectionConfig`): least presence.
     min_presence: float = 0.5
+    #: Colour augmentation of the training batches: each window's frames get one random offset per
+    #: colour channel, uniform in +-``colour_jitter`` of the full range (0 switches it off).
+    colour_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -56,6 +59,8 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.val_share must lie in [0, 0.5), got {self.val_share}")
         if self.batch_windows < 1:
             raise ValueError(f"EncoderTrainConfig.batch_windows must be >= 1, got {self.batch_windows}")
+        if not 0.0 <= self.colour_jitter < 1.0:
+            raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
 
     def model_config(self) -> dict[str, Any]:
@@ -66,13 +71,19 @@ class EncoderTrainConfig:
 
 
 class WindowBatches:
-    """The batches of one epoch: ``{"images": uint8 [B*3, 3, H, W], "window": 3}``."""
+    """The batches of one epoch: ``{"images": uint8 [B*3, 3, H, W], "window": 3}``.
 
-    def __init__(self, frames: FrameSet, batch_windows: int, seed: int | None, epoch: int) -> None:
+    ``jitter > 0`` (training batches only): every window's frames are shifted by one random offset per
+    colour channel, uniform in ``+-jitter * 255`` and clipped, drawn from ``(seed, epoch, batch)`` so a
+    resumed run sees the same batches. A changed table colour or light then moves no feature point.
+    """
+
+    def __init__(self, frames: FrameSet, batch_windows: int, seed: int | None, epoch: int, jitter: float = 0.0) -> None:
         windows = frames.windows(WINDOW, offset=epoch % WINDOW if seed is not None else 0)
         if seed is not None:
             windows = windows[np.random.default_rng([seed, epoch]).permutation(len(windows))]
         self.frames, self.windows, self.bw = frames, windows, batch_windows
+        self.seed, self.epoch, self.jitter = seed, epoch, jitter if seed is not None else 0.0
 
     def __len__(self) -> int:
         return math.ceil(len(self.windows) / self.bw)
@@ -81,7 +92,13 @@ class WindowBatches:
         if not 0 <= i < len(self):
             raise IndexError(i)
         idx = self.windows[i * self.bw : (i + 1) * self.bw].reshape(-1)
-        return {"images": self.frames.images[torch.from_numpy(idx)], "window": WINDOW}
+        images = self.frames.images[torch.from_numpy(idx)]
+        if self.jitter > 0:
+            rng = np.random.default_rng([self.seed, self.epoch, i, 7])
+            offset = rng.uniform(-self.jitter, self.jitter, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
+            shifted = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32) + torch.from_numpy(offset).float()
+            images = shifted.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
+        return {"images": images, "window": WINDOW}
 
 
 def split_demos(n: int, val_share: float, seed: int) -> tuple[list[int], list[int]]:
@@ -129,7 +146,9 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     t0 = time.perf_counter()
     result = fit(
         encoder,
-        train_batches=lambda epoch: WindowBatches(train, config.batch_windows, config.seed, epoch),
+        train_batches=lambda epoch: WindowBatches(
+            train, config.batch_windows, config.seed, epoch, config.colour_jitter
+        ),
         val_batches=lambda: WindowBatches(val if val is not None else train, config.batch_windows, None, 0),
         config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
         run_dir=out,

@@ -34,6 +34,11 @@ class ExpertConfig:
     stroke_range: tuple[float, float] = (0.042, 0.048)
     #: Beyond this |x| (m) a block at READY counts as knocked off the line and needs ``recover``.
     off_line: float = 0.01
+    #: A stroke that reaches the goal is lengthened so that the block stops at least this far (m) inside
+    #: it, as a person pushes an object well into a target rather than onto its edge. Without it 10% of
+    #: the demonstrations ended within 0.6 cm of the goal's edge, and a policy's slightly short last
+    #: stroke (a few mm) left the block outside (docs/policy.md).
+    goal_margin: float = 0.01
 
     def __post_init__(self) -> None:
         for name in ("transit_speed", "contact_speed", "push_speed", "max_joint_rate"):
@@ -182,7 +187,9 @@ class ScriptedExpert:
             tip = self._tip_cmd()
             bx, by = self.env.block_pose()[:2]
             gap = (by - self._reach()) - tip[1]
-            return self._line(np.array([bx, tip[1] + gap + stroke, tip[2]]), "push")
+            goal_y = self.env.task.goal_min_y
+            length = stroke if by + stroke < goal_y else max(stroke, goal_y + self.config.goal_margin - by)
+            return self._line(np.array([bx, tip[1] + gap + length, tip[2]]), "push")
 
         def back_off() -> list[np.ndarray]:
             return self._line(self._tip_cmd() - np.array([0, self.env.task.standoff, 0]), "contact")
