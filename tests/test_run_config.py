@@ -21,6 +21,7 @@ def test_collect_plan_shares():
     from collections import Counter
 
     from visuomotor.data.collect import CollectConfig
+
     plan = CollectConfig(out="x", distractor_share=0.2).plan()
     counts = Counter(item["options"]["condition"] for item in plan)
     assert counts == {"trained": 75, "disturbed": 25, "distractor": 25}  # 20% + 20% of 125
