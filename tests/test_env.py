@@ -143,6 +143,27 @@ def test_distractor_condition_changes_the_scene_only_in_its_condition(env):
     assert ("box", True) not in shapes_and_reds  # ...but never on the block's shape
 
 
+def test_distractor_parts_split_one_scene_into_object_and_table(env):
+    def scene(parts):
+        opts = {"condition": "distractor", "position": (0.0, 0.0), "distractor_parts": parts}
+        obs, _ = env.reset(seed=7, options=opts)
+        visible = [g for g in env._distractor_geoms.values() if env.model.geom_rgba[g][3] > 0]
+        return obs["image"].astype(int), visible, env.model.geom_rgba[env._table_geom].copy()
+
+    both, vis_both, table_both = scene("both")
+    obj, vis_obj, table_obj = scene("object")
+    tab, vis_tab, table_tab = scene("table")
+    trained, _ = env.reset(seed=7, options={"condition": "trained", "position": (0.0, 0.0)})
+    assert vis_obj == vis_both and vis_tab == []  # the same object, or none
+    assert np.allclose(table_tab, table_both) and not np.allclose(table_obj, table_both)  # the same table colour
+    assert (obj != trained["image"]).any(axis=-1).mean() < 0.05  # only the object's pixels change
+    assert (tab != trained["image"]).any(axis=-1).mean() > 0.3  # the table covers most of the view
+    object_pixels = (obj != trained["image"]).any(axis=-1)
+    assert np.array_equal(both[object_pixels], obj[object_pixels])  # both = the object on the changed table
+    with pytest.raises(ValueError, match="distractor_parts must be one of"):
+        env.reset(seed=0, options={"condition": "distractor", "distractor_parts": "lamp"})
+
+
 def test_disturbed_condition_shoves_the_block_once(env):
     obs, _ = env.reset(seed=2, options={"condition": "disturbed", "position": (0.0, 0.0)})
     expert = ScriptedExpert(env, seed=2)

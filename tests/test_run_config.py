@@ -32,3 +32,12 @@ def test_collect_plan_shares():
     assert {item["options"]["position"][1] for item in plan} == {0.04} and len(plan) == 25 + 6
     with pytest.raises(ValueError, match="leave room beside recover_share"):
         CollectConfig(out="x", recover_share=0.5, distractor_share=0.5)
+
+
+def test_distractor_parts_reach_the_reset_options():
+    assert "distractor_parts" not in RunConfig(condition="distractor").episode_options(0)  # JSON as before
+    assert RunConfig(condition="distractor", distractor_parts="table").episode_options(3)["distractor_parts"] == "table"
+    with pytest.raises(ValueError, match="distractor condition only"):
+        RunConfig(condition="trained", distractor_parts="object")
+    with pytest.raises(ValueError, match="must be one of"):
+        RunConfig(condition="distractor", distractor_parts="lamp")

@@ -69,6 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         position=args.position,
         min_pushes=args.min_pushes,
         max_pushes=args.max_pushes,
+        distractor_parts=args.distractor_parts,
     )
     doc = run_episodes(config, video=args.video, progress=not args.quiet)
     lo, hi = doc["success_ci95"]
@@ -242,6 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--min-pushes", type=int, default=None, help="only start positions that need at least N push strokes"
     )
     r.add_argument("--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes")
+    r.add_argument(
+        "--distractor-parts",
+        choices=("both", "object", "table"),
+        default="both",
+        help="distractor condition: show only the extra object or only the table colour (a diagnostic)",
+    )
     r.add_argument("--json", help="write the results as JSON here")
     r.add_argument("--video", help="write a video of the first episode here")
     r.add_argument("--quiet", action="store_true", help="no progress bar")

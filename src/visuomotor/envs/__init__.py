@@ -1,6 +1,6 @@
 """Simulated robots and tasks; ``import visuomotor`` registers them with Gymnasium."""
 
-from visuomotor.envs.compound_push import CONDITIONS, CompoundPushEnv, condition_positions
+from visuomotor.envs.compound_push import CONDITIONS, DISTRACTOR_PARTS, CompoundPushEnv, condition_positions
 from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
 from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph, Unit
 
@@ -36,6 +36,7 @@ __all__ = [
     "CONDITIONS",
     "DEFAULT_ARM",
     "DEFAULT_TASK",
+    "DISTRACTOR_PARTS",
     "ENV_ID",
     "JOINT_NAMES",
     "TASKS",

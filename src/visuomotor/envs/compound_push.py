@@ -23,6 +23,9 @@ from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph
 from visuomotor.robot import UnsafeCommandError, clamp_command
 
 CONDITIONS: tuple[str, ...] = ("trained", "heldout", "distractor", "disturbed")
+#: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra
+#: object, the table colour, or both — to tell which of the two a policy is sensitive to.
+DISTRACTOR_PARTS: tuple[str, ...] = ("both", "object", "table")
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere")
 
@@ -82,6 +85,7 @@ class CompoundPushEnv(gym.Env):
         )
         self.action_space = spaces.Box(self.lower.astype(np.float32), self.upper.astype(np.float32), dtype=np.float32)
         self.condition = "trained"
+        self._distractor_parts = "both"
         self.position: tuple[float, float] = (0.0, 0.0)
         self._steps = 0
         self._prev_tip = np.zeros(3)
@@ -119,9 +123,15 @@ class CompoundPushEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"condition", "position"}
+        unknown = set(options) - {"condition", "position", "distractor_parts"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: 'condition', 'position'")
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; allowed: 'condition', 'position', 'distractor_parts'"
+            )
+        parts = options.get("distractor_parts") or "both"
+        if parts not in DISTRACTOR_PARTS:
+            raise ValueError(f"reset option distractor_parts must be one of {list(DISTRACTOR_PARTS)}, got {parts!r}")
+        self._distractor_parts = parts
         condition = options.get("condition") or "trained"
         positions = condition_positions(condition, self.task)
         position = options.get("position")
@@ -274,12 +284,16 @@ class CompoundPushEnv(gym.Env):
         shape = DISTRACTOR_SHAPES[int(rng.integers(len(DISTRACTOR_SHAPES)))]
         use_block_colour = rng.uniform() < 0.3 and shape != "box"  # the block's colour, on another shape
         rgba = BLOCK_RGBA if use_block_colour else (*rng.uniform(0.05, 0.95, size=3), 1.0)
-        m.geom_rgba[self._distractor_geoms[shape]] = rgba
         side = float(rng.choice([-1.0, 1.0]))
         x = side * float(rng.uniform(0.095, 0.125))
         y = float(rng.uniform(-0.08, 0.12))
-        self.data.mocap_pos[self._distractor_mocap] = (x, y, 0.016)
-        m.geom_rgba[self._table_geom] = (*np.clip(np.asarray(TABLE_RGBA[:3]) + rng.uniform(-0.1, 0.1, 3), 0, 1), 1.0)
+        table = (*np.clip(np.asarray(TABLE_RGBA[:3]) + rng.uniform(-0.1, 0.1, 3), 0, 1), 1.0)
+        # Every draw is made whichever parts are shown, so "object" and "table" are parts of one scene.
+        if self._distractor_parts in ("both", "object"):
+            m.geom_rgba[self._distractor_geoms[shape]] = rgba
+            self.data.mocap_pos[self._distractor_mocap] = (x, y, 0.016)
+        if self._distractor_parts in ("both", "table"):
+            m.geom_rgba[self._table_geom] = table
 
     def _render(self) -> np.ndarray:
         if self._renderer is None:

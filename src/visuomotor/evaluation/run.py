@@ -12,7 +12,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from visuomotor.envs import CONDITIONS, TASKS, condition_positions, make_task_env
+from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS, condition_positions, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
@@ -36,12 +36,20 @@ class RunConfig:
     min_pushes: int | None = None
     #: ... and at most this many (``demo --quick`` trains and evaluates on the one-stroke top row).
     max_pushes: int | None = None
+    #: The distractor condition's parts shown (``object``, ``table`` or ``both``; a diagnostic).
+    distractor_parts: str = "both"
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
         if self.condition not in CONDITIONS:
             raise ValueError(f"RunConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
+        if self.distractor_parts not in DISTRACTOR_PARTS:
+            raise ValueError(
+                f"RunConfig.distractor_parts must be one of {list(DISTRACTOR_PARTS)}, got {self.distractor_parts!r}"
+            )
+        if self.distractor_parts != "both" and self.condition != "distractor":
+            raise ValueError("RunConfig.distractor_parts applies to the distractor condition only")
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
         if (self.min_pushes is not None or self.max_pushes is not None) and not self.positions():
@@ -64,7 +72,10 @@ class RunConfig:
     def episode_options(self, i: int) -> dict[str, Any]:
         positions = self.positions()
         x, y = positions[i % len(positions)]
-        return {"condition": self.condition, "position": (float(x), float(y))}
+        options: dict[str, Any] = {"condition": self.condition, "position": (float(x), float(y))}
+        if self.distractor_parts != "both":
+            options["distractor_parts"] = self.distractor_parts
+        return options
 
 
 def load_policy(spec: str, env: Any) -> Policy:
