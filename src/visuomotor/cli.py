@@ -269,8 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument(
         "--colour-jitter",
         type=float,
-        default=0.0,
-        help="augment: a random offset per colour channel and window, up to this share of the range",
+        default=0.1,
+        help="augment: a random offset per colour channel and window, up to this share of the range (0: off)",
     )
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -40,7 +40,7 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         if self.quick:
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 250, 5
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 450, 5
 
     @property
     def demos_per_position(self) -> int:

@@ -49,8 +49,11 @@ class EncoderTrainConfig:
     #: Feature-point selection (:class:`~visuomotor.encoders.keypoints.SelectionConfig`): least presence.
     min_presence: float = 0.5
     #: Colour augmentation of the training batches: each window's frames get one random offset per
-    #: colour channel, uniform in +-``colour_jitter`` of the full range (0 switches it off).
-    colour_jitter: float = 0.0
+    #: colour channel, uniform in +-``colour_jitter`` of the full range (0 switches it off). **(design
+    #: choice, docs/encoders.md)** 0.1: the spatial encoder then keeps more points that track the block,
+    #: locates it 10x better on held-out positions and as well with the distractor condition's changed
+    #: table colour and extra object.
+    colour_jitter: float = 0.1
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:

@@ -155,6 +155,8 @@ def run_rl(
                         smoothness=smoothness,
                         epochs=encoder_epochs,
                         seed=config.seed,
+                        # The documented RL figures (docs/rl.md) were measured without colour jitter.
+                        colour_jitter=0.0,
                         min_presence=RL_MIN_PRESENCE,
                     ),
                     progress=progress,
