@@ -43,7 +43,10 @@ class PolicyTrainConfig:
     chain: bool = True
     chain_units: int = 0
     drop_holds: bool = True
-    lam: float = 1.0
+    #: The constraint's weight; **(design choice, docs/policy.md)** 0.3: with 1.0 the hidden state reached
+    #: the HOME attractor before the arm reached HOME (trained success 36 / 60% on seeds 1 / 2; 92 / 88%
+    #: with 0.3).
+    lam: float = 0.3
     hidden: int = 64
     epochs: int = 300
     batch_size: int = 8
