@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from visuomotor.envs import CONDITIONS, TASKS
+from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS
 from visuomotor.training.checkpoint import atomic_write_json
 
 
@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes")
     r.add_argument(
         "--distractor-parts",
-        choices=("both", "object", "table"),
+        choices=DISTRACTOR_PARTS,
         default="both",
         help="distractor condition: show only the extra object or only the table colour (a diagnostic)",
     )

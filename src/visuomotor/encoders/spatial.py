@@ -167,8 +167,12 @@ class SpatialAutoencoder(ImageEncoder):
     def _inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, int, int]]:
         """The convolutions with batch norm folded in (``w' = w g / sqrt(v + eps)``,
         ``b' = (b - m) g / sqrt(v + eps) + beta``), rebuilt whenever a weight or statistic changes."""
-        tensors = [t for m in self.conv for t in (*m.parameters(), *m.buffers())]
-        version = tuple(t._version for t in tensors) + tuple(t.data_ptr() for t in tensors)
+        # Read straight from the modules' tensor dicts (Module attribute lookup would cost ~10x more in
+        # the control loop); the tensor's identity and storage catch a replaced weight, its version an
+        # in-place change.
+        if not hasattr(self, "_fold_sources"):
+            self._fold_sources = [(d, n) for m in self.conv for d in (m._parameters, m._buffers) for n in d]
+        version = tuple((id(t), t._version, t.data_ptr()) for d, n in self._fold_sources if (t := d[n]) is not None)
         if getattr(self, "_folded_version", None) != version:
             convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
             norms = [m for m in self.conv if isinstance(m, nn.BatchNorm2d)] or [None] * len(convs)

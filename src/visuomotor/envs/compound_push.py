@@ -85,7 +85,6 @@ class CompoundPushEnv(gym.Env):
         )
         self.action_space = spaces.Box(self.lower.astype(np.float32), self.upper.astype(np.float32), dtype=np.float32)
         self.condition = "trained"
-        self._distractor_parts = "both"
         self.position: tuple[float, float] = (0.0, 0.0)
         self._steps = 0
         self._prev_tip = np.zeros(3)
@@ -131,7 +130,6 @@ class CompoundPushEnv(gym.Env):
         parts = options.get("distractor_parts") or "both"
         if parts not in DISTRACTOR_PARTS:
             raise ValueError(f"reset option distractor_parts must be one of {list(DISTRACTOR_PARTS)}, got {parts!r}")
-        self._distractor_parts = parts
         condition = options.get("condition") or "trained"
         positions = condition_positions(condition, self.task)
         position = options.get("position")
@@ -146,7 +144,7 @@ class CompoundPushEnv(gym.Env):
         self.data.qpos[self._block_qpos : self._block_qpos + 7] = [px, py, self.task.block_half, 1, 0, 0, 0]
         self.data.qpos[self._arm_qpos] = self.home
         self.data.ctrl[:] = self.home
-        self._set_appearance()
+        self._set_appearance(parts)
         self._disturbed = False
         self._disturb = None
         if condition == "disturbed":
@@ -272,7 +270,7 @@ class CompoundPushEnv(gym.Env):
             mujoco.mj_forward(self.model, self.data)
             self._disturbed = True
 
-    def _set_appearance(self) -> None:
+    def _set_appearance(self, parts: str = "both") -> None:
         m = self.model
         m.geom_rgba[self._table_geom] = TABLE_RGBA
         for gid in self._distractor_geoms.values():
@@ -289,10 +287,10 @@ class CompoundPushEnv(gym.Env):
         y = float(rng.uniform(-0.08, 0.12))
         table = (*np.clip(np.asarray(TABLE_RGBA[:3]) + rng.uniform(-0.1, 0.1, 3), 0, 1), 1.0)
         # Every draw is made whichever parts are shown, so "object" and "table" are parts of one scene.
-        if self._distractor_parts in ("both", "object"):
+        if parts in ("both", "object"):
             m.geom_rgba[self._distractor_geoms[shape]] = rgba
             self.data.mocap_pos[self._distractor_mocap] = (x, y, 0.016)
-        if self._distractor_parts in ("both", "table"):
+        if parts in ("both", "table"):
             m.geom_rgba[self._table_geom] = table
 
     def _render(self) -> np.ndarray:
