@@ -36,32 +36,57 @@ def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
     return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
 
 
-def control_step(
-    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, folded: bool = True
-) -> dict[str, float]:
-    """Median and p95 of encode + one LSTM step. ``folded=False`` runs the encoder's convolutions as
-    trained (separate batch norm, contiguous layout) instead of its inference path: the baseline."""
+KEPT = 8  # the most points the selection criterion keeps (docs/encoders.md); the demo's encoder keeps 8
+
+
+def _control_setup(
+    hidden: int, joints: int, kernels: tuple[int, ...] | None = None
+) -> tuple[torch.nn.Module, AttractorLSTM]:
     enc_cfg = EncoderTrainConfig(data="", out="").model_config()
     if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
         enc_cfg["kernels"] = kernels
     encoder = build_encoder("spatial", enc_cfg).eval()
-    model = AttractorLSTM(AttractorLSTMConfig(feature_dim=encoder.feature_dim, joint_dim=joints, hidden=hidden)).eval()
-    image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
-    j = torch.zeros(1, joints)
-    hc = model.initial_state(torch.tensor([0]))
-    lat = []
     with torch.no_grad():
-        for i in range(520):
-            t0 = time.perf_counter()
-            if folded:
-                f = encoder.encode(image)
-            else:
-                f = encoder.normalise(encoder.points_and_distribution(encoder.preprocess(image))[0].flatten(1))
-            x = torch.cat([f, model.normalise_joints(j)], dim=1)
-            _, hc = model.step(x, hc)
-            if i >= 20:
-                lat.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": statistics.median(lat), "p95_ms": float(np.percentile(lat, 95))}
+        encoder.kept.zero_()
+        encoder.kept[:KEPT] = 1.0
+    model = AttractorLSTM(AttractorLSTMConfig(feature_dim=encoder.feature_dim, joint_dim=joints, hidden=hidden)).eval()
+    return encoder, model
+
+
+def control_steps(
+    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str]], rounds: int = ROUNDS, steps: int = 200
+) -> dict[str, dict[str, float]]:
+    """Median and p95 of encode + one LSTM step for each variant ``name: (hidden, joints, kernels, path)``,
+    the variants interleaved round by round so that drift of this shared machine hits all of them.
+
+    ``path``: ``"encode"`` is the control loop's (folded batch norm, channels-last, the last
+    convolution for the kept channels only); ``"folded"`` computes all 16 points through the folded
+    layers and then picks the kept ones; ``"modules"`` runs the convolutions as trained (separate batch
+    norm, contiguous layout): the baseline.
+    """
+    setups = {name: _control_setup(h, j, k) for name, (h, j, k, _) in variants.items()}
+    image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
+    lat: dict[str, list[float]] = {name: [] for name in variants}
+    with torch.no_grad():
+        for r in range(rounds + 1):
+            for name, (_, joints, _, path) in variants.items():
+                encoder, model = setups[name]
+                j = torch.zeros(1, joints)
+                hc = model.initial_state(torch.tensor([0]))
+                for _ in range(steps):
+                    t0 = time.perf_counter()
+                    if path == "encode":
+                        f = encoder.encode(image)
+                    elif path == "folded":
+                        f = encoder.normalise(encoder.raw_features(encoder.preprocess(image)))
+                    else:
+                        x = encoder.preprocess(image)
+                        f = encoder.normalise(encoder.points_and_distribution(x)[0].flatten(1))
+                    x = torch.cat([f, model.normalise_joints(j)], dim=1)
+                    _, hc = model.step(x, hc)
+                    if r > 0:  # round 0 warms up
+                        lat[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: {"median_ms": statistics.median(v), "p95_ms": float(np.percentile(v, 95))} for name, v in lat.items()}
 
 
 def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, name: str) -> dict[str, float]:
@@ -108,12 +133,23 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
 
 def main() -> None:
     torch.set_flush_denormal(True)
+    # The control loop's path at both shapes, beside the folded all-points path, the modules as trained
+    # (the baseline) and a lighter candidate (3x3 kernels; its encoder quality is not measured).
+    control = control_steps(
+        {
+            "default": (64, 5, None, "encode"),
+            "peer": (50, 8, None, "encode"),
+            "default_all_points_folded": (64, 5, None, "folded"),
+            "default_modules_as_trained": (64, 5, None, "modules"),
+            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode"),
+        }
+    )
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for name, hidden, joints, t, batch, n in (("default", 64, 5, 130, 8, 240), ("peer", 50, 8, 187, 5, 100)):
             row = {"shapes": name, "hidden": hidden, "joints": joints, "T": t, "batch": batch}
-            row.update({f"control_{k}": v for k, v in control_step(hidden, joints).items()})
+            row.update({f"control_{k}": v for k, v in control[name].items()})
             row.update(training(hidden, joints, t, batch, n, tmp, name))
             rows.append(row)
     print(
@@ -127,17 +163,15 @@ def main() -> None:
             f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
             f"| {r['overhead'] * 100:.1f}% |"
         )
-    # The inference path against the modules as trained, and a lighter candidate (3x3 kernels; its
-    # encoder quality is not measured), all measured in this run.
-    light = {
-        "default_kernels": control_step(64, 5),
-        "default_kernels_unfolded": control_step(64, 5, folded=False),
-        "kernels_7_3_3": control_step(64, 5, (7, 3, 3)),
-    }
-    for name, r in light.items():
-        print(f"control step, encoder {name}: {r['median_ms']:.3f} ms median, {r['p95_ms']:.3f} ms p95")
+    base = control["default_modules_as_trained"]["median_ms"]
+    for name, r in control.items():
+        print(
+            f"control step, {name}: {r['median_ms']:.3f} ms median, {r['p95_ms']:.3f} ms p95, "
+            f"{r['median_ms'] / base:.2f} x the modules as trained"
+        )
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "policy.json").write_text(json.dumps({"rows": rows, "encoder_kernels": light}, indent=2) + "\n")
+    out = {"rows": rows, "control_step": control, "kept_points": KEPT, "threads": torch.get_num_threads()}
+    (RESULTS / "policy.json").write_text(json.dumps(out, indent=2) + "\n")
 
 
 if __name__ == "__main__":

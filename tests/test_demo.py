@@ -1,6 +1,7 @@
 import json
 
 from visuomotor.cli import main
+from visuomotor.demo import DemoConfig, evaluate_conditions
 
 
 def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
@@ -30,3 +31,14 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "| trained |" in report and "pairs in E" in report
     assert "| trained |" in capsys.readouterr().out
+
+    # The evaluation ran in two worker processes; in this process, one condition after the other, the
+    # same episodes come out the same (each runs on one PyTorch thread either way).
+    serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1)
+    serial.episodes = 2
+    (tmp_path / "serial").mkdir()
+    docs = evaluate_conditions(serial, str(out / "policy"), progress=False)
+    for c, doc in docs.items():
+        parallel = json.loads((out / f"run_{c}.json").read_text())["per_episode"][:2]
+        keys = ("seed", "position", "success", "units", "steps", "states")
+        assert [{k: e[k] for k in keys} for e in doc["per_episode"]] == [{k: e[k] for k in keys} for e in parallel]

@@ -100,6 +100,17 @@ def test_selection_keeps_present_moving_smooth_points():
     reasons = [r["reason"] for r in doc["points"]]
     assert reasons[1].startswith("static") and reasons[2].startswith("jittery") and reasons[3].startswith("presence")
 
+    # Nothing passes: the fallback is the most present *moving* point (0, presence 0.2), not a still one (1, 0.9).
+    pres[:, 0] = 0.2
+    pres[:, 1] = 0.9
+    doc = select_points(pts, pres, windows, SelectionConfig())
+    assert doc["kept"] == [0] and "moving" in doc["points"][0]["reason"]
+    pts[:, 0] = 0.5  # now no point moves smoothly: the most present point of all
+    pts[:, 3] = 0.1
+    pres[:, 2] = 0.5
+    doc = select_points(pts, pres, windows, SelectionConfig())
+    assert doc["kept"] == [1] and "none moves smoothly" in doc["points"][1]["reason"]
+
 
 ENCODERS = [
     lambda: ConvAutoencoder(CAEConfig(image_size=32, channels=(8, 8), features=6)),
@@ -249,3 +260,63 @@ def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
             assert len(values) == 1 and abs(int(values[0])) <= 26
     assert a.dtype == torch.uint8 and int(a.max()) <= 255
     assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, jitter=0.1)[0]["images"], images[:6])  # val
+
+
+def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
+    torch.manual_seed(0)
+    enc = ENCODERS[1]()
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    enc.train()
+    for _ in range(3):
+        enc.loss({"images": imgs})
+    enc.eval()
+    with torch.no_grad():
+        enc.fit_normalisation(enc.raw_features(enc.preprocess(imgs)) * 1.1)
+        enc.kept.zero_()
+        enc.kept[[1, 3]] = 1.0
+    full = enc.normalise(enc.raw_features(enc.preprocess(imgs)))
+    fast = enc.encode(imgs)
+    assert fast.shape == (3, 4) and torch.allclose(fast, full, atol=1e-5)
+    with torch.no_grad():
+        enc.kept[3] = 0.0  # a new selection, a new range and new weights are not served from a cache
+    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
+    with torch.no_grad():
+        enc.feature_max.mul_(2.0)
+        enc.conv[-3].weight.mul_(-1.0)
+    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
+
+
+def test_painted_shapes_sit_still_in_each_window_and_the_target_stays_clean():
+    from visuomotor.data.frames import FrameSet
+    from visuomotor.encoders.train import WindowBatches, paint_shapes
+
+    images = torch.full((9, 3, 32, 32), 90, dtype=torch.uint8)
+    painted = paint_shapes(images, 1.0, np.random.default_rng(0))
+    assert torch.equal(images, torch.full_like(images, 90))  # a copy: the frames are not touched
+    changed = (painted != images).any(1)  # [9, 32, 32]
+    for w in range(3):
+        window = changed[3 * w : 3 * w + 3]
+        assert window[0].sum() >= 4 and torch.equal(window[0], window[1]) and torch.equal(window[0], window[2])
+    assert torch.equal(paint_shapes(images, 0.0, np.random.default_rng(0)), images)
+    share = paint_shapes(torch.zeros(300, 3, 16, 16, dtype=torch.uint8), 0.3, np.random.default_rng(1))
+    assert 15 <= int((share != 0).flatten(1).any(1).view(100, 3)[:, 0].sum()) <= 45
+
+    n = 12
+    frames = FrameSet(
+        images[:1].repeat(n, 1, 1, 1), np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, int), np.arange(n), "x"
+    )
+    batch = WindowBatches(frames, 2, seed=0, epoch=1, shapes=1.0)[0]
+    assert torch.equal(batch["targets"], frames.images[:6]) and not torch.equal(batch["images"], batch["targets"])
+    assert torch.equal(batch["images"], WindowBatches(frames, 2, seed=0, epoch=1, shapes=1.0)[0]["images"])
+    assert "targets" not in WindowBatches(frames, 2, seed=None, epoch=0, shapes=1.0)[0]  # validation: clean
+
+    torch.manual_seed(0)
+    enc = ENCODERS[1]()
+    clean, noisy = batch["targets"], batch["images"]
+    denoise, _ = enc.loss({"images": noisy, "targets": clean, "window": 3})
+    plain, _ = enc.loss({"images": noisy, "window": 3})
+    points, _ = enc.points_and_distribution(enc.preprocess(noisy))
+    expected = torch.mean((enc.decode(points) - enc.target(enc.preprocess(clean))) ** 2)
+    assert torch.allclose(
+        denoise - plain, expected - torch.mean((enc.decode(points) - enc.target(enc.preprocess(noisy))) ** 2), atol=1e-6
+    )

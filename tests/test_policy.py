@@ -281,3 +281,41 @@ def test_whole_episode_and_single_baselines_train(small_dataset, small_encoder, 
         )
         policy = load_policy_folder(tmp_path / name, 0.15)
         assert policy.model.config.constraint == ("none" if name == "whole" else "single")
+
+
+def test_image_augment_swaps_whole_rows_of_feature_inputs_for_the_changed_images_features():
+    from visuomotor.policies.train import SequenceBatches
+
+    seqs = _unit_sequences(40, 10)
+    seqs.features_aug = torch.full((40, 11, 2), 5.0)
+    plain = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2)[0]
+    a = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]
+    assert torch.equal(a["x"], SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]["x"])
+    assert "features_aug" not in a and torch.equal(a["y"], plain["y"])  # targets stay as recorded
+    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:])  # joints untouched
+    swapped = (a["x"][..., :2] == 5.0).all(-1).all(-1)
+    kept = (a["x"][..., :2] == plain["x"][..., :2]).all(-1).all(-1)
+    assert torch.all(swapped | kept) and 10 <= int(swapped.sum()) <= 30  # whole rows, about half of them
+    val = SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2, image_augment=0.5)[0]
+    assert torch.equal(val["x"], seqs.x[:, :-1])  # validation: as recorded
+    seqs.features_aug = None
+    with pytest.raises(ValueError, match="augmented features"):
+        SequenceBatches(seqs, 4, seed=0, epoch=1, feature_dim=2, image_augment=0.5)
+
+
+def test_distracted_episode_keeps_what_stands_on_the_table_and_moves_nothing():
+    from visuomotor.encoders.train import distract_episode
+
+    frames = np.full((4, 32, 32, 3), 150, dtype=np.uint8)  # a table
+    frames[:, 10:14, 10:14] = (200, 20, 20)  # a block
+    frames[2, 20:24, 5:9] = (30, 30, 30)  # an arm passing in one frame
+    out = distract_episode(frames, np.random.default_rng(3))
+    assert out.shape == frames.shape and out.dtype == np.uint8 and not np.array_equal(out, frames)
+    assert np.array_equal(out[:, 10:14, 10:14], frames[:, 10:14, 10:14])  # the block is untouched
+    assert np.array_equal(out[2, 20:24, 5:9], frames[2, 20:24, 5:9])  # so is the arm
+    table = np.ones((32, 32), bool)
+    table[10:14, 10:14] = False
+    changed = (out != frames).any(-1)
+    assert np.array_equal(changed[0], changed[1]) and np.array_equal(changed[0], changed[3])  # still
+    assert changed[0][table].mean() > 0.9  # the table's colour changed (the shape lies on it)
+    assert np.array_equal(distract_episode(frames, np.random.default_rng(3)), out)  # seeded

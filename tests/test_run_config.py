@@ -41,3 +41,19 @@ def test_distractor_parts_reach_the_reset_options():
         RunConfig(condition="trained", distractor_parts="object")
     with pytest.raises(ValueError, match="must be one of"):
         RunConfig(condition="distractor", distractor_parts="lamp")
+
+
+def test_the_demo_records_more_disturbed_demos_after_the_default_ones_and_trains_its_encoder_on_those():
+    from visuomotor.data.collect import CollectConfig
+    from visuomotor.demo import DemoConfig
+
+    for quick in (False, True):
+        demo = DemoConfig(quick=quick)
+        plan = demo.collect_config("x").plan()
+        default = CollectConfig(
+            out="x", demos_per_position=demo.demos_per_position, max_pushes=demo.max_pushes, seed=demo.seed
+        ).plan()
+        assert demo.encoder_demos == len(default) < len(plan) and plan[: len(default)] == default
+        extra = plan[len(default) :]
+        assert extra and all(item["options"]["condition"] == "disturbed" for item in extra)
+    assert DemoConfig().encoder_demos == 94 and len(DemoConfig().collect_config("x").plan()) == 115

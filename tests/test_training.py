@@ -129,10 +129,14 @@ def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys):
             "8",
             "--val-share",
             "0.25",
+            "--max-demos",
+            "3",
             "--quiet",
         ]
     )
     assert rc == 0
+    split = json.loads((out / "config.json").read_text())["data"]
+    assert sorted(split["train_demos"] + split["val_demos"]) == [0, 1, 2]  # the file's first 3 of 4 demos
     kp = json.loads((out / "keypoints.json").read_text())
     assert len(kp["points"]) == 8 and kp["kept"] and all("reason" in r for r in kp["points"])
     js = tmp_path / "eval.json"

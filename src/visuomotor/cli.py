@@ -98,6 +98,8 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         features=args.features,
         points=args.points,
         colour_jitter=args.colour_jitter,
+        paste_shapes=args.paste_shapes,
+        max_demos=args.max_demos,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -123,7 +125,7 @@ def policy_config(args: argparse.Namespace) -> Any:
     from visuomotor.policies.train import PolicyTrainConfig
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise")
+    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
@@ -170,7 +172,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.out is None:
         args.out = "runs/demo"
 
-    run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed))
+    run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed, workers=args.workers))
     results = json.loads((Path(args.out) / "results.json").read_text())
     print(success_table(results))
     print(f"report: {Path(args.out) / 'report.md'}")
@@ -272,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.1,
         help="augment: a random offset per colour channel and window, up to this share of the range (0: off)",
     )
+    te.add_argument(
+        "--paste-shapes",
+        type=float,
+        default=0.0,
+        help="augment: the share of windows with one random shape painted in, the target left clean (0: off)",
+    )
+    te.add_argument("--max-demos", type=int, default=0, help="train on the file's first N demos only (0: all)")
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")
     te.set_defaults(func=cmd_train_encoder)
@@ -315,6 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
     tp.add_argument(
+        "--image-augment",
+        type=float,
+        help="training: share of sequences whose feature inputs come from changed images (a painted shape, "
+        "a shifted background colour); 0 = off",
+    )
+    tp.add_argument(
         "--feature-hold",
         type=float,
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
@@ -351,6 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--pipeline", choices=("attractor", "spatial-rl"), default="attractor")
     d.add_argument("--quick", action="store_true", help="a small but real run (CI)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="attractor pipeline: evaluation processes, one PyTorch thread each (the results do not depend on it)",
+    )
     d.set_defaults(func=cmd_demo)
     return p
 

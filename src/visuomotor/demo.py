@@ -8,12 +8,15 @@ evaluate it closed loop on every condition -> analyse its hidden states -> ``OUT
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.data.inspect import format_summary, summarize
@@ -37,8 +40,18 @@ class DemoConfig:
     encoder_epochs: int = 10
     policy_epochs: int = 300
     episodes: int = 100
+    #: **(design choice, docs/policy.md)** The share of disturbed demos in the demo's dataset: 0.35 (40
+    #: of 115 demos) instead of ``collect``'s default 0.2 (19 of 94). Same policy seed, 100 episodes:
+    #: disturbed 65 -> 94%, the other conditions equal or better. The encoder trains on the file's first
+    #: demos, the ones ``collect``'s default share records (:attr:`encoder_demos`): trained on all 115 it
+    #: kept a single weak point and the policy failed (docs/policy.md).
+    recover_share: float = 0.35
+    #: Evaluation worker processes (one PyTorch thread each); the conditions are shared among them.
+    workers: int = 2
 
     def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
         if self.quick:
             self.encoder_epochs, self.policy_epochs, self.episodes = 4, 450, 5
 
@@ -51,6 +64,23 @@ class DemoConfig:
         """The quick run records and evaluates only the start positions one stroke from the goal (the
         grid's top row): short demos, so a few hundred training steps suffice."""
         return 1 if self.quick else None
+
+    def collect_config(self, out: str, recover_share: float | None = None) -> CollectConfig:
+        share = self.recover_share if recover_share is None else recover_share
+        return CollectConfig(
+            out=out,
+            demos_per_position=self.demos_per_position,
+            recover_share=share,
+            max_pushes=self.max_pushes,
+            seed=self.seed,
+            overwrite=True,
+        )
+
+    @property
+    def encoder_demos(self) -> int:
+        """How many of the file's demos the encoder trains on: those that ``collect`` with its default
+        share of disturbed demos would record (the plan lists them first, in the same order)."""
+        return len(self.collect_config("", CollectConfig.recover_share).plan())
 
     def run_config(self, policy: str, condition: str) -> RunConfig:
         return RunConfig(
@@ -66,16 +96,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     data = out / "data.h5"
-    collected = collect(
-        CollectConfig(
-            out=str(data),
-            demos_per_position=config.demos_per_position,
-            max_pushes=config.max_pushes,
-            seed=config.seed,
-            overwrite=True,
-        ),
-        progress=progress,
-    )
+    collected = collect(config.collect_config(str(data)), progress=progress)
     times["collect"] = time.perf_counter() - t0
     summary = summarize(data)
 
@@ -84,7 +105,12 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     _fresh(enc_dir)
     train_encoder(
         EncoderTrainConfig(
-            data=str(data), out=str(enc_dir), model="spatial", epochs=config.encoder_epochs, seed=config.seed
+            data=str(data),
+            out=str(enc_dir),
+            model="spatial",
+            epochs=config.encoder_epochs,
+            seed=config.seed,
+            max_demos=config.encoder_demos,
         ),
         progress=progress,
     )
@@ -103,13 +129,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
 
     t = time.perf_counter()
     results: dict[str, Any] = {"conditions": {}}
-    for condition in CONDITIONS:
-        doc = run_episodes(
-            config.run_config(str(pol_dir), condition),
-            video=str(out / f"run_{condition}.mp4"),
-            progress=progress,
-        )
-        atomic_write_json(out / f"run_{condition}.json", doc)
+    for condition, doc in evaluate_conditions(config, str(pol_dir), progress=progress).items():
         results["conditions"][condition] = {k: doc[k] for k in ("success_rate", "success_ci95", "episodes")}
         results["conditions"][condition]["control_latency_ms"] = doc.get("control_latency_ms")
     times["evaluate"] = time.perf_counter() - t
@@ -121,6 +141,36 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     report = _report(config, collected, summary, results, analysis, times)
     atomic_write_text(out / "report.md", report)
     return report
+
+
+def _evaluate_condition(config: DemoConfig, pol_dir: str, condition: str, progress: bool) -> dict[str, Any]:
+    """One condition's episodes on one PyTorch thread (a worker process's job); writes ``run_C.json``."""
+    torch.set_num_threads(1)
+    doc = run_episodes(
+        config.run_config(pol_dir, condition), video=str(Path(config.out) / f"run_{condition}.mp4"), progress=progress
+    )
+    atomic_write_json(Path(config.out) / f"run_{condition}.json", doc)
+    return doc
+
+
+def evaluate_conditions(config: DemoConfig, pol_dir: str, progress: bool = True) -> dict[str, dict[str, Any]]:
+    """Run every condition's episodes, ``config.workers`` conditions at a time in fresh processes (each
+    with its own renderer and one PyTorch thread, so the outcome does not depend on the number of
+    workers); ``run --json`` documents by condition, in ``CONDITIONS`` order."""
+    if config.workers <= 1:
+        threads = torch.get_num_threads()
+        try:
+            return {c: _evaluate_condition(config, pol_dir, c, progress) for c in CONDITIONS}
+        finally:
+            torch.set_num_threads(threads)
+    with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in CONDITIONS}
+        docs = {}
+        for c in CONDITIONS:
+            docs[c] = futures[c].result()
+            if progress:
+                print(f"run {c}: {docs[c]['success_rate']:.0%} of {docs[c]['episodes']} episodes", flush=True)
+    return docs
 
 
 def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:

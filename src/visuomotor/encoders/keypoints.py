@@ -70,9 +70,19 @@ def select_points(
     for r in candidates[config.max_points :]:
         r["kept"], r["reason"] = False, f"beyond the {config.max_points} most present points"
     kept = [r["index"] for r in candidates[: config.max_points]]
-    if not kept:  # never leave the encoder without a point: keep the most present one, and say so
-        best = int(np.argmax(pres))
-        rows[best]["kept"], rows[best]["reason"] = True, "no point passed the criterion; kept the most present"
+    if not kept:
+        # Never leave the encoder without a point. A still point tells the policy nothing, so keep the most
+        # present of the points that move smoothly (all but the presence test passed), and say so; only
+        # when none moves, the most present point of all.
+        moving = [r for r in rows if r["reason"].startswith("presence")]
+        moving = [r for r in moving if std[r["index"]] >= config.min_motion and jitter[r["index"]] <= config.max_jitter]
+        if moving:
+            best = max(moving, key=lambda r: r["presence_mean"])["index"]
+            reason = "no point passed the criterion; kept the most present moving point"
+        else:
+            best = int(np.argmax(pres))
+            reason = "no point passed the criterion and none moves smoothly; kept the most present"
+        rows[best]["kept"], rows[best]["reason"] = True, reason
         kept = [best]
     return {"criterion": asdict(config), "kept": sorted(kept), "points": rows}
 

@@ -164,6 +164,38 @@ class SpatialAutoencoder(ImageEncoder):
             h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
         return self.softmax(h).flatten(1)
 
+    @torch.no_grad()
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Normalised kept features ``[B, D]`` of images ``[B, 3, H, W]``.
+
+        In evaluation mode the last convolution and the softmax run for the kept channels only (the
+        others' points are never used): the same features as ``normalise(raw_features(x))`` within
+        float32 rounding (``tests/test_encoders.py``), with a third less work in the control loop.
+        """
+        if self.training:
+            return super().encode(images)
+        h = self.preprocess(images).contiguous(memory_format=torch.channels_last)
+        *body, last = self._inference_layers()
+        for weight, bias, stride, padding in body:
+            h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
+        weight, bias, lo, scale = self._kept_head(last)
+        h = F.relu(F.conv2d(h, weight, bias, last[2], last[3]), inplace=True)
+        return (self.softmax(h).flatten(1) - lo) * scale - 1.0
+
+    def _kept_head(
+        self, last: tuple[torch.Tensor, torch.Tensor, int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The folded last convolution cut to the kept channels, and the kept features' normalisation
+        (``2 (f - lo) / (hi - lo) - 1``), rebuilt when the folded layers, ``kept`` or the range change."""
+        key = (self._fold_count, self.kept._version, self.feature_min._version, self.feature_max._version)
+        if getattr(self, "_kept_head_key", None) != key:
+            idx = torch.nonzero(self.kept > 0.5).flatten()
+            lo, hi = self.selected(self.feature_min[None]), self.selected(self.feature_max[None])
+            weight = last[0][idx].contiguous(memory_format=torch.channels_last)
+            self._kept_head_cache = (weight, last[1][idx].contiguous(), lo, 2.0 / (hi - lo).clamp_min(1e-6))
+            self._kept_head_key = key
+        return self._kept_head_cache
+
     def _inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, int, int]]:
         """The convolutions with batch norm folded in (``w' = w g / sqrt(v + eps)``,
         ``b' = (b - m) g / sqrt(v + eps) + beta``), rebuilt whenever a weight or statistic changes."""
@@ -184,6 +216,7 @@ class SpatialAutoencoder(ImageEncoder):
                     w, b = w * scale[:, None, None, None], (b - bn.running_mean) * scale + bn.bias.detach()
                 layers.append((w.contiguous(memory_format=torch.channels_last), b, conv.stride, conv.padding))
             self._folded, self._folded_version = layers, version
+            self._fold_count = getattr(self, "_fold_count", 0) + 1
         return self._folded
 
     def selected(self, raw: torch.Tensor) -> torch.Tensor:
@@ -215,10 +248,12 @@ class SpatialAutoencoder(ImageEncoder):
         return self.decoder(points.flatten(1)).view(-1, s, s)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames."""
+        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames; the
+        target is ``batch["targets"]`` where given (augmented inputs, clean targets), else the input."""
         x = self.preprocess(batch["images"])
         points, _ = self.points_and_distribution(x)
-        recon = torch.mean((self.decode(points) - self.target(x)) ** 2)
+        clean = self.preprocess(batch["targets"]) if "targets" in batch else x  # painted shapes: denoising
+        recon = torch.mean((self.decode(points) - self.target(clean)) ** 2)
         window = int(batch.get("window", 1))
         metrics = {"recon": recon.item(), "temperature": self.softmax.temperature.item()}
         if window >= 3 and self.config.smoothness > 0:

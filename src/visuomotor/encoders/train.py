@@ -54,6 +54,13 @@ class EncoderTrainConfig:
     #: locates it 10x better on held-out positions and as well with the distractor condition's changed
     #: table colour and extra object.
     colour_jitter: float = 0.1
+    #: Shape augmentation of the training batches: the share of windows into whose frames one shape
+    #: (a disc or a square, 2-6 px in radius at 64x64, a random colour, the same place in the window's
+    #: three frames) is painted, the reconstruction target staying the clean image (a denoising target):
+    #: the points learn to ignore objects that are not part of the task. 0 switches it off.
+    paste_shapes: float = 0.0
+    #: Train on the file's first ``max_demos`` demos only (0 = all of them).
+    max_demos: int = 0
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -64,6 +71,10 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.batch_windows must be >= 1, got {self.batch_windows}")
         if not 0.0 <= self.colour_jitter < 1.0:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
+        if self.max_demos < 0:
+            raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
+        if not 0.0 <= self.paste_shapes <= 1.0:
+            raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
 
     def model_config(self) -> dict[str, Any]:
@@ -79,14 +90,25 @@ class WindowBatches:
     ``jitter > 0`` (training batches only): every window's frames are shifted by one random offset per
     colour channel, uniform in ``+-jitter * 255`` and clipped, drawn from ``(seed, epoch, batch)`` so a
     resumed run sees the same batches. A changed table colour or light then moves no feature point.
+    ``shapes > 0`` (training batches only): that share of the windows gets one painted shape (see
+    ``EncoderTrainConfig.paste_shapes``), and the batch carries the unpainted frames as ``"targets"``.
     """
 
-    def __init__(self, frames: FrameSet, batch_windows: int, seed: int | None, epoch: int, jitter: float = 0.0) -> None:
+    def __init__(
+        self,
+        frames: FrameSet,
+        batch_windows: int,
+        seed: int | None,
+        epoch: int,
+        jitter: float = 0.0,
+        shapes: float = 0.0,
+    ) -> None:
         windows = frames.windows(WINDOW, offset=epoch % WINDOW if seed is not None else 0)
         if seed is not None:
             windows = windows[np.random.default_rng([seed, epoch]).permutation(len(windows))]
         self.frames, self.windows, self.bw = frames, windows, batch_windows
         self.seed, self.epoch, self.jitter = seed, epoch, jitter if seed is not None else 0.0
+        self.shapes = shapes if seed is not None else 0.0
 
     def __len__(self) -> int:
         return math.ceil(len(self.windows) / self.bw)
@@ -101,7 +123,50 @@ class WindowBatches:
             offset = rng.uniform(-self.jitter, self.jitter, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
             shifted = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32) + torch.from_numpy(offset).float()
             images = shifted.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
+        if self.shapes > 0:
+            clean = images
+            images = paint_shapes(images, self.shapes, np.random.default_rng([self.seed, self.epoch, i, 11]))
+            return {"images": images, "targets": clean, "window": WINDOW}
         return {"images": images, "window": WINDOW}
+
+
+def shape_mask(h: int, w: int, rng: np.random.Generator) -> torch.Tensor:
+    """A random disc or square of radius 2-6 px (at 64x64; scaled with the image) as a bool mask [H, W]."""
+    draw = rng.uniform(size=4)
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    r = (2.0 + 4.0 * draw[0]) * w / 64.0
+    cy, cx = draw[1] * (h - 1), draw[2] * (w - 1)
+    if draw[3] < 0.5:
+        return (ys - cy) ** 2 + (xs - cx) ** 2 <= r * r
+    return ((ys - cy).abs() <= r) & ((xs - cx).abs() <= r)
+
+
+def paint_shapes(images: torch.Tensor, share: float, rng: np.random.Generator) -> torch.Tensor:
+    """A copy of ``images [B*3, 3, H, W]`` (uint8, windows of 3 frames) in which ``share`` of the windows
+    carry one shape (:func:`shape_mask`) of a random colour, the same place in all three frames."""
+    out = images.clone()
+    n, _, h, w = images.shape
+    for k in range(n // WINDOW):
+        painted, colour, mask = rng.uniform() < share, rng.integers(0, 256, size=3), shape_mask(h, w, rng)
+        if painted:
+            out[k * WINDOW : (k + 1) * WINDOW].permute(0, 2, 3, 1)[:, mask] = torch.from_numpy(colour).to(torch.uint8)
+    return out
+
+
+def distract_episode(images: np.ndarray, rng: np.random.Generator, shift: float = 0.1) -> np.ndarray:
+    """A copy of one episode's frames ``[T, H, W, 3]`` (uint8) with what a changed scene would show: the
+    background (the pixels within 40 of each frame's median colour: the table in a top view) shifted by
+    one random offset per colour channel, uniform in ``+-shift`` of the range, and one still shape of a
+    random colour (:func:`shape_mask`) lying on it, behind whatever else is in view."""
+    t, h, w, _ = images.shape
+    colour, mask = rng.integers(0, 256, size=3).astype(np.uint8), shape_mask(h, w, rng).numpy()
+    offset = rng.uniform(-shift, shift, 3) * 255.0
+    x = images.astype(np.float32)
+    median = np.median(x.reshape(t, -1, 3), axis=1)[:, None, None, :]
+    background = np.abs(x - median).max(-1, keepdims=True) <= 40.0
+    out = np.clip(np.where(background, x + offset, x).round(), 0, 255).astype(np.uint8)
+    out[mask[None] & background[..., 0]] = colour  # on the table: whatever stands on it stays in front
+    return out
 
 
 def split_demos(n: int, val_share: float, seed: int) -> tuple[list[int], list[int]]:
@@ -137,7 +202,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     torch.set_flush_denormal(True)  # low-temperature softmaxes make denormals, which CPUs handle slowly
     out = Path(config.out)
     with EpisodeDataset(config.data) as ds:
-        n_demos = len(ds)
+        n_demos = min(len(ds), config.max_demos) if config.max_demos else len(ds)
     train_ids, val_ids = split_demos(n_demos, config.val_share, config.seed)
     train = load_frames(config.data, train_ids, config.image_size)
     val = load_frames(config.data, val_ids, config.image_size) if val_ids else None
@@ -150,7 +215,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     result = fit(
         encoder,
         train_batches=lambda epoch: WindowBatches(
-            train, config.batch_windows, config.seed, epoch, config.colour_jitter
+            train, config.batch_windows, config.seed, epoch, config.colour_jitter, config.paste_shapes
         ),
         val_batches=lambda: WindowBatches(val if val is not None else train, config.batch_windows, None, 0),
         config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),

@@ -22,7 +22,7 @@ import torch
 from visuomotor.data.episodes import DatasetError, EpisodeDataset
 from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
-from visuomotor.encoders.train import split_demos
+from visuomotor.encoders.train import distract_episode, split_demos
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
 from visuomotor.training.checkpoint import save_checkpoint
@@ -60,7 +60,10 @@ class PolicyTrainConfig:
     val_share: float = 0.1
     blend_joints: float = 0.0
     blend_features: float = 1.0
-    input_noise: float = 0.0
+    #: Training only: noise (std, normalised units) on the fed-back joint inputs. **(design choice,
+    #: docs/policy.md)** 0.02: it teaches the network to steer back from states off the demonstrations
+    #: (trained-position success 88 / 92 / 88% on seeds 0-2 without it, 96 / 100 / 92% with it).
+    input_noise: float = 0.02
     #: Training only: the chance per step that the image features entering the network freeze at their
     #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
     #: :func:`hold_spans`; 0 = off.
@@ -69,11 +72,18 @@ class PolicyTrainConfig:
     #: Training only: Gaussian noise (std, normalised units) on the image-feature inputs of every step
     #: (the targets stay clean), drawn from the run's seed; 0 = off.
     feature_noise: float = 0.0
+    #: Training only: the share of training sequences (drawn per epoch) whose image-feature inputs are
+    #: the encoder's features of a changed copy of the demo's images (one still shape of a random colour,
+    #: the background's colour shifted: :func:`~visuomotor.encoders.train.distract_episode`, one copy
+    #: per demo from the run's seed); the targets stay the features of the recorded images. 0 = off.
+    image_augment: float = 0.0
 
     def __post_init__(self) -> None:
         self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
         if self.feature_noise < 0:
             raise ValueError(f"PolicyTrainConfig.feature_noise must be >= 0, got {self.feature_noise}")
+        if not 0.0 <= self.image_augment <= 1.0:
+            raise ValueError(f"PolicyTrainConfig.image_augment must lie in [0, 1], got {self.image_augment}")
         if not 0.0 <= self.feature_hold < 1.0:
             raise ValueError(f"PolicyTrainConfig.feature_hold must lie in [0, 1), got {self.feature_hold}")
         lo, hi = self.feature_hold_steps
@@ -106,6 +116,8 @@ class Sequences:
     demo: np.ndarray
     bounds: torch.Tensor | None = None
     bound_state: torch.Tensor | None = None
+    #: Image features of the changed copies of the images ``[N, T+1, Df]`` (``image_augment``), or None.
+    features_aug: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -124,6 +136,7 @@ class Sequences:
             "start": self.start[i],
             "end": self.end[i],
             **({"bounds": self.bounds[i], "bound_state": self.bound_state[i]} if self.bounds is not None else {}),
+            **({"features_aug": self.features_aug[i, :t]} if self.features_aug is not None else {}),
         }
 
 
@@ -158,8 +171,10 @@ class SequenceBatches:
     """One epoch's batches; with a seed (training) shuffled, and each unit's start state perturbed by
     ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
     ``(seed, epoch)`` so that a resumed run sees the same batches. The first ``feature_dim`` input
-    columns are image features: ``feature_hold`` freezes them over random spans (:func:`hold_spans`,
-    span lengths ``feature_hold_steps``), ``feature_noise`` adds Gaussian noise to them."""
+    columns are image features: ``image_augment`` replaces them, for that share of the rows, by the
+    features of the changed images (``seqs.features_aug``), then ``feature_hold`` freezes them over
+    random spans (:func:`hold_spans`, span lengths ``feature_hold_steps``) and ``feature_noise`` adds
+    Gaussian noise to them. The targets stay as recorded."""
 
     def __init__(
         self,
@@ -175,9 +190,12 @@ class SequenceBatches:
         feature_hold: float = 0.0,
         feature_hold_steps: tuple[int, int] = (5, 20),
         feature_noise: float = 0.0,
+        image_augment: float = 0.0,
     ) -> None:
         self.feature_dim, self.feature_hold, self.feature_hold_steps = feature_dim, feature_hold, feature_hold_steps
-        self.feature_noise = feature_noise
+        self.feature_noise, self.image_augment = feature_noise, image_augment
+        if image_augment > 0 and seqs.features_aug is None:
+            raise ValueError("image_augment > 0 needs sequences built with augmented features (features_aug)")
         order = np.arange(len(seqs))
         self.noise = None
         self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
@@ -203,9 +221,14 @@ class SequenceBatches:
             shape = (len(idx), batch["x"].shape[1], self.joint_dim)
             batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
         f = self.feature_dim
-        if self.seed is not None and f > 0 and (self.feature_hold > 0 or self.feature_noise > 0):
+        aug = batch.pop("features_aug", None)
+        if self.seed is not None and f > 0 and (self.feature_hold > 0 or self.feature_noise > 0 or self.image_augment):
             x = batch["x"]
             feats = x[..., :f]
+            if self.image_augment > 0 and aug is not None:
+                rng = np.random.default_rng([self.seed, self.epoch, i, 4])
+                rows = torch.from_numpy(rng.uniform(size=len(idx)) < self.image_augment)
+                feats = torch.where(rows[:, None, None], aug, feats)
             if self.feature_hold > 0:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 2])
                 idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
@@ -224,8 +247,11 @@ def demo_features(encoder: ImageEncoder, images: np.ndarray, batch: int = 256) -
     return torch.cat([encoder.encode(chw[i : i + batch]) for i in range(0, len(chw), batch)])
 
 
-def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], TaskGraph]:
-    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels."""
+def load_demos(
+    path: str, encoder: ImageEncoder, augment_seed: int | None = None
+) -> tuple[list[dict[str, Any]], TaskGraph]:
+    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels; with ``augment_seed`` also
+    ``features_aug``, the features of a changed copy of the images (:func:`distract_episode`)."""
     demos = []
     with EpisodeDataset(path) as ds:
         if ds.task_graph is None:
@@ -236,15 +262,17 @@ def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], 
             ep = ds.load(i)
             if not ep.units:
                 raise DatasetError(path, "has no unit labels", ds.keys[i])
-            demos.append(
-                {
-                    "features": demo_features(encoder, ep.images),
-                    "joints": torch.from_numpy(ep.joints),
-                    "units": ep.units,
-                    "actions": ep.actions,
-                    "index": i,
-                }
-            )
+            demo = {
+                "features": demo_features(encoder, ep.images),
+                "joints": torch.from_numpy(ep.joints),
+                "units": ep.units,
+                "actions": ep.actions,
+                "index": i,
+            }
+            if augment_seed is not None:
+                changed = distract_episode(ep.images, np.random.default_rng([augment_seed, i, 13]))
+                demo["features_aug"] = demo_features(encoder, changed)
+            demos.append(demo)
         return demos, ds.task_graph
 
 
@@ -269,8 +297,10 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
 
     units = [UnitSegment(u.name, u.from_state, u.to_state, remap(u.t_start), remap(u.t_end)) for u in demo["units"]]
     rows = torch.from_numpy(np.nonzero(keep)[0])
+    aug = {"features_aug": demo["features_aug"][rows]} if "features_aug" in demo else {}
     return {
         **demo,
+        **aug,
         "features": demo["features"][rows],
         "joints": demo["joints"][rows],
         "actions": actions[keep],
@@ -287,6 +317,8 @@ def build_sequences(
     unit's start state); with 0 it is the whole demo."""
     rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
     bounds: list[list[tuple[int, int]]] = []
+    with_aug = all("features_aug" in d for d in demos)
+    aug_rows = []
     for d in demos:
         x = torch.cat([d["features"], model.normalise_joints(d["joints"])], dim=1)
         n = len(x)
@@ -304,6 +336,8 @@ def build_sequences(
                 continue
             name = w[0].name if len(w) == 1 and not whole else "episode" if len(w) == len(units) else "chain"
             rows.append(x[a : b + 1])
+            if with_aug:
+                aug_rows.append(d["features_aug"][a : b + 1])
             lengths.append(b - a)
             start.append(model.state_index(w[0].from_state))
             end.append(model.state_index(w[-1].to_state))
@@ -317,6 +351,10 @@ def build_sequences(
     for i, r in enumerate(rows):
         x[i, : len(r)] = r
     seqs = Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
+    if with_aug:
+        seqs.features_aug = torch.zeros(len(rows), t + 1, aug_rows[0].shape[1])
+        for i, r in enumerate(aug_rows):
+            seqs.features_aug[i, : len(r)] = r
     if chain:
         k = max(len(b) for b in bounds)
         seqs.bounds = torch.full((len(bounds), k), -1, dtype=torch.long)
@@ -375,7 +413,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
-    demos, graph = load_demos(config.data, encoder)
+    demos, graph = load_demos(config.data, encoder, config.seed if config.image_augment > 0 else None)
     if config.drop_holds:
         demos = [drop_holds(d) for d in demos]
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
@@ -414,6 +452,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
             config.feature_hold,
             config.feature_hold_steps,
             config.feature_noise,
+            config.image_augment,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(
