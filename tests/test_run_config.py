@@ -47,13 +47,10 @@ def test_the_demo_records_more_disturbed_demos_after_the_default_ones_and_trains
     from visuomotor.data.collect import CollectConfig
     from visuomotor.demo import DemoConfig
 
-    for quick in (False, True):
-        demo = DemoConfig(quick=quick)
-        plan = demo.collect_config("x").plan()
-        default = CollectConfig(
-            out="x", demos_per_position=demo.demos_per_position, max_pushes=demo.max_pushes, seed=demo.seed
-        ).plan()
-        assert demo.encoder_demos == len(default) < len(plan) and plan[: len(default)] == default
-        extra = plan[len(default) :]
-        assert extra and all(item["options"]["condition"] == "disturbed" for item in extra)
-    assert DemoConfig().encoder_demos == 94 and len(DemoConfig().collect_config("x").plan()) == 115
+    demo = DemoConfig()
+    plan = demo.collect_config("x").plan()
+    default = CollectConfig(out="x", demos_per_position=demo.demos_per_position, seed=demo.seed).plan()
+    assert demo.encoder_demos == len(default) == 94 and len(plan) == 115 and plan[:94] == default
+    assert all(item["options"]["condition"] == "disturbed" for item in plan[94:])
+    quick = DemoConfig(quick=True)  # collect's default share: the encoder trains on all of its 31 demos
+    assert quick.encoder_demos == len(quick.collect_config("x").plan()) == 31

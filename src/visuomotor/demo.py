@@ -52,8 +52,9 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
-        if self.quick:
+        if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
             self.encoder_epochs, self.policy_epochs, self.episodes = 4, 450, 5
+            self.recover_share = CollectConfig.recover_share
 
     @property
     def demos_per_position(self) -> int:
