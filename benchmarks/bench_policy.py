@@ -36,11 +36,11 @@ def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
     return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
 
 
-KEPT = 8  # the most points the selection criterion keeps (docs/encoders.md); the demo's encoder keeps 8
+KEPT = 8  # the most points the selection criterion keeps (docs/encoders.md); the demo's encoder keeps 2
 
 
 def _control_setup(
-    hidden: int, joints: int, kernels: tuple[int, ...] | None = None
+    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, kept: int = KEPT
 ) -> tuple[torch.nn.Module, AttractorLSTM]:
     enc_cfg = EncoderTrainConfig(data="", out="").model_config()
     if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
@@ -48,28 +48,29 @@ def _control_setup(
     encoder = build_encoder("spatial", enc_cfg).eval()
     with torch.no_grad():
         encoder.kept.zero_()
-        encoder.kept[:KEPT] = 1.0
+        encoder.kept[:kept] = 1.0
     model = AttractorLSTM(AttractorLSTMConfig(feature_dim=encoder.feature_dim, joint_dim=joints, hidden=hidden)).eval()
     return encoder, model
 
 
 def control_steps(
-    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str]], rounds: int = ROUNDS, steps: int = 200
+    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str, int]], rounds: int = ROUNDS, steps: int = 200
 ) -> dict[str, dict[str, float]]:
-    """Median and p95 of encode + one LSTM step for each variant ``name: (hidden, joints, kernels, path)``,
-    the variants interleaved round by round so that drift of this shared machine hits all of them.
+    """Median and p95 of encode + one LSTM step for each variant ``name: (hidden, joints, kernels, path,
+    kept points)``, the variants interleaved round by round so that drift of this shared machine hits
+    all of them.
 
     ``path``: ``"encode"`` is the control loop's (folded batch norm, channels-last, the last
     convolution for the kept channels only); ``"folded"`` computes all 16 points through the folded
     layers and then picks the kept ones; ``"modules"`` runs the convolutions as trained (separate batch
     norm, contiguous layout): the baseline.
     """
-    setups = {name: _control_setup(h, j, k) for name, (h, j, k, _) in variants.items()}
+    setups = {name: _control_setup(h, j, k, n) for name, (h, j, k, _, n) in variants.items()}
     image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
     lat: dict[str, list[float]] = {name: [] for name in variants}
     with torch.no_grad():
         for r in range(rounds + 1):
-            for name, (_, joints, _, path) in variants.items():
+            for name, (_, joints, _, path, _) in variants.items():
                 encoder, model = setups[name]
                 j = torch.zeros(1, joints)
                 hc = model.initial_state(torch.tensor([0]))
@@ -137,11 +138,12 @@ def main() -> None:
     # (the baseline) and a lighter candidate (3x3 kernels; its encoder quality is not measured).
     control = control_steps(
         {
-            "default": (64, 5, None, "encode"),
-            "peer": (50, 8, None, "encode"),
-            "default_all_points_folded": (64, 5, None, "folded"),
-            "default_modules_as_trained": (64, 5, None, "modules"),
-            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode"),
+            "default": (64, 5, None, "encode", KEPT),
+            "peer": (50, 8, None, "encode", KEPT),
+            "default_all_points_folded": (64, 5, None, "folded", KEPT),
+            "default_modules_as_trained": (64, 5, None, "modules", KEPT),
+            "default_2_points": (64, 5, None, "encode", 2),
+            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode", KEPT),
         }
     )
     rows = []
