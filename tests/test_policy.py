@@ -283,7 +283,7 @@ def test_whole_episode_and_single_baselines_train(small_dataset, small_encoder, 
         assert policy.model.config.constraint == ("none" if name == "whole" else "single")
 
 
-def test_image_augment_swaps_whole_rows_of_feature_inputs_for_the_changed_images_features():
+def test_image_augment_swaps_whole_rows_of_features_for_the_changed_images_features():
     from visuomotor.policies.train import SequenceBatches
 
     seqs = _unit_sequences(40, 10)
@@ -291,11 +291,13 @@ def test_image_augment_swaps_whole_rows_of_feature_inputs_for_the_changed_images
     plain = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2)[0]
     a = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]
     assert torch.equal(a["x"], SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]["x"])
-    assert "features_aug" not in a and torch.equal(a["y"], plain["y"])  # targets stay as recorded
-    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:])  # joints untouched
+    assert "features_aug" not in a
+    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:]) and torch.equal(a["y"][..., 2:], plain["y"][..., 2:])
     swapped = (a["x"][..., :2] == 5.0).all(-1).all(-1)
     kept = (a["x"][..., :2] == plain["x"][..., :2]).all(-1).all(-1)
     assert torch.all(swapped | kept) and 10 <= int(swapped.sum()) <= 30  # whole rows, about half of them
+    # a changed row's feature targets are the changed images' too; the others stay as recorded
+    assert torch.all(a["y"][swapped][..., :2] == 5.0) and torch.equal(a["y"][~swapped], plain["y"][~swapped])
     val = SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2, image_augment=0.5)[0]
     assert torch.equal(val["x"], seqs.x[:, :-1])  # validation: as recorded
     seqs.features_aug = None

@@ -72,10 +72,11 @@ class PolicyTrainConfig:
     #: Training only: Gaussian noise (std, normalised units) on the image-feature inputs of every step
     #: (the targets stay clean), drawn from the run's seed; 0 = off.
     feature_noise: float = 0.0
-    #: Training only: the share of training sequences (drawn per epoch) whose image-feature inputs are
-    #: the encoder's features of a changed copy of the demo's images (one still shape of a random colour,
-    #: the background's colour shifted: :func:`~visuomotor.encoders.train.distract_episode`, one copy
-    #: per demo from the run's seed); the targets stay the features of the recorded images. 0 = off.
+    #: Training only: the share of training sequences (drawn per epoch) whose image features — inputs and
+    #: targets alike — are the encoder's features of a changed copy of the demo's images (one still
+    #: shape of a random colour, the background's colour shifted:
+    #: :func:`~visuomotor.encoders.train.distract_episode`, one copy per demo from the run's seed); the
+    #: joint targets stay as recorded. 0 = off.
     image_augment: float = 0.0
 
     def __post_init__(self) -> None:
@@ -136,7 +137,7 @@ class Sequences:
             "start": self.start[i],
             "end": self.end[i],
             **({"bounds": self.bounds[i], "bound_state": self.bound_state[i]} if self.bounds is not None else {}),
-            **({"features_aug": self.features_aug[i, :t]} if self.features_aug is not None else {}),
+            **({"features_aug": self.features_aug[i, : t + 1]} if self.features_aug is not None else {}),
         }
 
 
@@ -172,9 +173,10 @@ class SequenceBatches:
     ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
     ``(seed, epoch)`` so that a resumed run sees the same batches. The first ``feature_dim`` input
     columns are image features: ``image_augment`` replaces them, for that share of the rows, by the
-    features of the changed images (``seqs.features_aug``), then ``feature_hold`` freezes them over
-    random spans (:func:`hold_spans`, span lengths ``feature_hold_steps``) and ``feature_noise`` adds
-    Gaussian noise to them. The targets stay as recorded."""
+    features of the changed images (``seqs.features_aug``; those rows' feature targets too), then
+    ``feature_hold`` freezes them over random spans (:func:`hold_spans`, span lengths
+    ``feature_hold_steps``) and ``feature_noise`` adds Gaussian noise to them (the targets stay
+    clean of both)."""
 
     def __init__(
         self,
@@ -226,9 +228,12 @@ class SequenceBatches:
             x = batch["x"]
             feats = x[..., :f]
             if self.image_augment > 0 and aug is not None:
+                # A changed row sees the changed images throughout: inputs and feature targets alike.
                 rng = np.random.default_rng([self.seed, self.epoch, i, 4])
-                rows = torch.from_numpy(rng.uniform(size=len(idx)) < self.image_augment)
-                feats = torch.where(rows[:, None, None], aug, feats)
+                rows = torch.from_numpy(rng.uniform(size=len(idx)) < self.image_augment)[:, None, None]
+                feats = torch.where(rows, aug[:, :-1], feats)
+                y = batch["y"]
+                batch["y"] = torch.cat([torch.where(rows, aug[:, 1:], y[..., :f]), y[..., f:]], dim=-1)
             if self.feature_hold > 0:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 2])
                 idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
