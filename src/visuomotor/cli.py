@@ -326,8 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument(
         "--image-augment",
         type=float,
-        help="training: share of sequences whose feature inputs come from changed images (a painted shape, "
-        "a shifted background colour); 0 = off",
+        help="training: share of sequences whose image features (inputs and targets) come from changed images "
+        "(a painted shape, a shifted background colour); 0 = off",
     )
     tp.add_argument(
         "--feature-hold",

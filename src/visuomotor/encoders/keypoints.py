@@ -74,10 +74,9 @@ def select_points(
         # Never leave the encoder without a point. A still point tells the policy nothing, so keep the most
         # present of the points that move smoothly (all but the presence test passed), and say so; only
         # when none moves, the most present point of all.
-        moving = [r for r in rows if r["reason"].startswith("presence")]
-        moving = [r for r in moving if std[r["index"]] >= config.min_motion and jitter[r["index"]] <= config.max_jitter]
+        moving = [c for c in range(len(rows)) if std[c] >= config.min_motion and jitter[c] <= config.max_jitter]
         if moving:
-            best = max(moving, key=lambda r: r["presence_mean"])["index"]
+            best = max(moving, key=lambda c: pres[c])
             reason = "no point passed the criterion; kept the most present moving point"
         else:
             best = int(np.argmax(pres))

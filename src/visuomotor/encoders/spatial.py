@@ -122,6 +122,14 @@ class SpatialAEConfig:
         return self.channels[-1]
 
 
+def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, int, int]]) -> torch.Tensor:
+    """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)``, channels-last."""
+    h = x.contiguous(memory_format=torch.channels_last)
+    for weight, bias, stride, padding in layers:
+        h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
+    return h
+
+
 class SpatialAutoencoder(ImageEncoder):
     """``x [B, 3, H, W] -> points [B, C, 2] -> grayscale [B, S, S]``; features = kept points' (x, y)."""
 
@@ -159,10 +167,7 @@ class SpatialAutoencoder(ImageEncoder):
         """
         if self.training or torch.is_grad_enabled():
             return self.points_and_distribution(x)[0].flatten(1)
-        h = x.contiguous(memory_format=torch.channels_last)
-        for weight, bias, stride, padding in self._inference_layers():
-            h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
-        return self.softmax(h).flatten(1)
+        return self.softmax(_run_folded(x, self._inference_layers())).flatten(1)
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -174,12 +179,9 @@ class SpatialAutoencoder(ImageEncoder):
         """
         if self.training:
             return super().encode(images)
-        h = self.preprocess(images).contiguous(memory_format=torch.channels_last)
         *body, last = self._inference_layers()
-        for weight, bias, stride, padding in body:
-            h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
         weight, bias, lo, scale = self._kept_head(last)
-        h = F.relu(F.conv2d(h, weight, bias, last[2], last[3]), inplace=True)
+        h = _run_folded(self.preprocess(images), [*body, (weight, bias, last[2], last[3])])
         return (self.softmax(h).flatten(1) - lo) * scale - 1.0
 
     def _kept_head(

@@ -352,14 +352,10 @@ def build_sequences(
                 # The state after input row t_end - 1 is H at the unit's end (row t_end, its arrival posture).
                 bounds.append([(min(u.t_end, n - 1) - 1 - a, model.state_index(u.to_state)) for u in w])
     t = max(lengths)
-    x = torch.zeros(len(rows), t + 1, rows[0].shape[1])
-    for i, r in enumerate(rows):
-        x[i, : len(r)] = r
+    x = _pad(rows, t + 1)
     seqs = Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
     if with_aug:
-        seqs.features_aug = torch.zeros(len(rows), t + 1, aug_rows[0].shape[1])
-        for i, r in enumerate(aug_rows):
-            seqs.features_aug[i, : len(r)] = r
+        seqs.features_aug = _pad(aug_rows, t + 1)
     if chain:
         k = max(len(b) for b in bounds)
         seqs.bounds = torch.full((len(bounds), k), -1, dtype=torch.long)
@@ -368,6 +364,14 @@ def build_sequences(
             for j, (step, state) in enumerate(bl):
                 seqs.bounds[i, j], seqs.bound_state[i, j] = step, state
     return seqs
+
+
+def _pad(rows: list[torch.Tensor], length: int) -> torch.Tensor:
+    """Rows ``[T_i, D]`` zero-padded into one ``[N, length, D]`` tensor."""
+    out = torch.zeros(len(rows), length, rows[0].shape[1])
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out
 
 
 @torch.no_grad()
