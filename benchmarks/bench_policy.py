@@ -40,9 +40,9 @@ KEPT = 8  # the most points the selection criterion keeps (docs/encoders.md); th
 
 
 def _control_setup(
-    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, kept: int = KEPT
+    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, kept: int = KEPT, readout: int = 0
 ) -> tuple[torch.nn.Module, AttractorLSTM]:
-    enc_cfg = EncoderTrainConfig(data="", out="").model_config()
+    enc_cfg = EncoderTrainConfig(data="", out="", readout_window=readout).model_config()
     if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
         enc_cfg["kernels"] = kernels
     encoder = build_encoder("spatial", enc_cfg).eval()
@@ -54,10 +54,12 @@ def _control_setup(
 
 
 def control_steps(
-    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str, int]], rounds: int = ROUNDS, steps: int = 200
+    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str, int, int]],
+    rounds: int = ROUNDS,
+    steps: int = 200,
 ) -> dict[str, dict[str, float]]:
     """Median and p95 of encode + one LSTM step for each variant ``name: (hidden, joints, kernels, path,
-    kept points)``, the variants interleaved round by round so that drift of this shared machine hits
+    kept points, readout window)``, the variants interleaved round by round so that drift of this shared machine hits
     all of them.
 
     ``path``: ``"encode"`` is the control loop's (folded batch norm, channels-last, the last
@@ -65,12 +67,12 @@ def control_steps(
     layers and then picks the kept ones; ``"modules"`` runs the convolutions as trained (separate batch
     norm, contiguous layout): the baseline.
     """
-    setups = {name: _control_setup(h, j, k, n) for name, (h, j, k, _, n) in variants.items()}
+    setups = {name: _control_setup(h, j, k, n, w) for name, (h, j, k, _, n, w) in variants.items()}
     image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
     lat: dict[str, list[float]] = {name: [] for name in variants}
     with torch.no_grad():
         for r in range(rounds + 1):
-            for name, (_, joints, _, path, _) in variants.items():
+            for name, (_, joints, _, path, _, _) in variants.items():
                 encoder, model = setups[name]
                 j = torch.zeros(1, joints)
                 hc = model.initial_state(torch.tensor([0]))
@@ -135,15 +137,18 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
 def main() -> None:
     torch.set_flush_denormal(True)
     # The control loop's path at both shapes, beside the folded all-points path, the modules as trained
-    # (the baseline) and a lighter candidate (3x3 kernels; its encoder quality is not measured).
+    # (the baseline), the readout around each map's peak and a lighter candidate (3x3 kernels; its
+    # encoder quality is not measured).
     control = control_steps(
         {
-            "default": (64, 5, None, "encode", KEPT),
-            "peer": (50, 8, None, "encode", KEPT),
-            "default_all_points_folded": (64, 5, None, "folded", KEPT),
-            "default_modules_as_trained": (64, 5, None, "modules", KEPT),
-            "default_2_points": (64, 5, None, "encode", 2),
-            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode", KEPT),
+            "default": (64, 5, None, "encode", KEPT, 0),
+            "peer": (50, 8, None, "encode", KEPT, 0),
+            "default_all_points_folded": (64, 5, None, "folded", KEPT, 0),
+            "default_modules_as_trained": (64, 5, None, "modules", KEPT, 0),
+            "default_2_points": (64, 5, None, "encode", 2, 0),
+            "default_2_points_peak_readout": (64, 5, None, "encode", 2, 8),
+            "default_peak_readout": (64, 5, None, "encode", KEPT, 8),
+            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode", KEPT, 0),
         }
     )
     rows = []

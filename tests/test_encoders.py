@@ -41,6 +41,43 @@ def test_lower_temperature_is_closer_to_the_argmax():
     assert errs[-1] < 0.02 < errs[0]
 
 
+def test_peak_readout_ignores_a_second_spot_that_pulls_the_whole_map_expectation():
+    h = w = 16
+    fmap = torch.full((1, 1, h, w), -1e4)
+    fmap[0, 0, 4, 4], fmap[0, 0, 4, 5] = 0.0, -0.5  # the main response, two cells
+    fmap[0, 0, 12, 13] = -1.0  # a weaker distractor far away
+    sm = SpatialSoftmax(h, w, temperature=1.0)
+    step = 2 / (w - 1)
+    whole, peak = sm(fmap)[0, 0], sm(fmap, window=2)[0, 0]
+    e = math.exp(-0.5)
+    expected_x = -1 + (4 + 5 * e) / (1 + e) * step  # the two main cells, renormalised
+    assert peak[0].item() == pytest.approx(expected_x, abs=1e-5)
+    assert peak[1].item() == pytest.approx(-1 + 4 * step, abs=1e-5)
+    assert (whole - peak).norm().item() > 0.25  # the whole map's expectation is pulled towards the distractor
+    torch.manual_seed(0)
+    smooth = torch.randn(2, 3, h, w)
+    assert torch.allclose(sm(smooth, window=h), sm(smooth), atol=1e-6)  # a window over the whole map
+
+
+def test_spatial_encode_uses_the_configured_readout_on_both_paths():
+    torch.manual_seed(0)
+    enc = SpatialAutoencoder(
+        SpatialAEConfig(
+            image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=8, readout_window=1
+        )
+    ).eval()
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    with torch.no_grad():
+        enc.kept[[0]] = 0.0
+        x = enc.preprocess(imgs)
+        _, dist = enc.points_and_distribution(x)
+        reference = enc.softmax.peak_expectation(dist, 1).flatten(1)
+        assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
+        assert torch.allclose(enc.encode(imgs), enc.normalise(reference), atol=1e-5)
+    with pytest.raises(ValueError, match="readout_window"):
+        SpatialAEConfig(readout_window=-1)
+
+
 def test_presence_is_high_for_a_spot_and_low_for_two():
     fmap = torch.full((1, 2, 16, 16), -1e4)
     fmap[0, 0, 8, 8] = 0.0

@@ -100,6 +100,7 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         colour_jitter=args.colour_jitter,
         paste_shapes=args.paste_shapes,
         max_demos=args.max_demos,
+        readout_window=args.readout_window,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -281,6 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="augment: the share of windows with one random shape painted in, the target left clean (0: off)",
     )
     te.add_argument("--max-demos", type=int, default=0, help="train on the file's first N demos only (0: all)")
+    te.add_argument(
+        "--readout-window",
+        type=int,
+        default=0,
+        help="spatial: read each point around its softmax peak, over (2R+1)^2 map cells (0: the whole map)",
+    )
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")
     te.set_defaults(func=cmd_train_encoder)

@@ -48,6 +48,8 @@ class DemoConfig:
     recover_share: float = 0.35
     #: Evaluation worker processes (one PyTorch thread each); the conditions are shared among them.
     workers: int = 2
+    #: The spatial encoder's readout window (``SpatialAEConfig.readout_window``; 0 = the whole map).
+    readout_window: int = 0
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -112,6 +114,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
             epochs=config.encoder_epochs,
             seed=config.seed,
             max_demos=config.encoder_demos,
+            readout_window=config.readout_window,
         ),
         progress=progress,
     )

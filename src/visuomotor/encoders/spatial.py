@@ -41,6 +41,9 @@ class SpatialSoftmax(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
         self.register_buffer("pos_x", xs.reshape(-1), persistent=False)
         self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
+        iy, ix = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+        self.register_buffer("cell_x", ix.reshape(-1), persistent=False)
+        self.register_buffer("cell_y", iy.reshape(-1), persistent=False)
         self.height, self.width = height, width
 
     @property
@@ -56,8 +59,26 @@ class SpatialSoftmax(nn.Module):
         p = dist.reshape(b, c, h * w)
         return torch.stack([p @ self.pos_x, p @ self.pos_y], dim=-1)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.expectation(self.distribution(features))
+    def peak_expectation(self, dist: torch.Tensor, window: int) -> torch.Tensor:
+        """Expected (x, y) over the ``(2 window + 1)^2`` cells around each map's peak, renormalised.
+
+        The paper's point is the expectation over the whole map, which a second bright spot anywhere in
+        the image (a distractor) pulls towards itself through the softmax's tails; around the peak the
+        point follows the strongest response only. **(design choice, not in the paper; measured in
+        docs/policy.md, "The peak readout")**
+        """
+        b, c, h, w = dist.shape
+        p = dist.reshape(b, c, h * w)
+        peak = p.argmax(dim=-1, keepdim=True)
+        near = ((self.cell_x - peak % w).abs() <= window) & ((self.cell_y - peak // w).abs() <= window)
+        p = p * near
+        p = p / p.sum(dim=-1, keepdim=True)
+        return torch.stack([p @ self.pos_x, p @ self.pos_y], dim=-1)
+
+    def forward(self, features: torch.Tensor, window: int = 0) -> torch.Tensor:
+        """Points ``[B, C, 2]``: the whole-map expectation, or around the peak for ``window > 0``."""
+        dist = self.distribution(features)
+        return self.peak_expectation(dist, window) if window > 0 else self.expectation(dist)
 
     def output_shape(self, input_shape: tuple[int, int, int, int]) -> tuple[int, int, int]:
         return (input_shape[0], input_shape[1], 2)
@@ -87,7 +108,10 @@ def smoothness_penalty(points: torch.Tensor) -> torch.Tensor:
 @dataclass
 class SpatialAEConfig:
     """Convolutions (``channels``, ``kernels``, ``strides``; the last channel count = number of points),
-    the decoded grayscale size, and the smoothness weight (0 switches it off: ``--no-smoothness``).
+    the decoded grayscale size, the smoothness weight (0 switches it off: ``--no-smoothness``) and the
+    readout of the points outside training: ``readout_window = 0`` the whole-map expectation (the
+    paper's), ``r > 0`` the expectation over the ``(2 r + 1)^2`` cells around each map's peak
+    (:meth:`SpatialSoftmax.peak_expectation`; training always uses the whole map).
 
     **(design choices, measured on the default dataset; docs/encoders.md)** ``batch_norm`` after each
     convolution (not in the paper) and an initial temperature of 0.1: with unit-scale activations and
@@ -105,6 +129,7 @@ class SpatialAEConfig:
     temperature: float = 0.1
     presence_radius: float = 0.15
     batch_norm: bool = True
+    readout_window: int = 0
 
     def __post_init__(self) -> None:
         self.channels = tuple(int(c) for c in self.channels)
@@ -114,6 +139,8 @@ class SpatialAEConfig:
             raise ValueError("SpatialAEConfig.channels, kernels and strides must have the same length")
         if self.smoothness < 0:
             raise ValueError(f"SpatialAEConfig.smoothness must be >= 0, got {self.smoothness}")
+        if self.readout_window < 0:
+            raise ValueError(f"SpatialAEConfig.readout_window must be >= 0, got {self.readout_window}")
         if not 4 <= self.decoded_size <= self.image_size:
             raise ValueError(f"SpatialAEConfig.decoded_size must lie in [4, image_size], got {self.decoded_size}")
 
@@ -167,7 +194,7 @@ class SpatialAutoencoder(ImageEncoder):
         """
         if self.training or torch.is_grad_enabled():
             return self.points_and_distribution(x)[0].flatten(1)
-        return self.softmax(_run_folded(x, self._inference_layers())).flatten(1)
+        return self.softmax(_run_folded(x, self._inference_layers()), self.config.readout_window).flatten(1)
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -182,7 +209,7 @@ class SpatialAutoencoder(ImageEncoder):
         *body, last = self._inference_layers()
         weight, bias, lo, scale = self._kept_head(last)
         h = _run_folded(self.preprocess(images), [*body, (weight, bias, last[2], last[3])])
-        return (self.softmax(h).flatten(1) - lo) * scale - 1.0
+        return (self.softmax(h, self.config.readout_window).flatten(1) - lo) * scale - 1.0
 
     def _kept_head(
         self, last: tuple[torch.Tensor, torch.Tensor, int, int]

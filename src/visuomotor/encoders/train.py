@@ -61,6 +61,10 @@ class EncoderTrainConfig:
     paste_shapes: float = 0.0
     #: Train on the file's first ``max_demos`` demos only (0 = all of them).
     max_demos: int = 0
+    #: Spatial encoder: read each kept point as the expectation over the ``(2 r + 1)^2`` map cells
+    #: around the softmax's peak instead of the whole map (``SpatialAEConfig.readout_window``; 0 = the
+    #: whole map, the paper's). Training is unchanged; the features (and their range) use the readout.
+    readout_window: int = 0
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -73,6 +77,8 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
+        if self.readout_window < 0:
+            raise ValueError(f"EncoderTrainConfig.readout_window must be >= 0, got {self.readout_window}")
         if not 0.0 <= self.paste_shapes <= 1.0:
             raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
@@ -81,7 +87,12 @@ class EncoderTrainConfig:
         if self.model == "cae":
             return {"image_size": self.image_size, "features": self.features}
         weight = self.smoothness_weight if self.smoothness else 0.0
-        return {"image_size": self.image_size, "channels": (32, 32, self.points), "smoothness": weight}
+        return {
+            "image_size": self.image_size,
+            "channels": (32, 32, self.points),
+            "smoothness": weight,
+            "readout_window": self.readout_window,
+        }
 
 
 class WindowBatches:
