@@ -28,6 +28,9 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     # 0.3 x that of a robot standing still (a stalled policy scores 0.4-0.7, the full demo's 0.06-0.07).
     traj = results["trajectory"]
     assert len(traj["episodes"]) == 3 and traj["median_dtw_ratio"] < 0.3, traj
+    # The quick policy completes the task (block in the goal, arm home) on at least 3 of its 5
+    # trained-position episodes (measured: 4 of 5; docs/policy.md).
+    assert results["conditions"]["trained"]["success_rate"] >= 0.6, results["conditions"]["trained"]
     report = (out / "report.md").read_text()
     assert "| trained |" in report and "pairs in E" in report
     assert "| trained |" in capsys.readouterr().out

@@ -321,3 +321,24 @@ def test_distracted_episode_keeps_what_stands_on_the_table_and_moves_nothing():
     assert np.array_equal(changed[0], changed[1]) and np.array_equal(changed[0], changed[3])  # still
     assert changed[0][table].mean() > 0.9  # the table's colour changed (the shape lies on it)
     assert np.array_equal(distract_episode(frames, np.random.default_rng(3)), out)  # seeded
+
+
+def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
+    from visuomotor.envs.task_graph import UnitSegment
+    from visuomotor.policies.train import drop_holds, rest_at_end
+
+    actions = np.array([[0.0], [1.0], [2.0], [2.0], [3.0], [3.0]])  # two held rows
+    demo = {
+        "features": torch.arange(12.0).view(6, 2),
+        "joints": torch.arange(6.0).view(6, 1),
+        "actions": actions,
+        "units": [UnitSegment("approach", "HOME", "READY", 0, 3), UnitSegment("finish", "READY", "HOME", 3, 6)],
+        "index": 0,
+    }
+    out = rest_at_end(drop_holds(demo), demo, 3)
+    assert len(out["features"]) == len(out["joints"]) == len(out["actions"]) == 4 + 3
+    assert torch.equal(out["features"][-3:], demo["features"][-1:].expand(3, 2))  # the recorded final row
+    assert torch.equal(out["joints"][-4:-3], demo["joints"][4:5])  # the kept rows come first, unchanged
+    assert out["units"][0] == drop_holds(demo)["units"][0]
+    assert out["units"][-1].t_end == drop_holds(demo)["units"][-1].t_end + 3 == len(out["features"])
+    assert rest_at_end(demo, demo, 0) is demo

@@ -126,7 +126,7 @@ def policy_config(args: argparse.Namespace) -> Any:
     from visuomotor.policies.train import PolicyTrainConfig
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment")
+    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
@@ -330,6 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="training input blend for joints: 0 = closed loop (own predictions, the default), 1 = measured",
     )
     tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
+    tp.add_argument(
+        "--rest-steps",
+        type=int,
+        help="training: rows of rest (the demo's final row repeated) appended to every demo's last unit",
+    )
     tp.add_argument(
         "--image-augment",
         type=float,

@@ -50,6 +50,11 @@ class DemoConfig:
     workers: int = 2
     #: The spatial encoder's readout window (``SpatialAEConfig.readout_window``; 0 = the whole map).
     readout_window: int = 0
+    #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
+    #: **(design choice, docs/policy.md)** The quick run uses 20: its policy otherwise stopped 3-4 cm
+    #: short of HOME with the block in the goal (trained 0/5 -> 4/5); the full demo keeps 0 (one seed
+    #: with 10: trained 92% against 100%, within the seed-to-seed spread, so not adopted unmeasured).
+    rest_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -57,6 +62,7 @@ class DemoConfig:
         if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
             self.encoder_epochs, self.policy_epochs, self.episodes = 4, 450, 5
             self.recover_share = CollectConfig.recover_share
+            self.rest_steps = 20
 
     @property
     def demos_per_position(self) -> int:
@@ -125,7 +131,12 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     _fresh(pol_dir)
     train_policy(
         PolicyTrainConfig(
-            data=str(data), encoder=str(enc_dir), out=str(pol_dir), epochs=config.policy_epochs, seed=config.seed
+            data=str(data),
+            encoder=str(enc_dir),
+            out=str(pol_dir),
+            epochs=config.policy_epochs,
+            seed=config.seed,
+            rest_steps=config.rest_steps,
         ),
         progress=progress,
     )

@@ -43,6 +43,12 @@ class PolicyTrainConfig:
     chain: bool = True
     chain_units: int = 0
     drop_holds: bool = True
+    #: Rows of rest appended to every demo's last unit: copies of its final row, the arm at rest where the
+    #: demo ended (HOME, the block in the goal). **(design choice, docs/policy.md)** Without them the
+    #: network has never seen the arm *stay* at HOME: closed loop it stopped 3-4 cm short of HOME with the
+    #: block in the goal (every failure of the quick demo, most of the trained-position ones) or went on
+    #: into ``approach``. 0 = off.
+    rest_steps: int = 0
     #: The constraint's weight; **(design choice, docs/policy.md)** 0.3: with 1.0 the hidden state reached
     #: the HOME attractor before the arm reached HOME (trained success 36 / 60% on seeds 1 / 2; 92 / 88%
     #: with 0.3).
@@ -94,6 +100,8 @@ class PolicyTrainConfig:
             raise ValueError(
                 f"PolicyTrainConfig.constraint must be one of {list(CONSTRAINTS)}, got {self.constraint!r}"
             )
+        if self.rest_steps < 0:
+            raise ValueError(f"PolicyTrainConfig.rest_steps must be >= 0, got {self.rest_steps}")
         if self.chain_units < 0:
             raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
@@ -313,6 +321,23 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def rest_at_end(demo: dict[str, Any], final: dict[str, Any], steps: int) -> dict[str, Any]:
+    """Append ``steps`` copies of ``final``'s last row (features, joints; the recorded demo's final
+    observation, the arm at rest) to ``demo`` and extend its last unit over them."""
+    from visuomotor.envs.task_graph import UnitSegment
+
+    if steps == 0:
+        return demo
+    out = dict(demo)
+    for key in ("features", "joints", "features_aug"):
+        if key in demo:
+            out[key] = torch.cat([demo[key], final[key][-1:].expand(steps, -1)])
+    *head, last = demo["units"]
+    out["units"] = [*head, UnitSegment(last.name, last.from_state, last.to_state, last.t_start, last.t_end + steps)]
+    out["actions"] = np.concatenate([demo["actions"], np.repeat(final["actions"][-1:], steps, axis=0)])
+    return out
+
+
 def build_sequences(
     demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False, chain_units: int = 0
 ) -> Sequences:
@@ -424,7 +449,9 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
     encoder = load_encoder(config.encoder)
     demos, graph = load_demos(config.data, encoder, config.seed if config.image_augment > 0 else None)
     if config.drop_holds:
-        demos = [drop_holds(d) for d in demos]
+        demos = [rest_at_end(drop_holds(d), d, config.rest_steps) for d in demos]
+    else:
+        demos = [rest_at_end(d, d, config.rest_steps) for d in demos]
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(
