@@ -52,15 +52,15 @@ class DemoConfig:
     readout_window: int = 0
     #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
     #: **(design choice, docs/policy.md)** The quick run uses 20: its policy otherwise stopped 3-4 cm
-    #: short of HOME with the block in the goal (trained 0/5 -> 4/5); the full demo keeps 0 (one seed
-    #: with 10: trained 92% against 100%, within the seed-to-seed spread, so not adopted unmeasured).
+    #: short of HOME with the block in the goal (trained 0/5 -> 4/5, with 450 or 250 epochs); the full
+    #: demo keeps 0 (one seed with 10: trained 92% against 100%, within the seed-to-seed spread).
     rest_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
         if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 450, 5
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 250, 5
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
 
