@@ -60,7 +60,11 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
 
     held = condition_positions("heldout")
     assert [tuple(e["position"]) for e in doc["per_episode"]] == [tuple(np.round(p, 5)) for p in held[:3]]
-    assert all(set(e) == {"seed", "position", "success", "units", "steps"} for e in doc["per_episode"])
+    final = {"final_block_xy", "final_tip", "final_in_goal"}
+    assert all(set(e) == {"seed", "position", "success", "units", "steps"} | final for e in doc["per_episode"])
+    for e in doc["per_episode"]:  # the expert succeeds: the block ends in the goal, the paddle at HOME
+        assert e["final_in_goal"] and e["final_block_xy"][1] >= 0.08
+        assert np.allclose(e["final_tip"], [0.0, -0.11, 0.12], atol=0.02)
 
 
 def test_cli_errors_are_one_clear_line(tmp_path, capsys):

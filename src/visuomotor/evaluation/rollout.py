@@ -41,6 +41,14 @@ class EpisodeResult:
             "units": [u.name for u in self.units],
             "steps": self.steps,
         }
+        # Where the episode ended: the block's centre and the paddle's tip (metres, table frame), and
+        # whether the block was in the goal, so a failure tells an unfinished push from a missed return.
+        if "block_pose" in self.final_info:
+            doc["final_block_xy"] = [round(float(v), 4) for v in self.final_info["block_pose"][:2]]
+        if "tip" in self.final_info:
+            doc["final_tip"] = [round(float(v), 4) for v in self.final_info["tip"]]
+        if "in_goal" in self.final_info:
+            doc["final_in_goal"] = bool(self.final_info["in_goal"])
         if self.decoded is not None:
             from visuomotor.policies.runner import collapse_states
 
