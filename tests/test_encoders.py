@@ -76,6 +76,11 @@ def test_spatial_encode_uses_the_configured_readout_on_both_paths():
         assert torch.allclose(enc.encode(imgs), enc.normalise(reference), atol=1e-5)
     with pytest.raises(ValueError, match="readout_window"):
         SpatialAEConfig(readout_window=-1)
+    from visuomotor.encoders.train import EncoderTrainConfig
+
+    assert EncoderTrainConfig(data="", out="", readout_window=4).model_config()["readout_window"] == 4
+    with pytest.raises(ValueError, match="spatial encoder only"):
+        EncoderTrainConfig(data="", out="", model="cae", readout_window=4)
 
 
 def test_presence_is_high_for_a_spot_and_low_for_two():

@@ -79,6 +79,8 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
         if self.readout_window < 0:
             raise ValueError(f"EncoderTrainConfig.readout_window must be >= 0, got {self.readout_window}")
+        if self.readout_window and self.model != "spatial":
+            raise ValueError("EncoderTrainConfig.readout_window applies to the spatial encoder only")
         if not 0.0 <= self.paste_shapes <= 1.0:
             raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
