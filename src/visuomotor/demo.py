@@ -48,8 +48,6 @@ class DemoConfig:
     recover_share: float = 0.35
     #: Evaluation worker processes (one PyTorch thread each); the conditions are shared among them.
     workers: int = 2
-    #: The spatial encoder's readout window (``SpatialAEConfig.readout_window``; 0 = the whole map).
-    readout_window: int = 0
     #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
     #: **(design choice, docs/policy.md)** The quick run uses 20: its policy otherwise stopped 3-4 cm
     #: short of HOME with the block in the goal (trained 0/5 -> 4/5, with 450 or 250 epochs); the full
@@ -120,7 +118,6 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
             epochs=config.encoder_epochs,
             seed=config.seed,
             max_demos=config.encoder_demos,
-            readout_window=config.readout_window,
         ),
         progress=progress,
     )

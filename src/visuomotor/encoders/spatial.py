@@ -64,16 +64,14 @@ class SpatialSoftmax(nn.Module):
 
         The paper's point is the expectation over the whole map, which a second bright spot anywhere in
         the image (a distractor) pulls towards itself through the softmax's tails; around the peak the
-        point follows the strongest response only. **(design choice, not in the paper; measured in
-        docs/policy.md, "The peak readout")**
+        point follows the strongest response only. **(design choice, not in the paper; docs/encoders.md,
+        "The readout around the peak", and docs/policy.md, v13)**
         """
         b, c, h, w = dist.shape
         p = dist.reshape(b, c, h * w)
         peak = p.argmax(dim=-1, keepdim=True)
-        near = ((self.cell_x - peak % w).abs() <= window) & ((self.cell_y - peak // w).abs() <= window)
-        p = p * near
-        p = p / p.sum(dim=-1, keepdim=True)
-        return torch.stack([p @ self.pos_x, p @ self.pos_y], dim=-1)
+        p = p * (((self.cell_x - peak % w).abs() <= window) & ((self.cell_y - peak // w).abs() <= window))
+        return self.expectation((p / p.sum(dim=-1, keepdim=True)).view(b, c, h, w))
 
     def forward(self, features: torch.Tensor, window: int = 0) -> torch.Tensor:
         """Points ``[B, C, 2]``: the whole-map expectation, or around the peak for ``window > 0``."""

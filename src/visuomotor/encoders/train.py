@@ -22,7 +22,7 @@ from visuomotor.data.frames import FrameSet, load_frames
 from visuomotor.encoders import ENCODERS, build_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.keypoints import SelectionConfig, select_points
-from visuomotor.encoders.spatial import SpatialAutoencoder
+from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder
 from visuomotor.training.checkpoint import atomic_write_json, save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit
 
@@ -77,13 +77,13 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
-        if self.readout_window < 0:
-            raise ValueError(f"EncoderTrainConfig.readout_window must be >= 0, got {self.readout_window}")
         if self.readout_window and self.model != "spatial":
             raise ValueError("EncoderTrainConfig.readout_window applies to the spatial encoder only")
         if not 0.0 <= self.paste_shapes <= 1.0:
             raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
+        if self.model == "spatial":
+            SpatialAEConfig(**self.model_config())  # and the spatial model's (readout_window among them)
 
     def model_config(self) -> dict[str, Any]:
         if self.model == "cae":

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -324,8 +324,6 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
 def rest_at_end(demo: dict[str, Any], final: dict[str, Any], steps: int) -> dict[str, Any]:
     """Append ``steps`` copies of ``final``'s last row (features, joints; the recorded demo's final
     observation, the arm at rest) to ``demo`` and extend its last unit over them."""
-    from visuomotor.envs.task_graph import UnitSegment
-
     if steps == 0:
         return demo
     out = dict(demo)
@@ -333,7 +331,7 @@ def rest_at_end(demo: dict[str, Any], final: dict[str, Any], steps: int) -> dict
         if key in demo:
             out[key] = torch.cat([demo[key], final[key][-1:].expand(steps, -1)])
     *head, last = demo["units"]
-    out["units"] = [*head, UnitSegment(last.name, last.from_state, last.to_state, last.t_start, last.t_end + steps)]
+    out["units"] = [*head, replace(last, t_end=last.t_end + steps)]
     out["actions"] = np.concatenate([demo["actions"], np.repeat(final["actions"][-1:], steps, axis=0)])
     return out
 
@@ -448,10 +446,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
     demos, graph = load_demos(config.data, encoder, config.seed if config.image_augment > 0 else None)
-    if config.drop_holds:
-        demos = [rest_at_end(drop_holds(d), d, config.rest_steps) for d in demos]
-    else:
-        demos = [rest_at_end(d, d, config.rest_steps) for d in demos]
+    demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps) for d in demos]
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(
