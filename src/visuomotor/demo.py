@@ -39,6 +39,12 @@ class DemoConfig:
     seed: int = 0
     encoder_epochs: int = 10
     policy_epochs: int = 300
+    #: Sequences per LSTM training step (``PolicyTrainConfig.batch_size``). **(design choice,
+    #: docs/policy.md)** The quick run uses 32 (its whole training split, one step per epoch) with 400
+    #: epochs: a step costs about the same at 8 or 32 sequences on one thread (the per-time-step Python
+    #: loop dominates), so it trains in ~80 s instead of 144 s, and over three seeds its trained success
+    #: (20 episodes each) was 100 / 80 / 60% against 80 / 100 / 20% with 8 and 250 epochs.
+    policy_batch_size: int = 8
     episodes: int = 100
     #: **(design choice, docs/policy.md)** The share of disturbed demos in the demo's dataset: 0.35 (40
     #: of 115 demos) instead of ``collect``'s default 0.2 (19 of 94). Same policy seed, 100 episodes:
@@ -58,7 +64,8 @@ class DemoConfig:
         if self.workers < 1:
             raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
         if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 250, 5
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 400, 5
+            self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
 
@@ -132,6 +139,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
             encoder=str(enc_dir),
             out=str(pol_dir),
             epochs=config.policy_epochs,
+            batch_size=config.policy_batch_size,
             seed=config.seed,
             rest_steps=config.rest_steps,
         ),
