@@ -219,3 +219,65 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     again = run_rl(cfg, image_rollouts=3, encoder_epochs=1, progress=False)
     assert again["final_distance_cm"] == doc["final_distance_cm"]
     assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp
+
+
+def test_pusher_initial_controller_pushes_with_a_level_palm():
+    """The Pusher initial controller's inverse kinematics keeps the palm level at the object's height,
+    so its noise-free rollout moves the object several cm towards the goal (an upright palm caught the
+    object with one finger and moved it ~1-5 cm sideways)."""
+    import mujoco
+
+    from visuomotor.rl.run import PUSH_HEIGHT, config_for_env, initial_controller, push_tip_target, rollout
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
+
+    task = GymTask("Pusher-v5")
+    try:
+        task.reset(0, np.zeros(2), seed=0)
+        target = push_tip_target(task, 0, np.zeros(2))
+        direction = np.append(np.asarray(task.spec.goal_xy) - target[:2], 0.0)
+        q = task.joint_target(target, forward=direction, level=True)
+        data = mujoco.MjData(task.model)
+        data.qpos[:] = task.data.qpos
+        data.qpos[:7] = q
+        mujoco.mj_kinematics(task.model, data)
+        axes = data.xmat[task.tip_id].reshape(3, 3)
+        assert abs(axes[2, 2]) > 0.95  # the palm's normal is vertical: the palm lies flat
+        assert np.linalg.norm(data.xpos[task.tip_id] - target) < 0.02 and target[2] == PUSH_HEIGHT
+
+        builder = StateBuilder(task, "oracle")
+        ctrl = initial_controller(task, builder, 0, config_for_env("Pusher-v5"))
+        run = rollout(task, builder, ctrl, 0, np.random.default_rng(0), 0.0, noise=False)
+    finally:
+        task.close()
+    start = np.linalg.norm(run.object_xy[0] - run.goal_xy)
+    assert start - run.final_distance > 0.05, (start, run.final_distance)
+
+
+def test_cost_time_profiles_and_the_pusher_target_ramp():
+    """``time_weights``' profiles; Pusher's blind and vision target terms count only at the last step
+    (a constant one drew the tip straight to the push end, past the object: docs/rl.md)."""
+    from visuomotor.rl.costs import time_weights
+    from visuomotor.rl.run import CostWeights, config_for_env, make_cost
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
+
+    np.testing.assert_array_equal(time_weights(4, 5.0, "constant"), [1, 1, 1, 5])
+    np.testing.assert_allclose(time_weights(4, 5.0, "quadratic"), [1 / 16, 4 / 16, 9 / 16, 5])
+    np.testing.assert_array_equal(time_weights(4, 5.0, "final"), [0, 0, 0, 5])
+    with pytest.raises(ValueError, match="target_ramp"):
+        CostWeights(target_ramp="linear")
+
+    config = config_for_env("Pusher-v5", state="blind")
+    assert config.costs.target_ramp == "final"
+    task = GymTask("Pusher-v5")
+    try:
+        builder = StateBuilder(task, "blind")
+        cost = make_cost(task, builder, 0, config.costs, task.spec.horizon, None)
+        T = task.spec.horizon
+        x = np.zeros((T, builder.dim))
+        d = cost(x, np.zeros((T, task.du)))
+    finally:
+        task.close()
+    # No torque and no target term before the last step: only the final step has a state gradient.
+    assert np.all(d.lx[:-1] == 0) and np.any(d.lx[-1] != 0)

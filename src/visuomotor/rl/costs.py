@@ -36,12 +36,20 @@ class Derivatives:
         return Derivatives(*(getattr(self, k) + getattr(other, k) for k in ("l", "lx", "lu", "lxx", "luu", "lux")))
 
 
+RAMPS = ("constant", "quadratic", "final")
+
+
 def time_weights(T: int, final_weight: float, ramp: str = "constant") -> np.ndarray:
-    """Per-step multipliers: ``constant`` (1 every step) or ``final`` (0 except the last step), the last
-    step multiplied by ``final_weight`` either way."""
-    if ramp not in ("constant", "final"):
-        raise ValueError(f"ramp must be 'constant' or 'final', got {ramp!r}")
-    w = np.ones(T) if ramp == "constant" else np.zeros(T)
+    """Per-step multipliers: ``constant`` (1 every step), ``quadratic`` (``((t + 1) / T)^2``, rising to 1)
+    or ``final`` (0 except the last step), the last step multiplied by ``final_weight`` in every case."""
+    if ramp not in RAMPS:
+        raise ValueError(f"ramp must be one of {list(RAMPS)}, got {ramp!r}")
+    if ramp == "constant":
+        w = np.ones(T)
+    elif ramp == "quadratic":
+        w = (np.arange(1, T + 1) / T) ** 2
+    else:
+        w = np.zeros(T)
     w[-1] = final_weight
     return w
 

@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from visuomotor.rl.controller import LinearGaussianController
-from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost
+from visuomotor.rl.costs import RAMPS, ActionCost, DistanceCost, SumCost
 from visuomotor.rl.learner import LearnerConfig, new_condition_state, update_condition
 from visuomotor.rl.state import StateBuilder
 from visuomotor.rl.tasks import STATES, GymTask, Rollout
@@ -40,6 +40,13 @@ class CostWeights:
     l1: float = 1.0
     alpha: float = 1e-4
     final_weight: float = 5.0
+    #: Time profile of the vision and blind costs' target terms (tip to the push end, feature points to
+    #: the goal image's): ``constant``, ``quadratic`` or ``final`` (:func:`costs.time_weights`).
+    target_ramp: str = "constant"
+
+    def __post_init__(self) -> None:
+        if self.target_ramp not in RAMPS:
+            raise ValueError(f"CostWeights.target_ramp must be one of {list(RAMPS)}, got {self.target_ramp!r}")
 
 
 @dataclass
@@ -84,7 +91,12 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "learner": {"kl_step": 2.0},
         "costs": {"l2": 10.0},
     },
-    "Pusher-v5": {"kp": 10.0, "kd": 1.0, "init_variance": 1.0},
+    "Pusher-v5": {
+        "kp": 10.0,
+        "kd": 1.0,
+        "init_variance": 0.1,
+        "costs": {"tip_object": 0.1, "target_ramp": "final"},
+    },
 }
 
 
@@ -101,10 +113,12 @@ def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
     return np.array([r * np.cos(a), r * np.sin(a)])
 
 
-#: Tip height for pushing (m): Pusher's table top is at z = -0.225 and its object, a cylinder centred
-#: at -0.275, stands in it up to that height; the gripper's palm (radius 2 cm) resting on the table
-#: catches the object's top edge.
-PUSH_HEIGHT = -0.215
+#: Tip height for pushing (m): Pusher's table is the plane z = -0.325 and its object a cylinder (radius
+#: and half-height 5 cm) standing on it, centred at z = -0.275. The palm, held level
+#: (:meth:`GymTask.joint_target` ``level``), pushes the object's side 1.5 cm above its centre, the
+#: fingers on either side of it. (At -0.215, above the object's top, the palm stood upright with its
+#: lower end on the table and caught the object with one finger, which slid off: docs/rl.md.)
+PUSH_HEIGHT = -0.26
 
 
 def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: float = 0.0) -> np.ndarray:
@@ -190,12 +204,13 @@ def make_cost(
         target = end[:2]
     else:
         target = np.asarray(task.spec.conditions[condition])
-    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", **dist))
+    ramp = {"ramp": w.target_ramp}
+    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", **dist, **ramp))
     if builder.kind == "vision":
         if feature_target is None:
             raise ValueError("the vision cost needs feature-point targets (from an image of the goal)")
         terms.append(
-            DistanceCost(builder.select("features"), feature_target, weight=w.features, name="features", **dist)
+            DistanceCost(builder.select("features"), feature_target, weight=w.features, name="features", **dist, **ramp)
         )
     return SumCost(terms)
 
@@ -229,7 +244,7 @@ def initial_controller(
         direction = np.append(end[:2] - behind[:2], 0.0)
         q_target = np.zeros((T, n))
         for t in range(T):  # each solve starts from the previous one: a smooth joint path
-            q_target[t] = task.joint_target(path[t], forward=direction)
+            q_target[t] = task.joint_target(path[t], forward=direction, level=True)
             task.data.qpos[:n] = q_target[t]
         task.reset(condition, np.zeros(2), seed=0)
     else:

@@ -186,12 +186,20 @@ class GymTask:
 
     # ------------------------------------------------------------------ initial controller
     def joint_target(
-        self, tip_xyz: np.ndarray, forward: np.ndarray | None = None, iterations: int = 200, damping: float = 1e-2
+        self,
+        tip_xyz: np.ndarray,
+        forward: np.ndarray | None = None,
+        level: bool = False,
+        iterations: int = 200,
+        damping: float = 1e-2,
     ) -> np.ndarray:
         """Damped-least-squares inverse kinematics of the tip (on a scratch copy of the model state).
 
         With ``forward`` (a world direction) the tip body's local x axis — the open side of Pusher's
-        gripper, where the palm pushes — is turned towards it as well.
+        gripper, where the palm pushes — is turned towards it as well; with ``level`` also its local z
+        axis to the vertical, so the palm lies flat and the two fingers straddle the object at its
+        height (otherwise the palm may stand upright, its lower end on the table, and the tip cannot
+        come down to the object).
         """
         n = self.spec.arm_joints
         data = mujoco.MjData(self.model)
@@ -210,9 +218,12 @@ class GymTask:
             mujoco.mj_jacBody(self.model, data, jacp, jacr, self.tip_id)
             J = jacp[:d, :n]
             if fwd is not None:
-                x_axis = data.xmat[self.tip_id].reshape(3, 3)[:, 0]
-                err = np.concatenate([err, 0.1 * np.cross(x_axis, fwd)])
-                J = np.vstack([J, 0.1 * jacr[:, :n]])
+                axes = data.xmat[self.tip_id].reshape(3, 3)
+                rot = np.cross(axes[:, 0], fwd)
+                if level:  # z axis up or down, whichever is nearer
+                    rot = rot + np.cross(axes[:, 2], np.array([0.0, 0.0, 1.0 if axes[2, 2] >= 0 else -1.0]))
+                err = np.concatenate([err, 0.3 * rot])
+                J = np.vstack([J, 0.3 * jacr[:, :n]])
             if np.linalg.norm(err) < 1e-4:
                 break
             dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(len(err)), err)
