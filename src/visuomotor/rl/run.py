@@ -83,6 +83,9 @@ class RLConfig:
 #: Per-environment defaults of the initial controller (``RLConfig.for_env``): PD gains on the joints
 #: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]);
 #: Reacher also takes a larger KL step and quadratic distance weight (docs/rl.md has the seeds that set them).
+#: Pusher **(design choice, docs/rl.md v14)**: exploration variance 0.1, tip-to-object weight 0.1 (the palm
+#: pushes with the object's centre 1.5-3 cm ahead of its own) and the blind/vision target terms at the last
+#: step only (at every step they drew the tip straight to the push end, past the object).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Reacher-v5": {
         "kp": 2.0,
