@@ -182,7 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_rl(args: argparse.Namespace) -> int:
     from visuomotor.rl.pipeline import JSON_KEYS, run_rl
-    from visuomotor.rl.run import config_for_env
+    from visuomotor.rl.run import apply_overrides, config_for_env
 
     config = config_for_env(
         args.env,
@@ -193,6 +193,7 @@ def cmd_rl(args: argparse.Namespace) -> int:
         initial_conditions=args.initial_conditions,
         seed=args.seed,
     )
+    config = apply_overrides(config, args.set or [])
     doc = run_rl(config, encoder_dir=args.encoder, video=args.video, progress=not args.quiet)
     d = doc["final_distance_cm"]
     print(
@@ -370,6 +371,13 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--json", default=None, help="write final distance, trials and cost curve here")
     rl.add_argument("--video", default=None, help="video of the final controllers (.mp4 or .gif)")
+    rl.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="change a setting of the run: an RLConfig field (init_variance=0.3), learner.FIELD or costs.FIELD; "
+        "repeatable",
+    )
     rl.add_argument("--quiet", action="store_true", help="no progress bar")
     rl.set_defaults(func=cmd_rl)
 

@@ -109,6 +109,31 @@ def config_for_env(env: str, **overrides: Any) -> RLConfig:
     return RLConfig(env=env, **kw)
 
 
+def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
+    """``config`` with ``FIELD=VALUE`` settings applied (``rl --set``): a field of :class:`RLConfig`
+    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``) or of its
+    :class:`CostWeights` (``costs.tip_object``); each value is converted to the field's type and the
+    result is validated as a new config would be."""
+    top = asdict(config)
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set takes FIELD=VALUE, got {pair!r}")
+        group, _, name = key.rpartition(".")
+        if group not in ("", "learner", "costs"):
+            raise ValueError(f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD or costs.FIELD")
+        target = top if not group else top[group]
+        if name not in target or (not group and name in ("learner", "costs")):
+            known = sorted(k for k in target if k not in ("learner", "costs"))
+            raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
+        current = target[name]
+        try:
+            target[name] = type(current)(raw) if not isinstance(current, bool) else raw.lower() in ("1", "true")
+        except ValueError as err:
+            raise ValueError(f"--set {key}: {raw!r} is not of type {type(current).__name__}") from err
+    return RLConfig(**top)
+
+
 def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
     """A point uniform in the disc of ``radius`` around 0."""
     r = radius * np.sqrt(rng.uniform())
@@ -390,4 +415,13 @@ def _plots(out: Path, doc: dict[str, Any]) -> None:
     plt.close(fig)
 
 
-__all__ = ["CostWeights", "RLConfig", "evaluate", "json", "load_controllers", "rollout", "train_stage"]
+__all__ = [
+    "CostWeights",
+    "RLConfig",
+    "apply_overrides",
+    "evaluate",
+    "json",
+    "load_controllers",
+    "rollout",
+    "train_stage",
+]
