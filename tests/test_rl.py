@@ -300,3 +300,23 @@ def test_rl_set_overrides_fields_with_their_types_and_refuses_unknown_ones(capsy
         apply_overrides(base, ["costs.target_ramp=linear"])
     assert main(["rl", "--env", "Reacher-v5", "--out", "unused", "--set", "learner=1"]) == 2
     assert "unknown setting" in capsys.readouterr().err
+
+
+def test_point_weights_favour_points_the_tip_does_not_explain():
+    from visuomotor.rl.pipeline import point_weights
+    from visuomotor.rl.run import CostWeights
+
+    probe = {
+        "points": [
+            {"index": 0, "kept": True, "r2_object": 0.1, "r2_tip": 0.9},
+            {"index": 1, "kept": False, "r2_object": 0.9, "r2_tip": 0.0},
+            {"index": 2, "kept": True, "r2_object": 0.6, "r2_tip": 0.3},
+            {"index": 3, "kept": True, "r2_object": 0.0, "r2_tip": 1.2},  # R^2 > 1 cannot go negative
+        ]
+    }
+    w = point_weights(probe)
+    # Kept points only, x and y each; (1 - R^2_tip) clipped at 0 and normalised to mean 1.
+    np.testing.assert_allclose(w, np.repeat([0.1, 0.7, 0.0], 2) / (0.8 / 3))
+    assert point_weights({"points": [], "note": "not a spatial encoder"}) is None
+    with pytest.raises(ValueError, match="feature_points"):
+        CostWeights(feature_points="object")

@@ -180,8 +180,18 @@ def run_rl(
                     ]
                 ).mean(0)
                 inits.append(vision_init(ctrl, oracle_builder.layout, builder, objs))
+            weights = None
+            if config.costs.feature_points == "not_arm":
+                weights = point_weights(json.loads(probe_path.read_text()))
             vision_doc, controllers = _stage(
-                config, task, builder, "vision", controllers=inits, feature_targets=targets, progress=progress
+                config,
+                task,
+                builder,
+                "vision",
+                controllers=inits,
+                feature_targets=targets,
+                feature_weights=weights,
+                progress=progress,
             )
             # Image collection used image_rollouts per condition; the object trajectory for the start one.
             doc = dict(vision_doc)
@@ -233,6 +243,19 @@ def write_rollout_video(
                     big[py - 2 : py + 3, px - 2 : px + 3] = (255, 255, 0)
             frames.append(big)
     write_video(path, frames)
+
+
+def point_weights(probe: dict[str, Any]) -> np.ndarray | None:
+    """Per-coordinate weights of the kept points for ``CostWeights.feature_points = "not_arm"``: each
+    point's ``max(0, 1 - R^2_tip)`` (how little the tip's own position explains its image motion; no
+    object information used), normalised to mean 1, repeated for its x and y; ``None`` (equal weights)
+    for an encoder without points (the CAE)."""
+    kept = [r for r in probe["points"] if r["kept"]]
+    if not kept:
+        return None
+    w = np.array([max(0.0, 1.0 - r["r2_tip"]) for r in kept], dtype=np.float64)
+    w = w / w.mean() if w.sum() > 0 else np.ones(len(kept))
+    return np.repeat(w, 2)
 
 
 def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:

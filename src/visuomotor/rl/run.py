@@ -43,10 +43,17 @@ class CostWeights:
     #: Time profile of the vision and blind costs' target terms (tip to the push end, feature points to
     #: the goal image's): ``constant``, ``quadratic`` or ``final`` (:func:`costs.time_weights`).
     target_ramp: str = "constant"
+    #: Per-point weights of the vision cost's feature term: ``equal``, or ``not_arm`` — each kept point
+    #: weighted by how little of its image motion the tip's own position explains (``1 - R^2`` of an
+    #: affine fit on the stage-2 rollouts, from the robot's kinematics alone; mean 1), so points that
+    #: only follow the arm count less (:func:`pipeline.point_weights`).
+    feature_points: str = "equal"
 
     def __post_init__(self) -> None:
         if self.target_ramp not in RAMPS:
             raise ValueError(f"CostWeights.target_ramp must be one of {list(RAMPS)}, got {self.target_ramp!r}")
+        if self.feature_points not in ("equal", "not_arm"):
+            raise ValueError(f"CostWeights.feature_points must be 'equal' or 'not_arm', got {self.feature_points!r}")
 
 
 @dataclass
@@ -202,6 +209,7 @@ def make_cost(
     weights: CostWeights,
     T: int,
     feature_target: np.ndarray | None,
+    feature_weights: np.ndarray | None = None,
 ) -> SumCost:
     """The cost of one condition and state kind (sec. V of the paper; METHODS B2):
 
@@ -238,7 +246,15 @@ def make_cost(
         if feature_target is None:
             raise ValueError("the vision cost needs feature-point targets (from an image of the goal)")
         terms.append(
-            DistanceCost(builder.select("features"), feature_target, weight=w.features, name="features", **dist, **ramp)
+            DistanceCost(
+                builder.select("features"),
+                feature_target,
+                weight=w.features,
+                name="features",
+                per_dim=feature_weights,
+                **dist,
+                **ramp,
+            )
         )
     return SumCost(terms)
 
@@ -311,6 +327,7 @@ def train_stage(
     builder: StateBuilder,
     controllers: list[LinearGaussianController] | None = None,
     feature_targets: list[np.ndarray] | None = None,
+    feature_weights: np.ndarray | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the learner for ``config.iterations`` on every condition, then the test rollouts."""
@@ -326,7 +343,9 @@ def train_stage(
         for c in conds
     ]
     costs = [
-        make_cost(task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c])
+        make_cost(
+            task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c], feature_weights
+        )
         for c in conds
     ]
     trials = dict.fromkeys(conds, 0)
