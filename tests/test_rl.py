@@ -236,7 +236,7 @@ def test_pusher_initial_controller_pushes_with_a_level_palm():
         task.reset(0, np.zeros(2), seed=0)
         target = push_tip_target(task, 0, np.zeros(2))
         direction = np.append(np.asarray(task.spec.goal_xy) - target[:2], 0.0)
-        q = task.joint_target(target, forward=direction, level=True)
+        q = task.joint_target(target, forward=direction)
         data = mujoco.MjData(task.model)
         data.qpos[:] = task.data.qpos
         data.qpos[:7] = q

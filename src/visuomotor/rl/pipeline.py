@@ -91,7 +91,7 @@ def goal_features(task: GymTask, builder: StateBuilder, condition: int) -> np.nd
         off = goal - np.asarray(task.spec.conditions[condition])
         tip = push_tip_target(task, condition, off)
         direction = np.append(goal - np.asarray(task.spec.conditions[condition]), 0.0)
-        q = task.joint_target(tip, forward=direction, level=True)  # the palm as the push ends it
+        q = task.joint_target(tip, forward=direction)  # the palm as the push ends it
         task.reset(condition, off, seed=0)
     else:
         target = np.asarray(task.spec.conditions[condition])

@@ -150,7 +150,7 @@ def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
 
 #: Tip height for pushing (m): Pusher's table is the plane z = -0.325 and its object a cylinder (radius
 #: and half-height 5 cm) standing on it, centred at z = -0.275. The palm, held level
-#: (:meth:`GymTask.joint_target` ``level``), pushes the object's side 1.5 cm above its centre, the
+#: (:meth:`GymTask.joint_target` with ``forward``), pushes the object's side 1.5 cm above its centre, the
 #: fingers on either side of it. (At -0.215, above the object's top, the palm stood upright with its
 #: lower end on the table and caught the object with one finger, which slid off: docs/rl.md.)
 PUSH_HEIGHT = -0.26
@@ -240,8 +240,8 @@ def make_cost(
         target = end[:2]
     else:
         target = np.asarray(task.spec.conditions[condition])
-    ramp = {"ramp": w.target_ramp}
-    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", **dist, **ramp))
+    ramp = w.target_ramp
+    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", ramp=ramp, **dist))
     if builder.kind == "vision":
         if feature_target is None:
             raise ValueError("the vision cost needs feature-point targets (from an image of the goal)")
@@ -252,8 +252,8 @@ def make_cost(
                 weight=w.features,
                 name="features",
                 per_dim=feature_weights,
+                ramp=ramp,
                 **dist,
-                **ramp,
             )
         )
     return SumCost(terms)
@@ -288,7 +288,7 @@ def initial_controller(
         direction = np.append(end[:2] - behind[:2], 0.0)
         q_target = np.zeros((T, n))
         for t in range(T):  # each solve starts from the previous one: a smooth joint path
-            q_target[t] = task.joint_target(path[t], forward=direction, level=True)
+            q_target[t] = task.joint_target(path[t], forward=direction)
             task.data.qpos[:n] = q_target[t]
         task.reset(condition, np.zeros(2), seed=0)
     else:

@@ -189,17 +189,16 @@ class GymTask:
         self,
         tip_xyz: np.ndarray,
         forward: np.ndarray | None = None,
-        level: bool = False,
         iterations: int = 200,
         damping: float = 1e-2,
     ) -> np.ndarray:
         """Damped-least-squares inverse kinematics of the tip (on a scratch copy of the model state).
 
         With ``forward`` (a world direction) the tip body's local x axis — the open side of Pusher's
-        gripper, where the palm pushes — is turned towards it as well; with ``level`` also its local z
-        axis to the vertical, so the palm lies flat and the two fingers straddle the object at its
-        height (otherwise the palm may stand upright, its lower end on the table, and the tip cannot
-        come down to the object).
+        gripper, where the palm pushes — is turned towards it and its local z axis to the vertical, so
+        the palm lies flat and the two fingers straddle the object at its height (with the x axis alone
+        the palm could stand upright, its lower end on the table, and the tip not come down to the
+        object: docs/rl.md v14).
         """
         n = self.spec.arm_joints
         data = mujoco.MjData(self.model)
@@ -219,9 +218,8 @@ class GymTask:
             J = jacp[:d, :n]
             if fwd is not None:
                 axes = data.xmat[self.tip_id].reshape(3, 3)
-                rot = np.cross(axes[:, 0], fwd)
-                if level:  # z axis up or down, whichever is nearer
-                    rot = rot + np.cross(axes[:, 2], np.array([0.0, 0.0, 1.0 if axes[2, 2] >= 0 else -1.0]))
+                up = np.array([0.0, 0.0, 1.0 if axes[2, 2] >= 0 else -1.0])  # z up or down, whichever is nearer
+                rot = np.cross(axes[:, 0], fwd) + np.cross(axes[:, 2], up)
                 err = np.concatenate([err, 0.3 * rot])
                 J = np.vstack([J, 0.3 * jacr[:, :n]])
             if np.linalg.norm(err) < 1e-4:
