@@ -193,6 +193,39 @@ def test_same_seed_same_controller(tmp_path):
     assert not np.allclose(ctrls[0].K[0], 0)  # the learner did change the initial controller
 
 
+def test_keep_best_returns_the_sampled_controller_with_the_lowest_cost(tmp_path):
+    from visuomotor.rl.run import config_for_env, initial_controller, load_controllers, train_stage
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
+
+    task = GymTask("Reacher-v5")
+    try:
+        builder = StateBuilder(task, "oracle")
+        docs, ctrls = {}, {}
+        for keep, iters in (("best", 1), ("best", 3), ("last", 3)):
+            cfg = config_for_env(
+                "Reacher-v5",
+                out=str(tmp_path / f"{keep}{iters}"),
+                iterations=iters,
+                initial_conditions=2,
+                test_rollouts=1,
+                keep=keep,
+            )
+            docs[keep, iters] = train_stage(cfg, task, builder, progress=False)
+            ctrls[keep, iters] = load_controllers(tmp_path / f"{keep}{iters}" / "controllers.safetensors")
+        start = initial_controller(task, builder, 0, cfg)
+    finally:
+        task.close()
+    # One iteration: the only sampled controller is the initial one (the update is never kept).
+    np.testing.assert_array_equal(ctrls["best", 1][0].k, start.k)
+    for c, hist in enumerate(docs["best", 3]["history"]):
+        assert docs["best", 3]["kept_iteration"][c] == int(np.argmin([h["cost"] for h in hist]))
+    assert docs["last", 3]["kept_iteration"] == [3, 3]
+    assert not np.array_equal(ctrls["last", 3][0].k, start.k)
+    with pytest.raises(ValueError, match="keep"):
+        config_for_env("Reacher-v5", keep="first")
+
+
 def test_vision_pipeline_stages_and_trial_count(tmp_path):
     """Stages 1-4 on Reacher at a tiny size: every stage writes its folder, trials count every rollout,
     and a rerun reuses the stages instead of training again."""

@@ -72,10 +72,16 @@ class RLConfig:
     kd: float = 0.5
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     costs: CostWeights = field(default_factory=CostWeights)
+    #: Which controller a stage returns per condition: ``"last"`` (the final update, never sampled) or
+    #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
+    #: cost; the learner's own measurement, like a best checkpoint by validation loss).
+    keep: str = "last"
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
+        if self.keep not in ("last", "best"):
+            raise ValueError(f"RLConfig.keep must be 'last' or 'best', got {self.keep!r}")
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
@@ -353,15 +359,19 @@ def train_stage(
     distance_curve: list[float] = []
     t0 = time.perf_counter()
     bar = tqdm(range(config.iterations), desc=f"rl {config.env} {config.state}", unit="it", disable=not progress)
-    for _ in bar:
+    best: list[tuple[float, int, LinearGaussianController] | None] = [None] * len(conds)
+    for it in bar:
         it_costs, it_dist = [], []
-        for c, st, cost in zip(conds, states, costs, strict=True):
-            rolls = [rollout(task, builder, st.controller, c, rng, config.perturbation) for _ in range(config.samples)]
+        for i, (c, st, cost) in enumerate(zip(conds, states, costs, strict=True)):
+            sampled = st.controller
+            rolls = [rollout(task, builder, sampled, c, rng, config.perturbation) for _ in range(config.samples)]
             trials[c] += len(rolls)
             X = np.stack([r.X for r in rolls])
             U = np.stack([r.U for r in rolls])
             update_condition(st, X, U, cost, config.learner, rng)
             it_costs.append(st.history[-1]["cost"])
+            if best[i] is None or st.history[-1]["cost"] < best[i][0]:
+                best[i] = (st.history[-1]["cost"], it, sampled)
             it_dist.append(float(np.mean([r.final_distance for r in rolls])))
         cost_curve.append(float(np.mean(it_costs)))
         distance_curve.append(float(np.mean(it_dist)))
@@ -371,7 +381,7 @@ def train_stage(
             kl_step=f"{np.mean([s.step_mult for s in states]):.2g}",
         )
     train_seconds = time.perf_counter() - t0
-    final = [s.controller for s in states]
+    final = [s.controller for s in states] if config.keep == "last" else [b[2] for b in best if b is not None]
     test = evaluate(config, task, builder, final)
     save_controllers(out / "controllers.safetensors", final)
     doc = {
@@ -386,6 +396,8 @@ def train_stage(
         "state_dim": builder.dim,
         "samples": config.samples,
         "seconds": train_seconds,
+        "kept": config.keep,
+        "kept_iteration": [b[1] if config.keep == "best" else config.iterations for b in best if b is not None],
         "history": [s.history for s in states],
     }
     atomic_write_json(out / "config.json", {"kind": "rl_stage", "config": asdict(config), "layout": _layout(builder)})
