@@ -229,8 +229,9 @@ def test_keep_best_returns_the_sampled_controller_with_the_lowest_cost(tmp_path)
 def test_vision_pipeline_stages_and_trial_count(tmp_path):
     """Stages 1-4 on Reacher at a tiny size: every stage writes its folder, trials count every rollout,
     and a rerun reuses the stages instead of training again."""
+    from visuomotor.cli import main
     from visuomotor.data.episodes import EpisodeDataset
-    from visuomotor.rl.pipeline import run_rl
+    from visuomotor.rl.pipeline import RL_POINTS, run_rl
     from visuomotor.rl.run import config_for_env
 
     cfg = config_for_env(
@@ -242,15 +243,19 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
         assert (out / stage / "controllers.safetensors").is_file() and (out / stage / "results.json").is_file()
     assert (out / "encoder" / "model.safetensors").is_file() and (tmp_path / "v.gif").is_file()
     probe = json.loads((out / "encoder_probe.json").read_text())
-    assert len(probe["points"]) == 16 and all(r["r2_tip"] <= 1.0 for r in probe["points"])
+    assert len(probe["points"]) == RL_POINTS and all(r["r2_tip"] <= 1.0 for r in probe["points"])
     with EpisodeDataset(out / "images.h5") as ds:
         assert len(ds) == 3 and ds.task_graph is None
     # 2 iterations x 5 samples (stage 1) + 3 image rollouts + 1 mean-path rollout + 2 x 5 (stage 4)
     assert doc["trials_per_condition"] == 10 + 3 + 1 + 10
     assert doc["state_dim"] > 8  # joints, velocities, tip, tip velocity + feature points and velocities
     stamp = (out / "vision" / "controllers.safetensors").stat().st_mtime_ns
-    again = run_rl(cfg, image_rollouts=3, encoder_epochs=1, progress=False)
-    assert again["final_distance_cm"] == doc["final_distance_cm"]
+    # The same run from the command line reuses every stage and counts the same trials.
+    args = ["rl", "--env", "Reacher-v5", "--state", "vision", "--out", str(out), "--iterations", "2"]
+    args += ["--stage1-iterations", "2", "--image-rollouts", "3", "--initial-conditions", "1"]
+    assert main([*args, "--set", "test_rollouts=2", "--json", str(tmp_path / "v.json"), "--quiet"]) == 0
+    again = json.loads((tmp_path / "v.json").read_text())
+    assert again["final_distance_cm"] == doc["final_distance_cm"] and again["trials_per_condition"] == 24
     assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp
 
 

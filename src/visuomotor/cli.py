@@ -194,7 +194,14 @@ def cmd_rl(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     config = apply_overrides(config, args.set or [])
-    doc = run_rl(config, encoder_dir=args.encoder, video=args.video, progress=not args.quiet)
+    doc = run_rl(
+        config,
+        encoder_dir=args.encoder,
+        video=args.video,
+        progress=not args.quiet,
+        oracle_iterations=args.stage1_iterations,
+        image_rollouts=args.image_rollouts,
+    )
     d = doc["final_distance_cm"]
     print(
         f"rl {args.env} {args.state}: final distance {d['mean']:.2f} +- {d['std']:.2f} cm over "
@@ -371,6 +378,10 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--json", default=None, help="write final distance, trials and cost curve here")
     rl.add_argument("--video", default=None, help="video of the final controllers (.mp4 or .gif)")
+    rl.add_argument(
+        "--stage1-iterations", type=int, default=None, help="vision: iterations of stage 1 (default: --iterations)"
+    )
+    rl.add_argument("--image-rollouts", type=int, default=10, help="vision: stage-2 rollouts with images per condition")
     rl.add_argument(
         "--set",
         action="append",

@@ -35,6 +35,10 @@ JSON_KEYS = ("final_distance_cm", "trials_per_condition", "cost_per_iteration")
 #: in Pusher's 64x64 view the object and the arm are a few pixels, their softmax maps spread, and at 0.5
 #: no point that follows them was kept (one static point instead). Moving and smooth are still required.
 RL_MIN_PRESENCE = 0.1
+#: Feature points of the pipeline's spatial encoder (the encoder issue's default is 16) **(design choice,
+#: docs/rl.md v15)**: with 16 no point followed Pusher's object (best R^2 0.19-0.41 over two cameras);
+#: with 32 one did (R^2 0.84 for the object, 0.22 for the tip).
+RL_POINTS = 32
 
 
 def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
@@ -158,6 +162,7 @@ def run_rl(
                         # The documented RL figures (docs/rl.md) were measured without colour jitter.
                         colour_jitter=0.0,
                         min_presence=RL_MIN_PRESENCE,
+                        points=RL_POINTS,
                     ),
                     progress=progress,
                 )

@@ -98,7 +98,9 @@ class RLConfig:
 #: Reacher also takes a larger KL step and quadratic distance weight (docs/rl.md has the seeds that set them).
 #: Pusher **(design choice, docs/rl.md v14)**: exploration variance 0.1, tip-to-object weight 0.1 (the palm
 #: pushes with the object's centre 1.5-3 cm ahead of its own) and the blind/vision target terms at the last
-#: step only (at every step they drew the tip straight to the push end, past the object).
+#: step only (at every step they drew the tip straight to the push end, past the object); **(v15)** each
+#: stage keeps the sampled controller of lowest rollout cost (``keep="best"``): its last updates often undo
+#: the pushes (the fitted linear models of the soft contact predict gains the rollouts do not show).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Reacher-v5": {
         "kp": 2.0,
@@ -112,6 +114,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "kd": 1.0,
         "init_variance": 0.1,
         "costs": {"tip_object": 0.1, "target_ramp": "final"},
+        "keep": "best",
     },
 }
 

@@ -27,12 +27,15 @@ STATES = ("oracle", "vision", "blind")
 
 #: Top-down cameras that frame arm, object and goal (the defaults are too far: the object is ~2 px).
 CAMERAS: dict[str, dict[str, Any]] = {
+    # Over the workspace (the conditions, the goal and the push): the object ~11 px across at 64x64, the
+    # gripper and forearm in view, the shoulder not (docs/rl.md v15: at 1.15 m it was ~6 px and no feature
+    # point followed it).
     "Pusher-v5": {
         "trackbodyid": -1,
-        "distance": 1.15,
+        "distance": 0.7,
         "elevation": -90.0,
         "azimuth": 90.0,
-        "lookat": (0.42, -0.3, -0.3),
+        "lookat": (0.45, -0.2, -0.3),
     },
     "Reacher-v5": {"trackbodyid": -1, "distance": 0.75, "elevation": -90.0, "azimuth": 90.0, "lookat": (0.0, 0.0, 0.0)},
 }
