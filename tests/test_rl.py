@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -257,6 +258,17 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     again = json.loads((tmp_path / "v.json").read_text())
     assert again["final_distance_cm"] == doc["final_distance_cm"] and again["trials_per_condition"] == 24
     assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp
+    # Stage 4 alone again, started from the object feedback mapped onto the points (no fold rollout).
+    mapped = tmp_path / "m"
+    mapped.mkdir()
+    for name in ("oracle", "encoder"):
+        shutil.copytree(out / name, mapped / name)
+    shutil.copyfile(out / "images.h5", mapped / "images.h5")
+    args[args.index(str(out))] = str(mapped)
+    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_start=map", "--quiet"]) == 0
+    fit = json.loads((mapped / "object_map.json").read_text())
+    assert np.isfinite(fit["r2"]) and np.array(fit["A"]).shape == (2, (doc["state_dim"] - 8) // 2)
+    assert json.loads((mapped / "results.json").read_text())["trials_per_condition"] == 23
 
 
 def test_pusher_initial_controller_pushes_with_a_level_palm():
@@ -358,3 +370,47 @@ def test_point_weights_favour_points_the_tip_does_not_explain():
     assert point_weights({"points": [], "note": "not a spatial encoder"}) is None
     with pytest.raises(ValueError, match="feature_points"):
         CostWeights(feature_points="object")
+
+
+def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_object():
+    """``vision_init`` with an object map: on a state whose features place the object exactly where the
+    oracle state has it, the stage-4 start acts as the stage-1 controller does; ``fit_object_map``
+    recovers a known affine map."""
+    from types import SimpleNamespace
+
+    from visuomotor.rl.controller import LinearGaussianController
+    from visuomotor.rl.pipeline import fit_object_map, vision_init
+
+    rng = np.random.default_rng(0)
+    T, du, D = 4, 3, 6
+
+    def layout(parts):
+        out, i = {}, 0
+        for name, width in parts:
+            out[name], i = slice(i, i + width), i + width
+        return out, i
+
+    base = [("joints", 2), ("joint_velocities", 2), ("tip", 3), ("tip_velocity", 3)]
+    o_lay, o_dim = layout([*base, ("object", 2), ("object_velocity", 2)])
+    v_lay, v_dim = layout([*base, ("features", D), ("feature_velocities", D)])
+    oracle = LinearGaussianController(
+        rng.normal(size=(T, du, o_dim)), rng.normal(size=(T, du)), np.eye(du)[None].repeat(T, 0)
+    )
+    A, a = rng.normal(size=(2, D)), rng.normal(size=2)
+    feats = rng.normal(size=(200, D))
+    A_fit, a_fit = fit_object_map(feats, feats @ A.T + a, ridge=0.0)
+    np.testing.assert_allclose(A_fit, A, atol=1e-9)
+    np.testing.assert_allclose(a_fit, a, atol=1e-9)
+    start = vision_init(oracle, o_lay, SimpleNamespace(dim=v_dim, layout=v_lay), object_map=(A, a))
+    for t in range(T):
+        xv = rng.normal(size=v_dim)
+        xo = np.zeros(o_dim)
+        for name, _ in base:
+            xo[o_lay[name]] = xv[v_lay[name]]
+        xo[o_lay["object"]] = A @ xv[v_lay["features"]] + a
+        xo[o_lay["object_velocity"]] = A @ xv[v_lay["feature_velocities"]]
+        np.testing.assert_allclose(start.K[t] @ xv + start.k[t], oracle.K[t] @ xo + oracle.k[t], atol=1e-9)
+    with pytest.raises(ValueError, match="vision_start"):
+        from visuomotor.rl.run import config_for_env
+
+        config_for_env("Pusher-v5", vision_start="both")

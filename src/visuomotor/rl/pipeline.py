@@ -107,17 +107,61 @@ def goal_features(task: GymTask, builder: StateBuilder, condition: int) -> np.nd
 
 
 def vision_init(
-    oracle: LinearGaussianController, oracle_layout: dict[str, slice], vision: StateBuilder, object_mean: np.ndarray
+    oracle: LinearGaussianController,
+    oracle_layout: dict[str, slice],
+    vision: StateBuilder,
+    object_mean: np.ndarray | None = None,
+    object_map: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> LinearGaussianController:
-    """Start stage 4 from the stage-1 controller: the same gains on joints and tip, none on the feature
-    points, and the object feedback folded into the bias at the object's mean trajectory."""
+    """Start stage 4 from the stage-1 controller: the same gains on joints and tip, and its object
+    feedback either folded into the bias at the object's mean trajectory ``object_mean [T, 2]`` (no
+    gain on the feature points; ``RLConfig.vision_start = "fold"``) or, given ``object_map = (A, a)``
+    with ``object ~ A f + a`` (:func:`fit_object_map`), re-expressed on the feature points:
+    ``K_f = K_object A``, ``K_f' = K_object' A``, ``k += K_object a`` (``"map"``)."""
     T, du, _ = oracle.K.shape
     K = np.zeros((T, du, vision.dim))
     for name in ("joints", "joint_velocities", "tip", "tip_velocity"):
         K[:, :, vision.layout[name]] = oracle.K[:, :, oracle_layout[name]]
-    obj = oracle_layout["object"]
-    k = oracle.k + np.einsum("tuk,tk->tu", oracle.K[:, :, obj], object_mean)
+    k_obj = oracle.K[:, :, oracle_layout["object"]]
+    if object_map is not None:
+        A, a = object_map
+        K[:, :, vision.layout["features"]] = k_obj @ A
+        K[:, :, vision.layout["feature_velocities"]] = oracle.K[:, :, oracle_layout["object_velocity"]] @ A
+        return LinearGaussianController(K, oracle.k + k_obj @ a, oracle.cov)
+    if object_mean is None:
+        raise ValueError("vision_init needs the object's mean trajectory or an object map")
+    k = oracle.k + np.einsum("tuk,tk->tu", k_obj, object_mean)
     return LinearGaussianController(K, k, oracle.cov)
+
+
+def fit_object_map(features: np.ndarray, objects: np.ndarray, ridge: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares ``objects [N, 2] ~ A features [N, D] + a`` (ridge ``ridge`` on ``A``): ``(A [2, D], a [2])``."""
+    X = np.concatenate([features, np.ones((len(features), 1))], axis=1)
+    reg = ridge * np.eye(X.shape[1])
+    reg[-1, -1] = 0.0
+    W = np.linalg.solve(X.T @ X + reg, X.T @ objects)
+    return W[:-1].T, W[-1]
+
+
+def stage2_object_map(encoder: Any, images: str | Path) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+    """:func:`fit_object_map` over the stage-2 rollouts: the encoder's (normalised, kept) features of every
+    frame against the object position recorded with it; returns the map and its R^2."""
+    import torch
+
+    from visuomotor.data.episodes import EpisodeDataset
+
+    feats, objs = [], []
+    torch.set_flush_denormal(True)
+    with EpisodeDataset(images) as ds:
+        for i in range(len(ds)):
+            ep = ds.load(i)
+            chw = torch.from_numpy(np.ascontiguousarray(ep.images)).permute(0, 3, 1, 2)
+            feats.append(encoder.encode(chw).numpy().astype(np.float64))
+            objs.append(ep.states[:, :2].astype(np.float64))
+    f, o = np.concatenate(feats), np.concatenate(objs)
+    A, a = fit_object_map(f, o)
+    res = o - f @ A.T - a
+    return (A, a), float(1.0 - res.var(0).sum() / max(o.var(0).sum(), 1e-12))
 
 
 def run_rl(
@@ -174,17 +218,22 @@ def run_rl(
             builder = StateBuilder(task, "vision", load_encoder(enc_dir))
             targets = [goal_features(task, builder, c) for c in range(task.n_conditions)]
             rng = np.random.default_rng([config.seed, 4])
-            inits = []
-            for c, ctrl in enumerate(oracle_ctrl):
-                objs = np.stack(
-                    [
-                        rollout(task, oracle_builder, ctrl, c, rng, config.perturbation, noise=False).X[
-                            :, oracle_builder.layout["object"]
-                        ]
-                        for _ in range(1)
-                    ]
-                ).mean(0)
-                inits.append(vision_init(ctrl, oracle_builder.layout, builder, objs))
+            inits, start_rollouts = [], 0
+            if config.vision_start == "map":
+                object_map, map_r2 = stage2_object_map(builder.encoder, images)
+                atomic_write_json(
+                    out / "object_map.json", {"r2": map_r2, "A": object_map[0].tolist(), "a": object_map[1].tolist()}
+                )
+                inits = [
+                    vision_init(ctrl, oracle_builder.layout, builder, object_map=object_map) for ctrl in oracle_ctrl
+                ]
+            else:  # one noise-free rollout per condition gives the object's mean path for the fold
+                start_rollouts = 1
+                for c, ctrl in enumerate(oracle_ctrl):
+                    r = rollout(task, oracle_builder, ctrl, c, rng, config.perturbation, noise=False)
+                    inits.append(
+                        vision_init(ctrl, oracle_builder.layout, builder, r.X[:, oracle_builder.layout["object"]])
+                    )
             weights = None
             if config.costs.feature_points == "not_arm":
                 weights = point_weights(json.loads(probe_path.read_text()))
@@ -198,10 +247,13 @@ def run_rl(
                 feature_weights=weights,
                 progress=progress,
             )
-            # Image collection used image_rollouts per condition; the object trajectory for the start one.
+            # Image collection used image_rollouts per condition; the fold's object path one more.
             doc = dict(vision_doc)
             doc["trials_per_condition"] = (
-                oracle_doc["trials_per_condition"] + image_rollouts + 1 + vision_doc["trials_per_condition"]
+                oracle_doc["trials_per_condition"]
+                + image_rollouts
+                + start_rollouts
+                + vision_doc["trials_per_condition"]
             )
             doc["stages"] = {
                 "oracle": {k: oracle_doc[k] for k in JSON_KEYS},

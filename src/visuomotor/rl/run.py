@@ -76,12 +76,20 @@ class RLConfig:
     #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
     #: cost; the learner's own measurement, like a best checkpoint by validation loss).
     keep: str = "last"
+    #: How the vision pipeline's stage 4 starts from the stage-1 controllers (:func:`pipeline.vision_init`):
+    #: ``"fold"``, their object feedback folded into the bias along one noise-free rollout (no gain on the
+    #: feature points), or ``"map"``, that feedback re-expressed on the feature points through a linear map
+    #: from the features to the object's position fitted on the stage-2 rollouts (the object positions
+    #: recorded there: the stage-1 state, not the images).
+    vision_start: str = "fold"
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
         if self.keep not in ("last", "best"):
             raise ValueError(f"RLConfig.keep must be 'last' or 'best', got {self.keep!r}")
+        if self.vision_start not in ("fold", "map"):
+            raise ValueError(f"RLConfig.vision_start must be 'fold' or 'map', got {self.vision_start!r}")
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
