@@ -414,3 +414,23 @@ def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_o
         from visuomotor.rl.run import config_for_env
 
         config_for_env("Pusher-v5", vision_start="both")
+
+
+def test_rl_demo_quick_end_to_end(tmp_path):
+    """``demo --pipeline spatial-rl --quick``: every state kind on Pusher, the results in the documented
+    form, every rollout counted, the report's table and the vision video."""
+    from visuomotor.rl.demo import VARIANTS, RLDemoConfig, run_rl_demo
+
+    out = tmp_path / "rl"
+    run_rl_demo(RLDemoConfig(out=str(out), quick=True), progress=False)
+    doc = json.loads((out / "results.json").read_text())
+    assert set(doc["states"]) == set(VARIANTS)
+    for name, r in doc["states"].items():
+        assert np.isfinite(r["final_distance_cm"]["mean"]) and r["final_distance_cm"]["std"] >= 0
+        # quick: 3 iterations x 5 rollouts; vision 2 x 5 (stage 1) + 4 image rollouts + 1 fold rollout + 2 x 5
+        assert r["trials_per_condition"] == (25 if name.startswith("vision") else 15)
+        assert len(r["cost_per_iteration"]) == (2 if name.startswith("vision") else 3)
+        assert len(r["kept_iteration"]) == 2 and all(0 <= i < 3 for i in r["kept_iteration"])
+    report = (out / "report.md").read_text()
+    assert all(f"| {name} |" in report for name in VARIANTS)
+    assert (out / "vision" / "final.mp4").stat().st_size > 0

@@ -84,17 +84,21 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             progress=progress,
             oracle_iterations=s["vision_stage1"],
         )
-        results[name] = {k: doc[k] for k in JSON_KEYS}
+        results[name] = {**{k: doc[k] for k in JSON_KEYS}, "kept_iteration": doc.get("kept_iteration")}
     atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})
     atomic_write_text(out / "report.md", report(results, config))
     return results
 
 
 def table(results: dict[str, Any]) -> str:
-    lines = ["| state | final distance (cm), mean +- std | trials per condition |", "| --- | --- | --- |"]
+    lines = [
+        "| state | final distance (cm), mean +- std | trials per condition | kept iteration per condition |",
+        "| --- | --- | --- | --- |",
+    ]
     for name, r in results.items():
         d = r["final_distance_cm"]
-        lines.append(f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} |")
+        kept = ", ".join(str(i) for i in r.get("kept_iteration") or []) or "-"
+        lines.append(f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} | {kept} |")
     return "\n".join(lines)
 
 
@@ -102,7 +106,8 @@ def report(results: dict[str, Any], config: RLDemoConfig) -> str:
     return (
         f"# Spatial-autoencoder RL on {config.env}{' (quick)' if config.quick else ''}\n\n"
         f"Final object-to-goal distance over the test rollouts (object perturbed within 2 cm of each initial\n"
-        f"condition), and every rollout of every stage counted per condition.\n\n{table(results)}\n\n"
+        f"condition), and every rollout of every stage counted per condition. The kept iteration is the\n"
+        f"sampled controller each condition returns (0: the stage's start; vision: of stage 4).\n\n{table(results)}\n\n"
         "Cost curves: `*/curves.png` (vision: `vision/vision/curves.png`); video of the final vision "
         "controllers with the feature points: `vision/final.mp4`.\n"
     )
