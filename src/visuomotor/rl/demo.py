@@ -84,7 +84,7 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             progress=progress,
             oracle_iterations=s["vision_stage1"],
         )
-        results[name] = {**{k: doc[k] for k in JSON_KEYS}, "kept_iteration": doc.get("kept_iteration")}
+        results[name] = {**{k: doc[k] for k in JSON_KEYS}, "kept_iteration": doc["kept_iteration"]}
     atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})
     atomic_write_text(out / "report.md", report(results, config))
     return results
@@ -97,7 +97,7 @@ def table(results: dict[str, Any]) -> str:
     ]
     for name, r in results.items():
         d = r["final_distance_cm"]
-        kept = ", ".join(str(i) for i in r.get("kept_iteration") or []) or "-"
+        kept = ", ".join(str(i) for i in r["kept_iteration"])
         lines.append(f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} | {kept} |")
     return "\n".join(lines)
 

@@ -135,12 +135,30 @@ def vision_init(
 
 
 def fit_object_map(features: np.ndarray, objects: np.ndarray, ridge: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares ``objects [N, 2] ~ A features [N, D] + a`` (ridge ``ridge`` on ``A``): ``(A [2, D], a [2])``."""
-    X = np.concatenate([features, np.ones((len(features), 1))], axis=1)
-    reg = ridge * np.eye(X.shape[1])
-    reg[-1, -1] = 0.0
-    W = np.linalg.solve(X.T @ X + reg, X.T @ objects)
-    return W[:-1].T, W[-1]
+    """Least squares ``objects [N, 2] ~ A features [N, D] + a`` (ridge ``ridge`` on ``A``; the encoder
+    evaluation's :class:`LinearProbe`): ``(A [2, D], a [2])``."""
+    from visuomotor.evaluation.encoder_eval import LinearProbe
+
+    w = LinearProbe(ridge / len(features)).fit(features, objects).w  # the probe scales its ridge by N
+    return w[:-1].T, w[-1]
+
+
+def _stage2_frames(images: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame ``[N, H, W, 3]`` of the stage-2 rollouts and the state recorded with it ``[N, 4]``
+    (object xy, tip xy)."""
+    from visuomotor.data.episodes import EpisodeDataset
+
+    frames, states = [], []
+    with EpisodeDataset(images) as ds:
+        for i in range(len(ds)):
+            ep = ds.load(i)
+            frames.append(ep.images)
+            states.append(ep.states[:, :4])
+    return np.concatenate(frames), np.concatenate(states)
+
+
+def _r2(y: np.ndarray, pred: np.ndarray) -> float:
+    return float(1.0 - (y - pred).var(0).sum() / max(y.var(0).sum(), 1e-12))
 
 
 def stage2_object_map(encoder: Any, images: str | Path) -> tuple[tuple[np.ndarray, np.ndarray], float]:
@@ -148,20 +166,15 @@ def stage2_object_map(encoder: Any, images: str | Path) -> tuple[tuple[np.ndarra
     frame against the object position recorded with it; returns the map and its R^2."""
     import torch
 
-    from visuomotor.data.episodes import EpisodeDataset
+    from visuomotor.policies.train import demo_features
 
-    feats, objs = [], []
+    frames, states = _stage2_frames(images)
     torch.set_flush_denormal(True)
-    with EpisodeDataset(images) as ds:
-        for i in range(len(ds)):
-            ep = ds.load(i)
-            chw = torch.from_numpy(np.ascontiguousarray(ep.images)).permute(0, 3, 1, 2)
-            feats.append(encoder.encode(chw).numpy().astype(np.float64))
-            objs.append(ep.states[:, :2].astype(np.float64))
-    f, o = np.concatenate(feats), np.concatenate(objs)
+    with torch.no_grad():
+        f = demo_features(encoder, np.ascontiguousarray(frames)).numpy().astype(np.float64)
+    o = states[:, :2].astype(np.float64)
     A, a = fit_object_map(f, o)
-    res = o - f @ A.T - a
-    return (A, a), float(1.0 - res.var(0).sum() / max(o.var(0).sum(), 1e-12))
+    return (A, a), _r2(o, f @ A.T + a)
 
 
 def run_rl(
@@ -320,7 +333,6 @@ def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:
     rollouts: R^2 of an affine fit of the object's (tip's) world xy from the point's image xy."""
     import torch
 
-    from visuomotor.data.episodes import EpisodeDataset
     from visuomotor.encoders import load_encoder
     from visuomotor.encoders.spatial import SpatialAutoencoder
     from visuomotor.encoders.train import encode_all
@@ -329,21 +341,14 @@ def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:
     encoder = load_encoder(encoder_dir)
     if not isinstance(encoder, SpatialAutoencoder):
         return {"points": [], "note": "not a spatial encoder"}
-    frames, states = [], []
-    with EpisodeDataset(images) as ds:
-        for i in range(len(ds)):
-            ep = ds.load(i)
-            frames.append(ep.images)
-            states.append(ep.states[:, :4])
-    obs = np.concatenate(states)
+    frames, obs = _stage2_frames(images)
     o, p = obs[:, :2], obs[:, 2:4]  # object and tip xy
     torch.set_flush_denormal(True)
-    raw = encode_all(encoder, torch.from_numpy(np.concatenate(frames)).permute(0, 3, 1, 2))
+    raw = encode_all(encoder, torch.from_numpy(frames).permute(0, 3, 1, 2))
     pts = raw.numpy().reshape(len(raw), -1, 2)
 
     def r2(x: np.ndarray, y: np.ndarray) -> float:
-        res = y - LinearProbe().fit(x, y).predict(x)
-        return float(1.0 - res.var(0).sum() / max(y.var(0).sum(), 1e-12))
+        return _r2(y, LinearProbe().fit(x, y).predict(x))
 
     kept = set(encoder.kept_indices)
     rows = [

@@ -26,6 +26,14 @@ from visuomotor.rl.tasks import STATES, GymTask, Rollout
 from visuomotor.training.checkpoint import atomic_write_json
 
 
+def _check_choices(config: Any, **choices: tuple[str, ...]) -> None:
+    """Raise ``ValueError`` naming the field when one of ``config``'s string fields is not among its choices."""
+    for name, allowed in choices.items():
+        value = getattr(config, name)
+        if value not in allowed:
+            raise ValueError(f"{type(config).__name__}.{name} must be one of {list(allowed)}, got {value!r}")
+
+
 @dataclass
 class CostWeights:
     """Weights of the cost terms (``0.5 l2 d^2 + 0.5 l1 log(alpha + d^2)`` each, distances in metres;
@@ -50,10 +58,7 @@ class CostWeights:
     feature_points: str = "equal"
 
     def __post_init__(self) -> None:
-        if self.target_ramp not in RAMPS:
-            raise ValueError(f"CostWeights.target_ramp must be one of {list(RAMPS)}, got {self.target_ramp!r}")
-        if self.feature_points not in ("equal", "not_arm"):
-            raise ValueError(f"CostWeights.feature_points must be 'equal' or 'not_arm', got {self.feature_points!r}")
+        _check_choices(self, target_ramp=RAMPS, feature_points=("equal", "not_arm"))
 
 
 @dataclass
@@ -86,10 +91,7 @@ class RLConfig:
     def __post_init__(self) -> None:
         if self.state not in STATES:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
-        if self.keep not in ("last", "best"):
-            raise ValueError(f"RLConfig.keep must be 'last' or 'best', got {self.keep!r}")
-        if self.vision_start not in ("fold", "map"):
-            raise ValueError(f"RLConfig.vision_start must be 'fold' or 'map', got {self.vision_start!r}")
+        _check_choices(self, keep=("last", "best"), vision_start=("fold", "map"))
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
@@ -370,7 +372,8 @@ def train_stage(
     distance_curve: list[float] = []
     t0 = time.perf_counter()
     bar = tqdm(range(config.iterations), desc=f"rl {config.env} {config.state}", unit="it", disable=not progress)
-    best: list[tuple[float, int, LinearGaussianController] | None] = [None] * len(conds)
+    # Per condition, the sampled controller whose rollouts cost least so far and its iteration (keep="best").
+    kept = [(0, s.controller) for s in states]
     for it in bar:
         it_costs, it_dist = [], []
         for i, (c, st, cost) in enumerate(zip(conds, states, costs, strict=True)):
@@ -381,8 +384,8 @@ def train_stage(
             U = np.stack([r.U for r in rolls])
             update_condition(st, X, U, cost, config.learner, rng)
             it_costs.append(st.history[-1]["cost"])
-            if best[i] is None or st.history[-1]["cost"] < best[i][0]:
-                best[i] = (st.history[-1]["cost"], it, sampled)
+            if st.history[-1]["cost"] < min((h["cost"] for h in st.history[:-1]), default=np.inf):
+                kept[i] = (it, sampled)
             it_dist.append(float(np.mean([r.final_distance for r in rolls])))
         cost_curve.append(float(np.mean(it_costs)))
         distance_curve.append(float(np.mean(it_dist)))
@@ -392,7 +395,9 @@ def train_stage(
             kl_step=f"{np.mean([s.step_mult for s in states]):.2g}",
         )
     train_seconds = time.perf_counter() - t0
-    final = [s.controller for s in states] if config.keep == "last" else [b[2] for b in best if b is not None]
+    if config.keep == "last":
+        kept = [(config.iterations, s.controller) for s in states]
+    final = [ctrl for _, ctrl in kept]
     test = evaluate(config, task, builder, final)
     save_controllers(out / "controllers.safetensors", final)
     doc = {
@@ -408,7 +413,7 @@ def train_stage(
         "samples": config.samples,
         "seconds": train_seconds,
         "kept": config.keep,
-        "kept_iteration": [b[1] if config.keep == "best" else config.iterations for b in best if b is not None],
+        "kept_iteration": [it for it, _ in kept],
         "history": [s.history for s in states],
     }
     atomic_write_json(out / "config.json", {"kind": "rl_stage", "config": asdict(config), "layout": _layout(builder)})
