@@ -304,6 +304,82 @@ def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
     assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, jitter=0.1)[0]["images"], images[:6])  # val
 
 
+def test_background_jitter_shifts_the_table_only_by_one_seeded_offset_per_window():
+    from visuomotor.data.frames import FrameSet
+    from visuomotor.encoders.train import WindowBatches
+
+    n = 6
+    images = torch.full((n, 3, 8, 8), 100, dtype=torch.uint8)  # the table
+    images[:, :, 2:4, 2:4] = torch.tensor([200, 30, 30], dtype=torch.uint8)[:, None, None]  # a red block on it
+    frames = FrameSet(images, np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, int), np.arange(n), "x")
+    a = WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]["images"]
+    assert torch.equal(a, WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]["images"])  # seeded
+    shift = (a.to(torch.int16) - images.to(torch.int16)).view(2, 3, 3, 8, 8)
+    block = torch.zeros(8, 8, dtype=torch.bool)
+    block[2:4, 2:4] = True
+    assert torch.equal(shift[..., block], torch.zeros_like(shift[..., block]))  # the block keeps its colour
+    for w in range(2):  # the table: one offset per window and channel, within +-0.1 * 255, not all zero
+        for c in range(3):
+            values = shift[w, :, c][:, ~block].unique()
+            assert len(values) == 1 and abs(int(values[0])) <= 26
+    assert shift.abs().sum() > 0
+    assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, background=0.1)[0]["images"], images)  # val
+    paired = WindowBatches(frames, 2, seed=0, epoch=0, jitter=0.1, background=0.1, pair=True)[0]
+    assert torch.equal(paired["images"], WindowBatches(frames, 2, seed=0, epoch=0, jitter=0.1)[0]["images"])
+    assert not torch.equal(paired["shifted"], paired["images"])
+    assert "shifted" not in WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]
+
+
+def test_consistency_term_adds_the_points_move_under_the_shift_and_its_gradient_reduces_it():
+    torch.manual_seed(0)
+    cfg = dict(image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=16, consistency=2.0)
+    enc = SpatialAutoencoder(SpatialAEConfig(**cfg)).train()
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    shifted = (imgs.to(torch.int16) + 40).clamp(0, 255).to(torch.uint8)
+    plain, _ = enc.loss({"images": imgs, "window": 3})
+    paired, metrics = enc.loss({"images": imgs, "window": 3, "shifted": shifted})
+    assert metrics["consistency"] > 0
+    assert torch.isclose(paired - plain, torch.tensor(2.0 * metrics["consistency"]), rtol=1e-4)
+    _, same = enc.loss({"images": imgs, "window": 3, "shifted": imgs})
+    assert same["consistency"] < 1e-10
+    opt = torch.optim.Adam(enc.parameters(), lr=1e-2)
+    for _ in range(30):
+        opt.zero_grad()
+        loss, m = enc.loss({"images": imgs, "window": 3, "shifted": shifted})
+        loss.backward()
+        opt.step()
+    assert m["consistency"] < 0.5 * metrics["consistency"]
+    from visuomotor.encoders.train import EncoderTrainConfig
+
+    with pytest.raises(ValueError, match="background_jitter"):
+        EncoderTrainConfig(data="", out="", consistency=1.0)
+    paired = EncoderTrainConfig(data="", out="", consistency=1.0, background_jitter=0.1)
+    assert paired.model_config()["consistency"] == 1
+
+
+def test_readout_sharpness_lowers_a_distant_spots_pull_and_serves_both_paths():
+    from visuomotor.encoders.spatial import SpatialSoftmax
+
+    softmax = SpatialSoftmax(9, 9, temperature=1.0, learnable=False)
+    logits = torch.zeros(1, 1, 9, 9)
+    logits[0, 0, 4, 4] = 6.0  # the object, at the centre
+    logits[0, 0, 0, 8] = 4.0  # a weaker distant spot, top right
+    pull = [softmax(logits, sharpness=k)[0, 0].abs().max().item() for k in (1.0, 2.0, 4.0)]
+    assert pull[0] > pull[1] > pull[2] > 0 and pull[2] < 0.05 * pull[0]
+    torch.manual_seed(0)
+    cfg = dict(image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=8, readout_sharpness=3.0)
+    enc = SpatialAutoencoder(SpatialAEConfig(**cfg)).eval()
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    with torch.no_grad():
+        x = enc.preprocess(imgs)
+        reference = enc.softmax(enc.conv(x), sharpness=3.0).flatten(1)
+        assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
+        assert torch.allclose(enc.encode(imgs), enc.normalise(reference), atol=1e-5)
+        assert not torch.allclose(reference, enc.softmax(enc.conv(x)).flatten(1), atol=1e-3)
+    with pytest.raises(ValueError, match="readout_sharpness"):
+        SpatialAEConfig(readout_sharpness=0.5)
+
+
 def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
     torch.manual_seed(0)
     enc = ENCODERS[1]()

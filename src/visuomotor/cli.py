@@ -99,8 +99,11 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         points=args.points,
         colour_jitter=args.colour_jitter,
         paste_shapes=args.paste_shapes,
+        background_jitter=args.background_jitter,
+        consistency=args.consistency,
         max_demos=args.max_demos,
         readout_window=args.readout_window,
+        readout_sharpness=args.readout_sharpness,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -284,6 +287,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="augment: a random offset per colour channel and window, up to this share of the range (0: off)",
     )
     te.add_argument(
+        "--background-jitter",
+        type=float,
+        default=0.0,
+        help="augment: one more offset per colour channel and window on the background pixels only (0: off)",
+    )
+    te.add_argument(
+        "--consistency",
+        type=float,
+        default=0.0,
+        help="spatial: weight of the points' consistency under --background-jitter's shift (0: off)",
+    )
+    te.add_argument(
         "--paste-shapes",
         type=float,
         default=0.0,
@@ -295,6 +310,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="spatial: read each point around its softmax peak, over (2R+1)^2 map cells (0: the whole map)",
+    )
+    te.add_argument(
+        "--readout-sharpness",
+        type=float,
+        default=1.0,
+        help="spatial: read each point from its map with the softmax temperature divided by K (1: as trained)",
     )
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -50,9 +50,11 @@ class SpatialSoftmax(nn.Module):
     def temperature(self) -> torch.Tensor:
         return self.log_temperature.exp()
 
-    def distribution(self, features: torch.Tensor) -> torch.Tensor:
+    def distribution(self, features: torch.Tensor, sharpness: float = 1.0) -> torch.Tensor:
+        """Softmax maps ``[B, C, h, w]``; ``sharpness`` k > 1 (readout only) divides the temperature by k."""
         b, c, h, w = features.shape
-        return F.softmax(features.reshape(b, c, h * w) / self.temperature, dim=-1).reshape(b, c, h, w)
+        scale = sharpness / self.temperature
+        return F.softmax(features.reshape(b, c, h * w) * scale, dim=-1).reshape(b, c, h, w)
 
     def expectation(self, dist: torch.Tensor) -> torch.Tensor:
         b, c, h, w = dist.shape
@@ -73,9 +75,15 @@ class SpatialSoftmax(nn.Module):
         p = p * (((self.cell_x - peak % w).abs() <= window) & ((self.cell_y - peak // w).abs() <= window))
         return self.expectation((p / p.sum(dim=-1, keepdim=True)).view(b, c, h, w))
 
-    def forward(self, features: torch.Tensor, window: int = 0) -> torch.Tensor:
-        """Points ``[B, C, 2]``: the whole-map expectation, or around the peak for ``window > 0``."""
-        dist = self.distribution(features)
+    def forward(self, features: torch.Tensor, window: int = 0, sharpness: float = 1.0) -> torch.Tensor:
+        """Points ``[B, C, 2]``: the whole-map expectation, or around the peak for ``window > 0``; the maps
+        sharpened by ``sharpness`` (the softmax's temperature divided by it; 1 = the trained maps).
+
+        A sharper map gives a distant bright spot exponentially less mass (``(p / p_peak)^k``) while the
+        point stays a smooth function of the image, unlike the peak window's hard cut. **(design
+        choice, not in the paper; docs/encoders.md)**
+        """
+        dist = self.distribution(features, sharpness)
         return self.peak_expectation(dist, window) if window > 0 else self.expectation(dist)
 
     def output_shape(self, input_shape: tuple[int, int, int, int]) -> tuple[int, int, int]:
@@ -128,6 +136,12 @@ class SpatialAEConfig:
     presence_radius: float = 0.15
     batch_norm: bool = True
     readout_window: int = 0
+    #: Readout only: the softmax's temperature divided by this (>= 1; 1 = the trained maps).
+    readout_sharpness: float = 1.0
+    #: Weight of the consistency term in training: the mean squared distance between every point of a
+    #: frame and of the same frame with its background colour shifted (``batch["shifted"]``). **(design
+    #: choice, not in the paper; docs/encoders.md)** 0 switches it off.
+    consistency: float = 0.0
 
     def __post_init__(self) -> None:
         self.channels = tuple(int(c) for c in self.channels)
@@ -137,6 +151,10 @@ class SpatialAEConfig:
             raise ValueError("SpatialAEConfig.channels, kernels and strides must have the same length")
         if self.smoothness < 0:
             raise ValueError(f"SpatialAEConfig.smoothness must be >= 0, got {self.smoothness}")
+        if self.readout_sharpness < 1.0:
+            raise ValueError(f"SpatialAEConfig.readout_sharpness must be >= 1, got {self.readout_sharpness}")
+        if self.consistency < 0:
+            raise ValueError(f"SpatialAEConfig.consistency must be >= 0, got {self.consistency}")
         if self.readout_window < 0:
             raise ValueError(f"SpatialAEConfig.readout_window must be >= 0, got {self.readout_window}")
         if not 4 <= self.decoded_size <= self.image_size:
@@ -192,7 +210,7 @@ class SpatialAutoencoder(ImageEncoder):
         """
         if self.training or torch.is_grad_enabled():
             return self.points_and_distribution(x)[0].flatten(1)
-        return self.softmax(_run_folded(x, self._inference_layers()), self.config.readout_window).flatten(1)
+        return self.softmax(_run_folded(x, self._inference_layers()), *self._readout()).flatten(1)
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -207,7 +225,10 @@ class SpatialAutoencoder(ImageEncoder):
         *body, last = self._inference_layers()
         weight, bias, lo, scale = self._kept_head(last)
         h = _run_folded(self.preprocess(images), [*body, (weight, bias, last[2], last[3])])
-        return (self.softmax(h, self.config.readout_window).flatten(1) - lo) * scale - 1.0
+        return (self.softmax(h, *self._readout()).flatten(1) - lo) * scale - 1.0
+
+    def _readout(self) -> tuple[int, float]:
+        return self.config.readout_window, self.config.readout_sharpness
 
     def _kept_head(
         self, last: tuple[torch.Tensor, torch.Tensor, int, int]
@@ -275,7 +296,8 @@ class SpatialAutoencoder(ImageEncoder):
         return self.decoder(points.flatten(1)).view(-1, s, s)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames; the
+        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames (+
+        ``consistency`` times the points' mean squared move to ``batch["shifted"]``, where given); the
         target is ``batch["targets"]`` where given (augmented inputs, clean targets), else the input."""
         x = self.preprocess(batch["images"])
         points, _ = self.points_and_distribution(x)
@@ -283,11 +305,17 @@ class SpatialAutoencoder(ImageEncoder):
         recon = torch.mean((self.decode(points) - self.target(clean)) ** 2)
         window = int(batch.get("window", 1))
         metrics = {"recon": recon.item(), "temperature": self.softmax.temperature.item()}
+        total = recon
         if window >= 3 and self.config.smoothness > 0:
             slow = smoothness_penalty(points.view(-1, window, *points.shape[1:]))
             metrics["slow"] = slow.item()
-            return recon + self.config.smoothness * slow, metrics
-        return recon, metrics
+            total = total + self.config.smoothness * slow
+        if self.config.consistency > 0 and "shifted" in batch:
+            moved, _ = self.points_and_distribution(self.preprocess(batch["shifted"]))
+            consistency = (moved - points).pow(2).sum(-1).mean()
+            metrics["consistency"] = consistency.item()
+            total = total + self.config.consistency * consistency
+        return total, metrics
 
     @torch.no_grad()
     def presence(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -59,12 +59,25 @@ class EncoderTrainConfig:
     #: three frames) is painted, the reconstruction target staying the clean image (a denoising target):
     #: the points learn to ignore objects that are not part of the task. 0 switches it off.
     paste_shapes: float = 0.0
+    #: Background colour augmentation of the training batches: each window's background pixels (within
+    #: 40 of each frame's median colour: the table in a top view, :func:`background_mask`) get one more
+    #: random offset per colour channel, uniform in +-``background_jitter`` of the range, on top of
+    #: ``colour_jitter``. Unlike a global offset it changes the contrast between the table and what lies
+    #: on it, which a changed table colour does (docs/encoders.md). 0 switches it off.
+    background_jitter: float = 0.0
+    #: Spatial encoder: weight of the points' consistency under the background shift
+    #: (``SpatialAEConfig.consistency``; needs ``background_jitter > 0``, whose shifted frames then serve
+    #: as the pair instead of the training input). 0 switches it off.
+    consistency: float = 0.0
     #: Train on the file's first ``max_demos`` demos only (0 = all of them).
     max_demos: int = 0
     #: Spatial encoder: read each kept point as the expectation over the ``(2 r + 1)^2`` map cells
     #: around the softmax's peak instead of the whole map (``SpatialAEConfig.readout_window``; 0 = the
     #: whole map, the paper's). Training is unchanged; the features (and their range) use the readout.
     readout_window: int = 0
+    #: Spatial encoder: read each kept point from its softmax map with the temperature divided by this
+    #: (``SpatialAEConfig.readout_sharpness``; 1 = the trained maps). Training is unchanged.
+    readout_sharpness: float = 1.0
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -77,8 +90,12 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
-        if self.readout_window and self.model != "spatial":
-            raise ValueError("EncoderTrainConfig.readout_window applies to the spatial encoder only")
+        if (self.readout_window or self.readout_sharpness != 1.0) and self.model != "spatial":
+            raise ValueError("EncoderTrainConfig.readout_window and readout_sharpness: spatial encoder only")
+        if not 0.0 <= self.background_jitter < 1.0:
+            raise ValueError(f"EncoderTrainConfig.background_jitter must lie in [0, 1), got {self.background_jitter}")
+        if self.consistency and (self.model != "spatial" or self.background_jitter <= 0):
+            raise ValueError("EncoderTrainConfig.consistency needs the spatial encoder and background_jitter > 0")
         if not 0.0 <= self.paste_shapes <= 1.0:
             raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
@@ -94,6 +111,8 @@ class EncoderTrainConfig:
             "channels": (32, 32, self.points),
             "smoothness": weight,
             "readout_window": self.readout_window,
+            "readout_sharpness": self.readout_sharpness,
+            "consistency": self.consistency,
         }
 
 
@@ -105,6 +124,10 @@ class WindowBatches:
     resumed run sees the same batches. A changed table colour or light then moves no feature point.
     ``shapes > 0`` (training batches only): that share of the windows gets one painted shape (see
     ``EncoderTrainConfig.paste_shapes``), and the batch carries the unpainted frames as ``"targets"``.
+    ``background > 0`` (training batches only): each window's background pixels get one more offset
+    per colour channel, uniform in ``+-background * 255`` (``EncoderTrainConfig.background_jitter``),
+    after the global jitter; with ``pair`` the batch keeps ``"images"`` without it and carries the
+    shifted frames as ``"shifted"`` (for the spatial encoder's consistency term).
     """
 
     def __init__(
@@ -115,6 +138,8 @@ class WindowBatches:
         epoch: int,
         jitter: float = 0.0,
         shapes: float = 0.0,
+        background: float = 0.0,
+        pair: bool = False,
     ) -> None:
         windows = frames.windows(WINDOW, offset=epoch % WINDOW if seed is not None else 0)
         if seed is not None:
@@ -122,6 +147,8 @@ class WindowBatches:
         self.frames, self.windows, self.bw = frames, windows, batch_windows
         self.seed, self.epoch, self.jitter = seed, epoch, jitter if seed is not None else 0.0
         self.shapes = shapes if seed is not None else 0.0
+        self.background = background if seed is not None else 0.0
+        self.pair = pair
 
     def __len__(self) -> int:
         return math.ceil(len(self.windows) / self.bw)
@@ -136,11 +163,29 @@ class WindowBatches:
             offset = rng.uniform(-self.jitter, self.jitter, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
             shifted = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32) + torch.from_numpy(offset).float()
             images = shifted.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
+        shifted = None
+        if self.background > 0:
+            rng = np.random.default_rng([self.seed, self.epoch, i, 13])
+            offset = rng.uniform(-self.background, self.background, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
+            x = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32)
+            mask = background_mask(x.flatten(0, 1).permute(0, 2, 3, 1)).permute(0, 3, 1, 2).view_as(x[..., :1, :, :])
+            x = torch.where(mask, x + torch.from_numpy(offset).float(), x)
+            shifted = x.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
+            if not self.pair:
+                images, shifted = shifted, None
+        extra = {} if shifted is None else {"shifted": shifted}
         if self.shapes > 0:
             clean = images
             images = paint_shapes(images, self.shapes, np.random.default_rng([self.seed, self.epoch, i, 11]))
-            return {"images": images, "targets": clean, "window": WINDOW}
-        return {"images": images, "window": WINDOW}
+            return {"images": images, "targets": clean, "window": WINDOW, **extra}
+        return {"images": images, "window": WINDOW, **extra}
+
+
+def background_mask(frames: torch.Tensor, tolerance: float = 40.0) -> torch.Tensor:
+    """Bool mask ``[T, H, W, 1]`` of the pixels of frames ``[T, H, W, 3]`` (0-255) within ``tolerance``
+    (per channel) of each frame's median colour: the background, the table in a top view."""
+    median = frames.reshape(len(frames), -1, 3).median(dim=1).values[:, None, None, :]
+    return (frames - median).abs().amax(dim=-1, keepdim=True) <= tolerance
 
 
 def shape_mask(h: int, w: int, rng: np.random.Generator) -> torch.Tensor:
@@ -171,12 +216,11 @@ def distract_episode(images: np.ndarray, rng: np.random.Generator, shift: float 
     background (the pixels within 40 of each frame's median colour: the table in a top view) shifted by
     one random offset per colour channel, uniform in ``+-shift`` of the range, and one still shape of a
     random colour (:func:`shape_mask`) lying on it, behind whatever else is in view."""
-    t, h, w, _ = images.shape
+    _, h, w, _ = images.shape
     colour, mask = rng.integers(0, 256, size=3).astype(np.uint8), shape_mask(h, w, rng).numpy()
     offset = rng.uniform(-shift, shift, 3) * 255.0
     x = images.astype(np.float32)
-    median = np.median(x.reshape(t, -1, 3), axis=1)[:, None, None, :]
-    background = np.abs(x - median).max(-1, keepdims=True) <= 40.0
+    background = background_mask(torch.from_numpy(x)).numpy()
     out = np.clip(np.where(background, x + offset, x).round(), 0, 255).astype(np.uint8)
     out[mask[None] & background[..., 0]] = colour  # on the table: whatever stands on it stays in front
     return out
@@ -228,7 +272,14 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     result = fit(
         encoder,
         train_batches=lambda epoch: WindowBatches(
-            train, config.batch_windows, config.seed, epoch, config.colour_jitter, config.paste_shapes
+            train,
+            config.batch_windows,
+            config.seed,
+            epoch,
+            config.colour_jitter,
+            config.paste_shapes,
+            config.background_jitter,
+            config.consistency > 0,
         ),
         val_batches=lambda: WindowBatches(val if val is not None else train, config.batch_windows, None, 0),
         config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
