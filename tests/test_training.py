@@ -73,6 +73,32 @@ def test_cosine_schedule_resumes_bit_exact_after_a_crash(tmp_path):
         assert torch.equal(x, y)
 
 
+def test_snapshots_hold_the_weights_of_their_epochs_and_leave_training_unchanged(tmp_path):
+    from safetensors.torch import load_file
+
+    from visuomotor.training.loop import snapshot_path
+
+    torch.manual_seed(0)
+    plain = _Regression()
+    fit(plain, _batches, lambda: _batches(0), TrainConfig(epochs=4, keep="last"), tmp_path / "a", progress=False)
+    torch.manual_seed(0)
+    snap = _Regression()
+    cfg = TrainConfig(epochs=4, keep="last", snapshot_every=2)
+    fit(snap, _batches, lambda: _batches(0), cfg, tmp_path / "b", progress=False)
+    assert sorted(p.name for p in (tmp_path / "b" / "train_state").glob("epoch_*")) == [
+        "epoch_0002.safetensors",
+        "epoch_0004.safetensors",
+    ]
+    for x, y in zip(plain.state_dict().values(), snap.state_dict().values(), strict=True):
+        assert torch.equal(x, y)  # the snapshots change nothing in training
+    last = load_file(str(snapshot_path(tmp_path / "b", 4)))
+    assert all(torch.equal(last[k], v) for k, v in snap.state_dict().items())
+    early = load_file(str(snapshot_path(tmp_path / "b", 2)))
+    assert not torch.equal(early["lin.weight"], last["lin.weight"])
+    with pytest.raises(ValueError, match="snapshot_every"):
+        TrainConfig(snapshot_every=-1)
+
+
 def test_existing_run_needs_resume(tmp_path):
     fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
     with pytest.raises(FileExistsError, match="--resume"):

@@ -130,6 +130,7 @@ def policy_config(args: argparse.Namespace) -> Any:
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
     knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
+    knobs += ("snapshot_every",)
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
@@ -363,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--rest-steps",
         type=int,
         help="training: rows of rest (the demo's final row repeated) appended to every demo's last unit",
+    )
+    tp.add_argument(
+        "--snapshot-every",
+        type=int,
+        help="also save the weights every N epochs as OUT/train_state/epoch_NNNN.safetensors (0 = none)",
     )
     tp.add_argument(
         "--image-augment",

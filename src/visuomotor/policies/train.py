@@ -62,6 +62,8 @@ class PolicyTrainConfig:
     #: the epoch with the lowest validation loss. The validation loss is measured with the measured image
     #: features and did not predict closed-loop success (docs/policy.md).
     keep: str = "last"
+    #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
+    snapshot_every: int = 0
     seed: int = 0
     val_share: float = 0.1
     blend_joints: float = 0.0
@@ -106,7 +108,7 @@ class PolicyTrainConfig:
             raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
             raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
-        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep)
+        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep, snapshot_every=self.snapshot_every)
 
     @property
     def effective_constraint(self) -> str:
@@ -487,7 +489,12 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(
-            epochs=config.epochs, lr=config.lr, seed=config.seed, lr_schedule=config.lr_schedule, keep=config.keep
+            epochs=config.epochs,
+            lr=config.lr,
+            seed=config.seed,
+            lr_schedule=config.lr_schedule,
+            keep=config.keep,
+            snapshot_every=config.snapshot_every,
         ),
         out,
         resume=resume,

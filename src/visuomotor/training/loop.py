@@ -45,8 +45,13 @@ class TrainConfig:
     #: Which weights the model holds on return: ``"best"`` by validation loss, or ``"last"`` (the final
     #: epoch's; the policy uses it, docs/policy.md says why).
     keep: str = "best"
+    #: Also save the weights after every ``snapshot_every``-th epoch as
+    #: ``train_state/epoch_NNNN.safetensors`` (candidates for a selection after training; 0: none).
+    snapshot_every: int = 0
 
     def __post_init__(self) -> None:
+        if self.snapshot_every < 0:
+            raise ValueError(f"TrainConfig.snapshot_every must be >= 0, got {self.snapshot_every}")
         if self.keep not in ("best", "last"):
             raise ValueError(f"TrainConfig.keep must be 'best' or 'last', got {self.keep!r}")
         if self.epochs < 1:
@@ -76,6 +81,11 @@ def _without_epochs(run_config: dict[str, Any] | None) -> dict[str, Any] | None:
     if run_config is None:
         return None
     return json.loads(json.dumps({k: v for k, v in run_config.items() if k != "epochs"}, sort_keys=True))
+
+
+def snapshot_path(run_dir: str | Path, epoch: int) -> Path:
+    """Where :func:`fit` saves the weights after ``epoch`` (``TrainConfig.snapshot_every``)."""
+    return Path(run_dir) / "train_state" / f"epoch_{epoch:04d}.safetensors"
 
 
 def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
@@ -175,6 +185,8 @@ def fit(
             if val_loss < state["best_val"]:
                 state["best_val"], state["best_epoch"] = val_loss, epoch
                 save_tensors(best_path, model.state_dict())
+            if config.snapshot_every and epoch % config.snapshot_every == 0:
+                save_tensors(snapshot_path(run_dir, epoch), model.state_dict())
             state["epoch"] = epoch
             _save_last(last_path, model, opt, state)
             bar.set_postfix(epoch=epoch, train=f"{train_m['loss']:.4g}", val=f"{val_loss:.4g}")
