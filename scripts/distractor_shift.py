@@ -29,6 +29,10 @@ from visuomotor.evaluation.run import RunConfig
 PARTS = ("both", "object", "table")
 
 
+def _rounded(values: np.ndarray) -> list[float]:
+    return [round(float(v), 3) for v in values]
+
+
 def parse_readout(name: str) -> tuple[int, float]:
     """``whole`` -> (0, 1), ``peak4`` -> (4, 1), ``sharp2`` -> (0, 2): (readout_window, readout_sharpness)."""
     if name == "whole":
@@ -89,16 +93,14 @@ def main() -> None:
         }
         clean = np.concatenate(feats["clean"])
         entry: dict[str, Any] = {
-            "std": clean.std(0).round(3).tolist(),
-            "roughness": np.mean([np.abs(np.diff(ep, 2, axis=0)).mean(0) for ep in feats["clean"]], axis=0)
-            .round(3)
-            .tolist(),
+            "std": _rounded(clean.std(0)),
+            "roughness": _rounded(np.mean([np.abs(np.diff(ep, 2, axis=0)).mean(0) for ep in feats["clean"]], axis=0)),
         }
         for part in PARTS:
             shift = np.abs(np.concatenate(feats[part]) - clean)
             entry[part] = {
-                "mean": shift.mean(0).round(3).tolist(),
-                "p95": np.percentile(shift, 95, axis=0).round(3).tolist(),
+                "mean": _rounded(shift.mean(0)),
+                "p95": _rounded(np.percentile(shift, 95, axis=0)),
             }
         report["readouts"][name] = entry
         print(f"{name:8s} std {entry['std']} roughness {entry['roughness']}")

@@ -236,11 +236,47 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     run = json.loads(out.read_text())
     ep = run["per_episode"][0]
     assert "states" in ep and "control_latency_ms" in run and ep["steps"] >= 1
+    ensemble_json = tmp_path / "ensemble.json"
+    spec = f"{folder},{tmp_path / 'resumed'}"
+    assert main(["run", "--policy", spec, "--episodes", "1", "--json", str(ensemble_json), "--quiet"]) == 0
+    assert json.loads(ensemble_json.read_text())["per_episode"][0]["states"]  # the first member's decoding
     assert main(["analyze", "--policy", str(folder), "--data", str(small_dataset), "--out", str(tmp_path / "an")]) == 0
     an = json.loads((tmp_path / "an" / "analysis.json").read_text())
     assert an["distances"]["in_E"] >= 0 and (tmp_path / "an" / "pca_2d.png").is_file()
     assert (tmp_path / "an" / "pca_3d.png").is_file()
     assert all(v["demo_rad"] > 0 and v["ratio"] >= 0 for v in an["feature_freeze"].values())
+
+
+def test_ensemble_sends_the_mean_of_its_members_commands(small_dataset, small_encoder, tmp_path, env):
+    from visuomotor.policies.runner import EnsemblePolicy, load_policy_folder
+    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+
+    cfg = PolicyTrainConfig(
+        data=str(small_dataset), encoder=str(small_encoder), out=str(tmp_path / "p"), epochs=1, hidden=8
+    )
+    train_policy(cfg, progress=False)
+
+    def member(shift):
+        policy = load_policy_folder(tmp_path / "p", 0.15)
+        with torch.no_grad():
+            policy.model.head.bias.add_(shift)  # a second, different member
+        return policy
+
+    obs, _ = env.reset(seed=0)
+    alone = []
+    for shift in (0.0, 0.2):
+        policy = member(shift)
+        policy.reset(0)
+        alone.append([policy.act(obs) for _ in range(3)])
+    ensemble = EnsemblePolicy([member(0.0), member(0.2)])
+    ensemble.reset(0)
+    together = [ensemble.act(obs) for _ in range(3)]
+    for t in range(3):
+        assert np.allclose(together[t], (alone[0][t] + alone[1][t]) / 2, atol=1e-6)
+    assert not np.allclose(alone[0][0], alone[1][0])
+    assert ensemble.states == ensemble.members[0].states and len(ensemble.states) == 3
+    with pytest.raises(ValueError, match="at least two"):
+        EnsemblePolicy([member(0.0)])
 
 
 def test_feature_freeze_probe_sees_whether_features_drive_the_motion():

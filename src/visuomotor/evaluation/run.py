@@ -79,15 +79,18 @@ class RunConfig:
 
 
 def load_policy(spec: str, env: Any) -> Policy:
-    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
+    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder, or
+    several joined by commas: an ensemble whose command is the mean of theirs (``EnsemblePolicy``)."""
     if spec == "expert":
         return ScriptedExpert(env.unwrapped)
-    path = Path(spec)
-    if not path.is_dir():
-        raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
-    from visuomotor.policies.runner import load_policy_folder
+    from visuomotor.policies.runner import EnsemblePolicy, load_policy_folder
 
-    return load_policy_folder(path, env.unwrapped.max_joint_step)
+    paths = [Path(p) for p in spec.split(",")]
+    for path in paths:
+        if not path.is_dir():
+            raise FileNotFoundError(f"--policy {str(path)!r}: no such policy folder (or pass --policy expert)")
+    members = [load_policy_folder(path, env.unwrapped.max_joint_step) for path in paths]
+    return members[0] if len(members) == 1 else EnsemblePolicy(members)
 
 
 def run_episodes(config: RunConfig, video: str | None = None, progress: bool = True) -> dict[str, Any]:

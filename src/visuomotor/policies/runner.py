@@ -129,6 +129,36 @@ class AttractorPolicy:
         return collapse_states(self.states)
 
 
+class EnsemblePolicy:
+    """Several attractor policies driving one robot: each member encodes the image and steps its own
+    LSTM on the measured joints, and the robot is sent the mean of their commands. The decoded state
+    sequence is the first member's. **(design choice, not in the paper; docs/policy.md, v15)** Members
+    trained with different seeds fail in different episodes; the mean command asks whether their
+    errors cancel."""
+
+    def __init__(self, members: list[AttractorPolicy]) -> None:
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two policies, got {len(members)}")
+        self.members = members
+
+    def reset(self, seed: int) -> None:
+        for member in self.members:
+            member.reset(seed)
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.mean([member.act(observation) for member in self.members], axis=0).astype(np.float32)
+
+    @property
+    def states(self) -> list[str]:
+        return self.members[0].states
+
+    def units(self, total_steps: int) -> list[UnitSegment]:
+        return self.members[0].units(total_steps)
+
+    def state_sequence(self) -> list[str]:
+        return self.members[0].state_sequence()
+
+
 def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
     """Load a policy folder (``config.json``, ``model.safetensors``, ``encoder/``) without unpickling."""
     folder = Path(folder)
