@@ -247,7 +247,11 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_inspect)
 
     r = sub.add_parser("run", help="closed-loop evaluation episodes")
-    r.add_argument("--policy", required=True, help="'expert' or a policy checkpoint folder")
+    r.add_argument(
+        "--policy",
+        required=True,
+        help="'expert', a policy checkpoint folder, or several joined by commas (an ensemble: the mean command)",
+    )
     r.add_argument("--task", choices=sorted(TASKS), default="compound-push")
     r.add_argument("--condition", choices=CONDITIONS, default="trained")
     r.add_argument("--episodes", type=int, default=100)
