@@ -1,15 +1,17 @@
 """How far the distractor condition's parts move an encoder's kept feature points, per readout.
 
-The scripted expert runs the distractor condition at the trained grid positions; the same joint
-commands drive three more copies of the scene that show only the extra object, only the changed
-table colour, or neither (the distractor is visual only, so all four follow one trajectory, which the
-script checks). Every ``--every``-th frame of each copy is encoded with each readout of the encoder
+The scripted expert (or ``--policy DIR``, which sees the full distractor scene) runs the distractor
+condition at the trained grid positions; the same joint commands drive three more copies of the scene
+that show only the extra object, only the changed table colour, or neither (the distractor is visual
+only, so all four follow one trajectory, which the script checks). Every ``--every``-th frame of each
+copy is encoded with each readout of the encoder
 (the whole-map expectation, a peak window ``peakR``, a sharpened map ``sharpK``), and the kept points'
 shift against the clean copy is summarised per part: mean and 95th percentile of ``|shift|`` in the
 normalised features, next to the features' spread over the trajectories and their roughness (mean
 ``|second difference|``). docs/encoders.md and docs/policy.md quote its output.
 
     python scripts/distractor_shift.py --encoder runs/demo/encoder --episodes 6 --json OUT.json
+    python scripts/distractor_shift.py --encoder runs/demo/encoder --policy runs/demo/policy --readouts whole
 """
 
 from __future__ import annotations
@@ -23,8 +25,7 @@ import torch
 
 from visuomotor.encoders import load_encoder
 from visuomotor.envs import make_task_env
-from visuomotor.envs.expert import ScriptedExpert
-from visuomotor.evaluation.run import RunConfig
+from visuomotor.evaluation.run import RunConfig, load_policy
 
 PARTS = ("both", "object", "table")
 
@@ -50,6 +51,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--every", type=int, default=2, help="encode every N-th frame")
     parser.add_argument("--readouts", default="whole,peak4,sharp2,sharp3,sharp5")
+    parser.add_argument("--policy", default="expert", help="who drives: 'expert' or a policy folder")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     encoder = load_encoder(args.encoder).eval()
@@ -57,6 +59,7 @@ def main() -> None:
     envs = {part: make_task_env("compound-push", image_size=64) for part in (*PARTS, "clean")}
     run = RunConfig(condition="distractor")
     frames: dict[str, list[list[np.ndarray]]] = {part: [] for part in envs}
+    driver = load_policy(args.policy, envs["both"])
     for i in range(args.episodes):
         options = run.episode_options(i)
         obs = {}
@@ -66,14 +69,13 @@ def main() -> None:
                 opts = {**options, "distractor_parts": part}
             obs[part], _ = env.reset(seed=i, options=opts)
             frames[part].append([])
-        expert = ScriptedExpert(envs["both"].unwrapped)
-        expert.reset(i)
+        driver.reset(i)
         done, t = False, 0
         while not done:
             if t % args.every == 0:
                 for part in envs:
                     frames[part][-1].append(obs[part]["image"])
-            action = expert.act(obs["both"])
+            action = driver.act(obs["both"])
             for part, env in envs.items():
                 obs[part], _, term, trunc, _ = env.step(action)
                 done = done or term or trunc
@@ -84,7 +86,8 @@ def main() -> None:
     for env in envs.values():
         env.close()
 
-    report: dict[str, Any] = {"encoder": args.encoder, "episodes": args.episodes, "readouts": {}}
+    report: dict[str, Any] = {"encoder": args.encoder, "driver": args.policy, "episodes": args.episodes}
+    report["readouts"] = {}
     for name, (window, sharpness) in readouts.items():
         encoder.config.readout_window, encoder.config.readout_sharpness = window, sharpness
         feats = {
