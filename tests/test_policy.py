@@ -76,6 +76,23 @@ def _unit_sequences(n: int, t: int):
     return Sequences(x, torch.full((n,), t), zeros, zeros.clone(), ["u"] * n, np.zeros(n, int))
 
 
+def test_feature_shift_is_one_seeded_offset_per_sequence_on_the_feature_inputs_only():
+    from visuomotor.policies.train import SequenceBatches
+
+    seqs = _unit_sequences(40, 6)
+    plain = SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2)[0]
+    a = SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2, feature_shift=0.05)[0]
+    assert torch.equal(a["x"], SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2, feature_shift=0.05)[0]["x"])
+    shift = a["x"][..., :2] - plain["x"][..., :2]
+    assert torch.allclose(shift, shift[:, :1].expand_as(shift), atol=1e-6)  # constant along each sequence
+    assert 0.03 < float(shift[:, 0].std()) < 0.07  # about the std asked for, different per sequence
+    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:]) and torch.equal(a["y"], plain["y"])  # joints, targets
+    assert torch.equal(
+        SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2, feature_shift=0.05)[0]["x"],
+        SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2)[0]["x"],
+    )  # validation: none
+
+
 def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
     from visuomotor.policies.train import SequenceBatches
 

@@ -130,7 +130,7 @@ def policy_config(args: argparse.Namespace) -> Any:
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
     knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
-    knobs += ("snapshot_every",)
+    knobs += ("snapshot_every", "feature_shift")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if given.get("chain_units"):
         given["chain"] = True
@@ -387,6 +387,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tp.add_argument(
         "--feature-noise", type=float, help="training: noise (std) on the image-feature inputs, normalised units"
+    )
+    tp.add_argument(
+        "--feature-shift",
+        type=float,
+        help="training: one offset (std) per sequence and feature on the image-feature inputs, normalised units",
     )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -80,6 +80,10 @@ class PolicyTrainConfig:
     #: Training only: Gaussian noise (std, normalised units) on the image-feature inputs of every step
     #: (the targets stay clean), drawn from the run's seed; 0 = off.
     feature_noise: float = 0.0
+    #: Training only: one Gaussian offset (std, normalised units) per sequence and feature added to the
+    #: image-feature inputs throughout the sequence (targets clean): a scene change that moves the points
+    #: a little and steadily, as the distractor's table colour does (docs/policy.md, v15). 0 = off.
+    feature_shift: float = 0.0
     #: Training only: the share of training sequences (drawn per epoch) whose image features — inputs and
     #: targets alike — are the encoder's features of a changed copy of the demo's images (one still
     #: shape of a random colour, the background's colour shifted:
@@ -91,6 +95,8 @@ class PolicyTrainConfig:
         self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
         if self.feature_noise < 0:
             raise ValueError(f"PolicyTrainConfig.feature_noise must be >= 0, got {self.feature_noise}")
+        if self.feature_shift < 0:
+            raise ValueError(f"PolicyTrainConfig.feature_shift must be >= 0, got {self.feature_shift}")
         if not 0.0 <= self.image_augment <= 1.0:
             raise ValueError(f"PolicyTrainConfig.image_augment must lie in [0, 1], got {self.image_augment}")
         if not 0.0 <= self.feature_hold < 1.0:
@@ -185,7 +191,8 @@ class SequenceBatches:
     columns are image features: ``image_augment`` replaces them, for that share of the rows, by the
     features of the changed images (``seqs.features_aug``; those rows' feature targets too), then
     ``feature_hold`` freezes them over random spans (:func:`hold_spans`, span lengths
-    ``feature_hold_steps``) and ``feature_noise`` adds Gaussian noise to them (the targets stay
+    ``feature_hold_steps``), ``feature_shift`` adds one Gaussian offset per row and feature, and
+    ``feature_noise`` adds Gaussian noise to them per step (the targets stay
     clean of both)."""
 
     def __init__(
@@ -203,9 +210,11 @@ class SequenceBatches:
         feature_hold_steps: tuple[int, int] = (5, 20),
         feature_noise: float = 0.0,
         image_augment: float = 0.0,
+        feature_shift: float = 0.0,
     ) -> None:
         self.feature_dim, self.feature_hold, self.feature_hold_steps = feature_dim, feature_hold, feature_hold_steps
         self.feature_noise, self.image_augment = feature_noise, image_augment
+        self.feature_shift = feature_shift
         if image_augment > 0 and seqs.features_aug is None:
             raise ValueError("image_augment > 0 needs sequences built with augmented features (features_aug)")
         order = np.arange(len(seqs))
@@ -234,7 +243,8 @@ class SequenceBatches:
             batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
         f = self.feature_dim
         aug = batch.pop("features_aug", None)
-        if self.seed is not None and f > 0 and (self.feature_hold > 0 or self.feature_noise > 0 or self.image_augment):
+        changes = self.feature_hold > 0 or self.feature_noise > 0 or self.image_augment or self.feature_shift > 0
+        if self.seed is not None and f > 0 and changes:
             x = batch["x"]
             feats = x[..., :f]
             if self.image_augment > 0 and aug is not None:
@@ -248,6 +258,10 @@ class SequenceBatches:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 2])
                 idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
                 feats = torch.gather(feats, 1, torch.from_numpy(idx)[..., None].expand(-1, -1, f))
+            if self.feature_shift > 0:
+                rng = np.random.default_rng([self.seed, self.epoch, i, 5])
+                shift = rng.normal(0.0, self.feature_shift, (feats.shape[0], 1, f)).astype(np.float32)
+                feats = feats + torch.from_numpy(shift)
             if self.feature_noise > 0:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 3])
                 feats = feats + torch.from_numpy(rng.normal(0.0, self.feature_noise, feats.shape).astype(np.float32))
@@ -486,6 +500,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
             config.feature_hold_steps,
             config.feature_noise,
             config.image_augment,
+            config.feature_shift,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(
