@@ -17,7 +17,6 @@ normalised features, next to the features' spread over the trajectories and thei
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 import numpy as np
@@ -26,6 +25,7 @@ import torch
 from visuomotor.encoders import load_encoder
 from visuomotor.envs import make_task_env
 from visuomotor.evaluation.run import RunConfig, load_policy
+from visuomotor.training.checkpoint import atomic_write_json
 
 PARTS = ("both", "object", "table")
 
@@ -62,12 +62,14 @@ def main() -> None:
     driver = load_policy(args.policy, envs["both"])
     for i in range(args.episodes):
         options = run.episode_options(i)
-        obs = {}
-        for part, env in envs.items():
-            opts = {"condition": "trained", "position": options["position"]} if part == "clean" else options
-            if part in ("object", "table"):
-                opts = {**options, "distractor_parts": part}
-            obs[part], _ = env.reset(seed=i, options=opts)
+        scene = {
+            "both": options,
+            "object": {**options, "distractor_parts": "object"},
+            "table": {**options, "distractor_parts": "table"},
+            "clean": {"condition": "trained", "position": options["position"]},
+        }
+        obs = {part: env.reset(seed=i, options=scene[part])[0] for part, env in envs.items()}
+        for part in envs:
             frames[part].append([])
         driver.reset(i)
         done, t = False, 0
@@ -86,8 +88,7 @@ def main() -> None:
     for env in envs.values():
         env.close()
 
-    report: dict[str, Any] = {"encoder": args.encoder, "driver": args.policy, "episodes": args.episodes}
-    report["readouts"] = {}
+    report: dict[str, Any] = {"encoder": args.encoder, "driver": args.policy, "episodes": args.episodes, "readouts": {}}
     for name, (window, sharpness) in readouts.items():
         encoder.config.readout_window, encoder.config.readout_sharpness = window, sharpness
         feats = {
@@ -110,8 +111,7 @@ def main() -> None:
         for part in PARTS:
             print(f"    {part:6s} |shift| p95 {entry[part]['p95']} mean {entry[part]['mean']}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2)
+        atomic_write_json(args.json, report)
 
 
 if __name__ == "__main__":

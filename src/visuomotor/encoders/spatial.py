@@ -53,8 +53,8 @@ class SpatialSoftmax(nn.Module):
     def distribution(self, features: torch.Tensor, sharpness: float = 1.0) -> torch.Tensor:
         """Softmax maps ``[B, C, h, w]``; ``sharpness`` k > 1 (readout only) divides the temperature by k."""
         b, c, h, w = features.shape
-        scale = sharpness / self.temperature
-        return F.softmax(features.reshape(b, c, h * w) * scale, dim=-1).reshape(b, c, h, w)
+        # Divided, not multiplied by k / T: at k = 1 training rounds exactly as it did before the option.
+        return F.softmax(features.reshape(b, c, h * w) / (self.temperature / sharpness), dim=-1).reshape(b, c, h, w)
 
     def expectation(self, dist: torch.Tensor) -> torch.Tensor:
         b, c, h, w = dist.shape

@@ -159,26 +159,34 @@ class WindowBatches:
         idx = self.windows[i * self.bw : (i + 1) * self.bw].reshape(-1)
         images = self.frames.images[torch.from_numpy(idx)]
         if self.jitter > 0:
-            rng = np.random.default_rng([self.seed, self.epoch, i, 7])
-            offset = rng.uniform(-self.jitter, self.jitter, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
-            shifted = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32) + torch.from_numpy(offset).float()
-            images = shifted.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
-        shifted = None
+            images = self._offset_windows(images, i, self.jitter, stream=7, background_only=False)
+        extra = {}
         if self.background > 0:
-            rng = np.random.default_rng([self.seed, self.epoch, i, 13])
-            offset = rng.uniform(-self.background, self.background, (len(idx) // WINDOW, 1, 3, 1, 1)) * 255.0
-            x = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32)
-            mask = background_mask(x.flatten(0, 1).permute(0, 2, 3, 1)).permute(0, 3, 1, 2).view_as(x[..., :1, :, :])
-            x = torch.where(mask, x + torch.from_numpy(offset).float(), x)
-            shifted = x.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
-            if not self.pair:
-                images, shifted = shifted, None
-        extra = {} if shifted is None else {"shifted": shifted}
+            shifted = self._offset_windows(images, i, self.background, stream=13, background_only=True)
+            if self.pair:
+                extra["shifted"] = shifted
+            else:
+                images = shifted
         if self.shapes > 0:
             clean = images
             images = paint_shapes(images, self.shapes, np.random.default_rng([self.seed, self.epoch, i, 11]))
             return {"images": images, "targets": clean, "window": WINDOW, **extra}
         return {"images": images, "window": WINDOW, **extra}
+
+    def _offset_windows(
+        self, images: torch.Tensor, batch: int, amount: float, stream: int, background_only: bool
+    ) -> torch.Tensor:
+        """``images`` with one random offset per window and colour channel, uniform in ``+-amount * 255``
+        (drawn from ``(seed, epoch, batch, stream)``), added everywhere or on the background pixels
+        only (:func:`background_mask`), then rounded and clipped to uint8."""
+        rng = np.random.default_rng([self.seed, self.epoch, batch, stream])
+        offset = rng.uniform(-amount, amount, (len(images) // WINDOW, 1, 3, 1, 1)) * 255.0
+        x = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32)
+        moved = x + torch.from_numpy(offset).float()
+        if background_only:
+            mask = background_mask(x.flatten(0, 1).permute(0, 2, 3, 1)).permute(0, 3, 1, 2).view_as(x[..., :1, :, :])
+            moved = torch.where(mask, moved, x)
+        return moved.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
 
 
 def background_mask(frames: torch.Tensor, tolerance: float = 40.0) -> torch.Tensor:

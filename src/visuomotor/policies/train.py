@@ -238,9 +238,8 @@ class SequenceBatches:
         if self.noise is not None:
             batch["noise"] = self.noise[torch.from_numpy(idx)]
         if self.seed is not None and self.joint_noise > 0:
-            rng = np.random.default_rng([self.seed, self.epoch, i, 1])
             shape = (len(idx), batch["x"].shape[1], self.joint_dim)
-            batch["joint_noise"] = torch.from_numpy(rng.normal(0.0, self.joint_noise, shape).astype(np.float32))
+            batch["joint_noise"] = self._normal(i, 1, self.joint_noise, shape)
         f = self.feature_dim
         aug = batch.pop("features_aug", None)
         changes = self.feature_hold > 0 or self.feature_noise > 0 or self.image_augment or self.feature_shift > 0
@@ -258,15 +257,17 @@ class SequenceBatches:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 2])
                 idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
                 feats = torch.gather(feats, 1, torch.from_numpy(idx)[..., None].expand(-1, -1, f))
-            if self.feature_shift > 0:
-                rng = np.random.default_rng([self.seed, self.epoch, i, 5])
-                shift = rng.normal(0.0, self.feature_shift, (feats.shape[0], 1, f)).astype(np.float32)
-                feats = feats + torch.from_numpy(shift)
+            if self.feature_shift > 0:  # one offset per row, the whole sequence through
+                feats = feats + self._normal(i, 5, self.feature_shift, (feats.shape[0], 1, f))
             if self.feature_noise > 0:
-                rng = np.random.default_rng([self.seed, self.epoch, i, 3])
-                feats = feats + torch.from_numpy(rng.normal(0.0, self.feature_noise, feats.shape).astype(np.float32))
+                feats = feats + self._normal(i, 3, self.feature_noise, tuple(feats.shape))
             batch["x"] = torch.cat([feats, x[..., f:]], dim=-1)
         return batch
+
+    def _normal(self, batch: int, stream: int, std: float, shape: tuple[int, ...]) -> torch.Tensor:
+        """Gaussian noise (float32) drawn from ``(seed, epoch, batch, stream)``: a resumed run redraws it."""
+        rng = np.random.default_rng([self.seed, self.epoch, batch, stream])
+        return torch.from_numpy(rng.normal(0.0, std, shape).astype(np.float32))
 
 
 @torch.no_grad()
