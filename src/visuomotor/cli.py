@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,12 +34,18 @@ def cmd_collect(args: argparse.Namespace) -> int:
         recover_share=args.recover_share,
         distractor_share=args.distractor_share,
         max_pushes=args.max_pushes,
+        from_policy=args.from_policy,
+        handover_steps=tuple(args.handover_steps),
+        policy_feature_shift=args.policy_feature_shift,
         image_size=args.image_size,
         seed=args.seed,
         overwrite=args.overwrite,
     )
     result = collect(config, progress=not args.quiet)
     print(f"wrote {result['demos']} demos ({result['steps']} steps) to {result['out']} in {result['seconds']:.1f} s")
+    if "handover" in result:
+        counts = Counter(result["handover"].values())
+        print("expert took over in: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     if result["failed"]:
         print(f"warning: the expert failed on seeds {result['failed']}; those episodes were not kept", file=sys.stderr)
     return 0
@@ -132,6 +139,8 @@ def policy_config(args: argparse.Namespace) -> Any:
     knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
     knobs += ("snapshot_every", "feature_shift")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
+    if args.extra_data:
+        given["extra_data"] = tuple(args.extra_data)
     if given.get("chain_units"):
         given["chain"] = True
     return PolicyTrainConfig(
@@ -233,6 +242,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--distractor-share", type=float, default=0.0, help="share of the file that is episodes with a distractor"
     )
     c.add_argument("--max-pushes", type=int, default=None, help="keep start positions needing at most N pushes")
+    c.add_argument(
+        "--from-policy",
+        metavar="DIR",
+        help="a policy drives first; the expert takes over at its next attractor rest (only its part is kept)",
+    )
+    c.add_argument(
+        "--handover-steps",
+        type=int,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=(20, 200),
+        help="with --from-policy: the policy drives a uniform random number of steps in [LO, HI] first",
+    )
+    c.add_argument(
+        "--policy-feature-shift",
+        type=float,
+        default=0.0,
+        help="with --from-policy: std of a steady offset per episode on the policy's image features",
+    )
     c.add_argument("--image-size", type=int, default=64)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -336,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     tp = sub.add_parser("train-policy", help="train the multiple-attractor LSTM on unit-labelled demos")
     tp.add_argument("--data", required=True, help="episode file with unit labels")
+    tp.add_argument(
+        "--extra-data",
+        nargs="+",
+        metavar="FILE",
+        help="more unit-labelled episode files (e.g. collect --from-policy), split for validation on their own",
+    )
     tp.add_argument("--encoder", required=True, help="encoder checkpoint folder (copied into the policy)")
     tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
     # Training knobs default to None here: PolicyTrainConfig holds the defaults (one place).

@@ -7,9 +7,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from visuomotor.data.episodes import EpisodeWriter
+from visuomotor.data.handover import HandoverAgent, trim_to_handover
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.evaluation.rollout import rollout
@@ -32,6 +34,14 @@ class CollectConfig:
     recover_share: float = 0.2
     distractor_share: float = 0.0
     max_pushes: int | None = None
+    #: A policy folder: the policy drives each planned episode for a random number of steps (uniform in
+    #: ``handover_steps``), then at its next attractor rest the expert takes over, and only the expert's
+    #: part is kept (:mod:`visuomotor.data.handover`, DAgger-style). ``None``: the expert drives throughout.
+    from_policy: str | None = None
+    handover_steps: tuple[int, int] = (20, 200)
+    #: With ``from_policy``: the policy reads its image features with a steady Gaussian offset per
+    #: episode and feature (std, normalised units; :class:`~visuomotor.data.handover.HandoverAgent`).
+    policy_feature_shift: float = 0.0
     image_size: int = 64
     seed: int = 0
     overwrite: bool = False
@@ -51,6 +61,15 @@ class CollectConfig:
             raise ValueError(
                 "CollectConfig.distractor_share must lie in [0, 1) and leave room beside recover_share, got "
                 f"{self.distractor_share} (recover_share {self.recover_share})"
+            )
+        self.handover_steps = (int(self.handover_steps[0]), int(self.handover_steps[1]))
+        lo, hi = self.handover_steps
+        if lo < 1 or hi < lo:
+            raise ValueError(f"CollectConfig.handover_steps must be (lo >= 1, hi >= lo), got {(lo, hi)}")
+        if self.policy_feature_shift < 0 or (self.policy_feature_shift > 0 and self.from_policy is None):
+            raise ValueError(
+                "CollectConfig.policy_feature_shift must be >= 0 and needs from_policy, got "
+                f"{self.policy_feature_shift}"
             )
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
@@ -79,12 +98,20 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
     """Record the planned episodes with the scripted expert; keep the successful ones.
 
     Returns ``{"out", "demos", "failed", "steps", "seconds"}``. Each finished demo is on disk as soon
-    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`).
+    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`). With ``from_policy`` also
+    ``"handover"``: per episode seed, the state the expert took over in, ``"policy_done"`` (the policy
+    ended the episode before a handover, successfully or not) or ``"expert_failed"``.
     """
     plan = config.plan()
     env = make_task_env(config.task, image_size=config.image_size)
     base = env.unwrapped
     expert = ScriptedExpert(base)
+    policy = None
+    if config.from_policy is not None:
+        from visuomotor.policies.runner import load_policy_folder
+
+        policy = load_policy_folder(config.from_policy, base.max_joint_step)
+    handovers: dict[int, str] = {}
     start = time.perf_counter()
     failed: list[int] = []
     writer = EpisodeWriter(
@@ -99,19 +126,37 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
     try:
         bar = tqdm(plan, desc="collect", unit="demo", disable=not progress)
         for item in bar:
-            result = rollout(env, expert, item["seed"], item["options"], record=True)
-            if result.success and result.episode is not None:
-                writer.append(result.episode)
+            if policy is None:
+                result = rollout(env, expert, item["seed"], item["options"], record=True)
+                if result.success and result.episode is not None:
+                    writer.append(result.episode)
+                else:
+                    failed.append(item["seed"])
+                bar.set_postfix(demos=writer.count, failed=len(failed))
+                continue
+            lo, hi = config.handover_steps
+            after = int(np.random.default_rng([item["seed"], 31]).integers(lo, hi + 1))
+            agent = HandoverAgent(base, policy, expert, after, config.policy_feature_shift)
+            result = rollout(env, agent, item["seed"], item["options"], record=True)
+            if agent.handover_step is None:
+                handovers[item["seed"]] = "policy_done"
+            elif result.success and result.episode is not None:
+                writer.append(trim_to_handover(result.episode, agent.handover_step))
+                handovers[item["seed"]] = str(agent.handover_state)
             else:
+                handovers[item["seed"]] = "expert_failed"
                 failed.append(item["seed"])
             bar.set_postfix(demos=writer.count, failed=len(failed))
     finally:
         writer.close()
         env.close()
-    return {
+    doc: dict[str, Any] = {
         "out": str(Path(config.out)),
         "demos": writer.count,
         "failed": failed,
         "steps": writer.total,
         "seconds": time.perf_counter() - start,
     }
+    if policy is not None:
+        doc["handover"] = handovers
+    return doc

@@ -81,6 +81,22 @@ class ScriptedExpert:
         self._phases: list[Phase] = []
         self._aborted = False
 
+    def take_over(self, state: str) -> None:
+        """Continue an episode someone else drove so far: plan from the arm's present joints, as if the
+        episode had just arrived in attractor ``state``; units are counted from this step on."""
+        if state not in self.env.task_graph.states:
+            states = list(self.env.task_graph.states)
+            raise ValueError(f"take_over: unknown state {state!r}; the task's states: {states}")
+        self.state = state
+        self.segments = []
+        self._open = None
+        self.done = False
+        self._t = 0
+        self._q_cmd = self.env.joints()
+        self._queue = []
+        self._phases = []
+        self._aborted = False
+
     @property
     def current_unit(self) -> str | None:
         return self._open[0].name if self._open else None

@@ -38,6 +38,10 @@ class PolicyTrainConfig:
     data: str
     encoder: str
     out: str
+    #: More episode files of the same task (e.g. ``collect --from-policy``: the expert taking over from
+    #: a policy's states). Each file's demos are split for validation on their own, so ``data``'s split
+    #: is the same with or without them.
+    extra_data: tuple[str, ...] = ()
     constraint: str = "multi"
     whole_episodes: bool = False
     chain: bool = True
@@ -92,6 +96,7 @@ class PolicyTrainConfig:
     image_augment: float = 0.0
 
     def __post_init__(self) -> None:
+        self.extra_data = tuple(str(p) for p in self.extra_data)
         self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
         if self.feature_noise < 0:
             raise ValueError(f"PolicyTrainConfig.feature_noise must be >= 0, got {self.feature_noise}")
@@ -462,9 +467,18 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
-    demos, graph = load_demos(config.data, encoder, config.seed if config.image_augment > 0 else None)
-    demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps) for d in demos]
+    augment_seed = config.seed if config.image_augment > 0 else None
+    demos, graph = load_demos(config.data, encoder, augment_seed)
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
+    for path in config.extra_data:
+        more, more_graph = load_demos(path, encoder, augment_seed)
+        if more_graph.to_dict() != graph.to_dict():
+            raise DatasetError(path, f"its task graph differs from {config.data}'s; train on demos of one task")
+        t_ids, v_ids = split_demos(len(more), config.val_share, config.seed)
+        train_ids += [len(demos) + i for i in t_ids]
+        val_ids += [len(demos) + i for i in v_ids]
+        demos += [{**d, "index": len(demos) + d["index"]} for d in more]
+    demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps) for d in demos]
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(
         feature_dim=encoder.feature_dim,
@@ -532,6 +546,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
         "decoding": decoding,
         "data": {
             "path": config.data,
+            "extra": list(config.extra_data),
             "train_demos": train_ids,
             "val_demos": val_ids,
             "train_sequences": len(train),
