@@ -13,7 +13,8 @@ from tqdm import tqdm
 from visuomotor.data.episodes import EpisodeWriter
 from visuomotor.data.handover import HandoverAgent, trim_to_handover
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
-from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs.expert import ExpertPlanningError, ScriptedExpert
+from visuomotor.envs.kinematics import IKError
 from visuomotor.evaluation.rollout import rollout
 
 POSITION_SETS = ("grid", "heldout")
@@ -137,7 +138,12 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
             lo, hi = config.handover_steps
             after = int(np.random.default_rng([item["seed"], 31]).integers(lo, hi + 1))
             agent = HandoverAgent(base, policy, expert, after, config.policy_feature_shift)
-            result = rollout(env, agent, item["seed"], item["options"], record=True)
+            try:
+                result = rollout(env, agent, item["seed"], item["options"], record=True)
+            except (ExpertPlanningError, IKError):  # the expert cannot go on from where the policy left
+                handovers[item["seed"]] = "expert_failed"
+                failed.append(item["seed"])
+                continue
             if agent.handover_step is None:
                 handovers[item["seed"]] = "policy_done"
             elif result.success and result.episode is not None:

@@ -19,6 +19,10 @@ from visuomotor.envs.kinematics import forward_kinematics, inverse_kinematics
 from visuomotor.envs.task_graph import Unit, UnitSegment
 
 
+class ExpertPlanningError(RuntimeError):
+    """The expert cannot plan its next move from the present state (e.g. a posture it would never be in)."""
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """Speeds are mean tip displacements per control step (m); joint moves are capped per step (rad)."""
@@ -80,6 +84,7 @@ class ScriptedExpert:
         self._queue: list[np.ndarray] = []
         self._phases: list[Phase] = []
         self._aborted = False
+        self._align = False
 
     def take_over(self, state: str) -> None:
         """Continue an episode someone else drove so far: plan from the arm's present joints, as if the
@@ -96,6 +101,9 @@ class ScriptedExpert:
         self._queue = []
         self._phases = []
         self._aborted = False
+        # Someone else's posture need not be the expert's (its wrist keeps the paddle level, its last
+        # joint follows the first): the first unit starts by moving there in joint space.
+        self._align = True
 
     @property
     def current_unit(self) -> str | None:
@@ -151,6 +159,9 @@ class ScriptedExpert:
         self._open = (env.task_graph.unit(name), self._t)
         self._aborted = False
         self._phases = getattr(self, f"_plan_{name}")()
+        if self._align:
+            self._phases.insert(0, self._align_posture)
+            self._align = False
 
     def _watch_for_shove(self) -> None:
         """Abort a push whose block was knocked off the line: back off and stop in READY."""
@@ -279,12 +290,23 @@ class ScriptedExpert:
         }[kind]
         start = self._tip_cmd()
         n = self._steps_for(float(np.linalg.norm(target - start)), speed)
-        while True:
+        for _ in range(40):  # 1.3^40: a line that still jumps is not a matter of its duration
             qs = [inverse_kinematics(start + (target - start) * s, self.env.arm) for s in min_jerk(n)]
             steps = np.abs(np.diff(np.vstack([self._q_cmd, *qs]), axis=0))
             if steps.max() <= self.config.max_joint_rate:
                 return qs
             n = math.ceil(n * 1.3)
+        raise ExpertPlanningError(
+            f"no line from tip {np.round(start, 4).tolist()} to {np.round(target, 4).tolist()} keeps joint "
+            f"steps under {self.config.max_joint_rate} rad (the first step jumps {steps[0].max():.3f} rad)"
+        )
+
+    def _align_posture(self) -> list[np.ndarray]:
+        """Joint move to the expert's own posture for the present tip (none when already there)."""
+        q = inverse_kinematics(self._tip_cmd(), self.env.arm)
+        if np.max(np.abs(q - self._q_cmd)) < 1e-3:
+            return []
+        return self._joint_move(q)
 
     def _joint_move(self, q_target: np.ndarray) -> list[np.ndarray]:
         start = self._q_cmd.copy()
