@@ -395,3 +395,39 @@ def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     assert out["units"][0] == drop_holds(demo)["units"][0]
     assert out["units"][-1].t_end == drop_holds(demo)["units"][-1].t_end + 3 == len(out["features"])
     assert rest_at_end(demo, demo, 0) is demo
+
+
+def test_arrival_term_is_the_joint_error_at_unit_ends_only():
+    model = _model(arrival_weight=2.0)
+    batch = _batch(model)
+    with torch.no_grad():
+        p, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
+    # Targets equal to the predictions except +0.5 on every joint at the arrivals: error 3 x 0.25.
+    y = p.clone()
+    last = batch["lengths"] - 1
+    y_unit = y.clone()
+    y_unit[torch.arange(3), last, 2:] += 0.5
+    y_unit[0, 0] += 9.0  # a step that is not an arrival does not count
+    assert model.arrival_error(p, {**batch, "y": y_unit}).item() == pytest.approx(0.75)
+    bounds = torch.tensor([[1, 4], [2, -1], [0, 3]])
+    y_chain = y.clone()
+    for row, step in ((0, 1), (0, 4), (1, 2), (2, 0), (2, 3)):
+        y_chain[row, step, 2:] += 0.5
+    chained = {**batch, "y": y_chain, "bounds": bounds, "bound_state": torch.zeros_like(bounds)}
+    assert model.arrival_error(p, chained).item() == pytest.approx(0.75)
+    # In the loss it adds weight x error, and its gradient reaches the network.
+    plain = _model()  # the same weights, no arrival term
+    loss_with, metrics = model.loss({**batch, "y": y_unit})
+    loss_without, _ = plain.loss({**batch, "y": y_unit})
+    assert metrics["arrival"] == pytest.approx(0.75)
+    assert loss_with.item() - loss_without.item() == pytest.approx(2.0 * 0.75, rel=1e-4)
+    model.zero_grad()
+    (model.config.arrival_weight * model.arrival_error(*_pred_and(model, batch, y_unit))).backward()
+    assert model.head.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="arrival_weight"):
+        _model(arrival_weight=-1.0)
+
+
+def _pred_and(model, batch, y):
+    p, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
+    return p, {**batch, "y": y}

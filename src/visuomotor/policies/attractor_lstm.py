@@ -47,6 +47,11 @@ class AttractorLSTMConfig:
     #: so the network learns to steer back from states near, but off, the demonstrations. The batches
     #: carry the noise (``joint_noise``), drawn from the run's seed, so a resumed run sees the same.
     input_noise: float = 0.0
+    #: Weight of an extra term on the joint error of each unit's *arrival* (the predicted posture at the
+    #: step a unit ends, closed loop as in training), ``arrival_weight * mean ||j_pred - j_demo||^2``.
+    #: **(design choice, not in the paper; docs/policy.md, v16)** With the residual output a return
+    #: motion that under-travels is never completed (the arm stalls short of HOME); 0 = off.
+    arrival_weight: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -60,6 +65,8 @@ class AttractorLSTMConfig:
         for name in ("blend_joints", "blend_features"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"AttractorLSTMConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
+        if self.arrival_weight < 0:
+            raise ValueError(f"AttractorLSTMConfig.arrival_weight must be >= 0, got {self.arrival_weight}")
         if self.hidden < 1 or self.feature_dim < 0 or self.joint_dim < 1:
             raise ValueError("AttractorLSTMConfig: hidden and joint_dim must be >= 1, feature_dim >= 0")
 
@@ -171,6 +178,18 @@ class AttractorLSTM(nn.Module):
         final = s[torch.arange(b), (lengths - 1).clamp_min(0)]
         return p, s, final
 
+    def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
+        chained sequence (``bounds``), else at each sequence's last valid step."""
+        f = self.config.feature_dim
+        if "bounds" in batch:
+            pred, _ = boundary_states(p[..., f:], batch["bounds"], batch["bound_state"])
+            true, _ = boundary_states(batch["y"][..., f:], batch["bounds"], batch["bound_state"])
+        else:
+            rows, last = torch.arange(len(p)), (batch["lengths"] - 1).clamp_min(0)
+            pred, true = p[rows, last, f:], batch["y"][rows, last, f:]
+        return ((pred - true) ** 2).sum(-1).mean()
+
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """``L_predict + lambda * L_constraint`` (Kase et al. 2019, eqs. for L_predict and L_constraint).
 
@@ -187,6 +206,10 @@ class AttractorLSTM(nn.Module):
         l_pred = sq.sum() / mask.sum().clamp_min(1)
         l_joint = ((p - batch["y"]) ** 2 * mask)[..., self.config.feature_dim :].sum() / mask.sum().clamp_min(1)
         metrics = {"predict": l_pred.item(), "joint_mse": l_joint.item() / self.config.joint_dim}
+        if self.config.arrival_weight > 0:
+            l_arrive = self.arrival_error(p, batch)
+            metrics["arrival"] = l_arrive.item()
+            l_pred = l_pred + self.config.arrival_weight * l_arrive
         if self.config.constraint == "none" or self.config.lam == 0:
             return l_pred, metrics
         if "bounds" in batch:  # chained units: the constraint at every boundary of the carried state

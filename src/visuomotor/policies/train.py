@@ -76,6 +76,8 @@ class PolicyTrainConfig:
     #: docs/policy.md)** 0.02: it teaches the network to steer back from states off the demonstrations
     #: (trained-position success 88 / 92 / 88% on seeds 0-2 without it, 96 / 100 / 92% with it).
     input_noise: float = 0.02
+    #: Weight of the joint error at each unit's arrival (``AttractorLSTMConfig.arrival_weight``); 0 = off.
+    arrival_weight: float = 0.0
     #: Training only: the chance per step that the image features entering the network freeze at their
     #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
     #: :func:`hold_spans`; 0 = off.
@@ -490,6 +492,7 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
         blend_joints=config.blend_joints,
         blend_features=config.blend_features,
         input_noise=config.input_noise,
+        arrival_weight=config.arrival_weight,
     )
     model = AttractorLSTM(mcfg)
     joints = torch.cat([demos[i]["joints"] for i in train_ids])
