@@ -378,7 +378,7 @@ def test_distracted_episode_keeps_what_stands_on_the_table_and_moves_nothing():
 
 def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     from visuomotor.envs.task_graph import UnitSegment
-    from visuomotor.policies.train import drop_holds, rest_at_end
+    from visuomotor.policies.train import drop_holds, rest_at_end, start_posture
 
     actions = np.array([[0.0], [1.0], [2.0], [2.0], [3.0], [3.0]])  # two held rows
     demo = {
@@ -395,6 +395,15 @@ def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     assert out["units"][0] == drop_holds(demo)["units"][0]
     assert out["units"][-1].t_end == drop_holds(demo)["units"][-1].t_end + 3 == len(out["features"])
     assert rest_at_end(demo, demo, 0) is demo
+    # At the start posture instead: the joints and commands held there, the features still the final row's.
+    other = {**demo, "joints": demo["joints"] + 10.0, "units": [UnitSegment("push", "READY", "READY", 0, 6)]}
+    home = start_posture([other, demo], "HOME")
+    assert torch.equal(home, demo["joints"][0])  # only demos that start in HOME count
+    at = rest_at_end(drop_holds(demo), demo, 3, home)
+    assert torch.equal(at["joints"][-3:], home[None].expand(3, 1)) and np.all(at["actions"][-3:] == 0.0)
+    assert torch.equal(at["features"], out["features"]) and torch.equal(at["joints"][:-3], out["joints"][:-3])
+    with pytest.raises(ValueError, match="no demo starts in 'HOME'"):
+        start_posture([other], "HOME")
 
 
 def test_arrival_term_is_the_joint_error_at_unit_ends_only():

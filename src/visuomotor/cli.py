@@ -137,7 +137,7 @@ def policy_config(args: argparse.Namespace) -> Any:
 
     knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
     knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
-    knobs += ("snapshot_every", "feature_shift", "arrival_weight")
+    knobs += ("snapshot_every", "feature_shift", "arrival_weight", "rest_posture")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     if args.extra_data:
         given["extra_data"] = tuple(args.extra_data)
@@ -398,6 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="training input blend for joints: 0 = closed loop (own predictions, the default), 1 = measured",
     )
     tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
+    tp.add_argument(
+        "--rest-posture",
+        choices=("last", "start"),
+        help="where the rows of rest hold the arm: the demo's last posture or the start posture (HOME)",
+    )
     tp.add_argument(
         "--arrival-weight", type=float, help="training: weight of the joint error at each unit's arrival (0 = off)"
     )

@@ -53,6 +53,12 @@ class PolicyTrainConfig:
     #: block in the goal (every failure of the quick demo, most of the trained-position ones) or went on
     #: into ``approach``. 0 = off.
     rest_steps: int = 0
+    #: Where the rows of rest hold the arm: ``"last"``, the demo's final recorded posture; ``"start"``,
+    #: the posture the demos start from (the start state's, e.g. HOME: the median first row of the demos
+    #: that begin there). **(design choice, docs/policy.md, v16)** A demo ends on the first step that
+    #: counts as success, with the arm 0.02-0.04 rad short of HOME (the tolerance is 0.05): rest rows
+    #: there teach the policy to stop at the tolerance's edge, and a little error leaves it outside.
+    rest_posture: str = "last"
     #: The constraint's weight; **(design choice, docs/policy.md)** 0.3: with 1.0 the hidden state reached
     #: the HOME attractor before the arm reached HOME (trained success 36 / 60% on seeds 1 / 2; 92 / 88%
     #: with 0.3).
@@ -117,6 +123,8 @@ class PolicyTrainConfig:
             )
         if self.rest_steps < 0:
             raise ValueError(f"PolicyTrainConfig.rest_steps must be >= 0, got {self.rest_steps}")
+        if self.rest_posture not in ("last", "start"):
+            raise ValueError(f"PolicyTrainConfig.rest_posture must be 'last' or 'start', got {self.rest_posture!r}")
         if self.chain_units < 0:
             raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
@@ -345,19 +353,35 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def rest_at_end(demo: dict[str, Any], final: dict[str, Any], steps: int) -> dict[str, Any]:
+def rest_at_end(
+    demo: dict[str, Any], final: dict[str, Any], steps: int, posture: torch.Tensor | None = None
+) -> dict[str, Any]:
     """Append ``steps`` copies of ``final``'s last row (features, joints; the recorded demo's final
-    observation, the arm at rest) to ``demo`` and extend its last unit over them."""
+    observation, the arm at rest) to ``demo`` and extend its last unit over them. With ``posture
+    [J]`` the appended rows hold the joints (and commands) there instead; the features stay the final
+    row's."""
     if steps == 0:
         return demo
     out = dict(demo)
     for key in ("features", "joints", "features_aug"):
         if key in demo:
             out[key] = torch.cat([demo[key], final[key][-1:].expand(steps, -1)])
+    rest_action = final["actions"][-1:]
+    if posture is not None:
+        out["joints"] = torch.cat([demo["joints"], posture[None].to(demo["joints"].dtype).expand(steps, -1)])
+        rest_action = posture[None].numpy().astype(demo["actions"].dtype)
     *head, last = demo["units"]
     out["units"] = [*head, replace(last, t_end=last.t_end + steps)]
-    out["actions"] = np.concatenate([demo["actions"], np.repeat(final["actions"][-1:], steps, axis=0)])
+    out["actions"] = np.concatenate([demo["actions"], np.repeat(rest_action, steps, axis=0)])
     return out
+
+
+def start_posture(demos: list[dict[str, Any]], start_state: str) -> torch.Tensor:
+    """The median first-row joints ``[J]`` of the demos whose first unit leaves ``start_state``."""
+    rows = [d["joints"][0] for d in demos if d["units"] and d["units"][0].from_state == start_state]
+    if not rows:
+        raise ValueError(f"no demo starts in {start_state!r}; rest_posture='start' needs some that do")
+    return torch.stack(rows).median(0).values
 
 
 def build_sequences(
@@ -480,7 +504,8 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
         train_ids += [len(demos) + i for i in t_ids]
         val_ids += [len(demos) + i for i in v_ids]
         demos += [{**d, "index": len(demos) + d["index"]} for d in more]
-    demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps) for d in demos]
+    posture = start_posture(demos, graph.start_state) if config.rest_posture == "start" else None
+    demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps, posture) for d in demos]
     torch.manual_seed(config.seed)
     mcfg = AttractorLSTMConfig(
         feature_dim=encoder.feature_dim,
