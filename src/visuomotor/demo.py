@@ -59,6 +59,12 @@ class DemoConfig:
     #: short of HOME with the block in the goal (trained 0/5 -> 4/5, with 450 or 250 epochs); the full
     #: demo keeps 0 (one seed with 10: trained 92% against 100%, within the seed-to-seed spread).
     rest_steps: int = 0
+    #: Where those rows hold the arm (``PolicyTrainConfig.rest_posture``). **(design choice,
+    #: docs/policy.md, v16)** The quick run holds it at HOME itself: at the demos' last posture (the
+    #: success tolerance's edge) its policy stopped short of HOME.
+    rest_posture: str = "last"
+    #: The constraint's weight (``PolicyTrainConfig.lam``); the quick run uses 0.1 (docs/policy.md, v16).
+    lam: float = PolicyTrainConfig.lam
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -68,6 +74,8 @@ class DemoConfig:
             self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
+            self.rest_posture = "start"
+            self.lam = 0.1
 
     @property
     def demos_per_position(self) -> int:
@@ -142,6 +150,8 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
             batch_size=config.policy_batch_size,
             seed=config.seed,
             rest_steps=config.rest_steps,
+            rest_posture=config.rest_posture,
+            lam=config.lam,
         ),
         progress=progress,
     )
