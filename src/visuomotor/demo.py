@@ -55,14 +55,15 @@ class DemoConfig:
     #: Evaluation worker processes (one PyTorch thread each); the conditions are shared among them.
     workers: int = 2
     #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
-    #: **(design choice, docs/policy.md)** The quick run uses 20: its policy otherwise stopped 3-4 cm
-    #: short of HOME with the block in the goal (trained 0/5 -> 4/5, with 450 or 250 epochs); the full
-    #: demo keeps 0 (one seed with 10: trained 92% against 100%, within the seed-to-seed spread).
-    rest_steps: int = 0
-    #: Where those rows hold the arm (``PolicyTrainConfig.rest_posture``). **(design choice,
-    #: docs/policy.md, v16)** The quick run holds it at HOME itself: at the demos' last posture (the
-    #: success tolerance's edge) its policy stopped short of HOME.
-    rest_posture: str = "last"
+    #: **(design choice, docs/policy.md, v16)** 10 (the quick run 20), held at HOME itself
+    #: (``rest_posture = "start"``): without them the policy stopped short of HOME with the block in the
+    #: goal (the demo's encoder on this machine: 44 / 44 / 50 / 28% trained / held-out / distractor /
+    #: disturbed; 10 rows at the demos' last posture 88 / 88 / 80 / 70%; at HOME 92 / 96 / 89 / 69%).
+    rest_steps: int = 10
+    #: Where those rows hold the arm (``PolicyTrainConfig.rest_posture``): the demos end on the first step
+    #: that counts as success, 0.02-0.04 rad short of HOME (the tolerance is 0.05), and rest there teaches
+    #: the policy to stop at the tolerance's edge.
+    rest_posture: str = "start"
     #: The constraint's weight (``PolicyTrainConfig.lam``); the quick run uses 0.1 (docs/policy.md, v16).
     lam: float = PolicyTrainConfig.lam
 
@@ -74,7 +75,6 @@ class DemoConfig:
             self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
-            self.rest_posture = "start"
             self.lam = 0.1
 
     @property
