@@ -58,14 +58,17 @@ class DemoConfig:
     #: **(design choice, docs/policy.md, v16)** 10 (the quick run 20), held at HOME itself
     #: (``rest_posture = "start"``): without them the policy stopped short of HOME with the block in the
     #: goal (the demo's encoder on this machine: 44 / 44 / 50 / 28% trained / held-out / distractor /
-    #: disturbed; 10 rows at the demos' last posture 88 / 88 / 80 / 70%; at HOME 92 / 96 / 89 / 69%).
+    #: disturbed; 10 rows at the demos' last posture 88 / 88 / 80 / 70%; at HOME 92 / 96 / 89 / 69%; at
+    #: HOME with lambda 0.1, 100 / 100 / 96 / 94%).
     rest_steps: int = 10
     #: Where those rows hold the arm (``PolicyTrainConfig.rest_posture``): the demos end on the first step
     #: that counts as success, 0.02-0.04 rad short of HOME (the tolerance is 0.05), and rest there teaches
     #: the policy to stop at the tolerance's edge.
     rest_posture: str = "start"
-    #: The constraint's weight (``PolicyTrainConfig.lam``); the quick run uses 0.1 (docs/policy.md, v16).
-    lam: float = PolicyTrainConfig.lam
+    #: The constraint's weight (``PolicyTrainConfig.lam``). **(design choice, docs/policy.md, v16)** 0.1
+    #: with the rows of rest at HOME: the HOME attractor no longer stops the arm short of HOME, and a weaker
+    #: pull lets the last steps home be commanded (this machine: 92 / 96 / 89 / 69% with 0.3).
+    lam: float = 0.1
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -75,7 +78,6 @@ class DemoConfig:
             self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
-            self.lam = 0.1
 
     @property
     def demos_per_position(self) -> int:
