@@ -66,8 +66,8 @@ class DemoConfig:
     #: the policy to stop at the tolerance's edge.
     rest_posture: str = "start"
     #: The constraint's weight (``PolicyTrainConfig.lam``). **(design choice, docs/policy.md, v16)** 0.1
-    #: with the rows of rest at HOME: the HOME attractor no longer stops the arm short of HOME, and a weaker
-    #: pull lets the last steps home be commanded (this machine: 92 / 96 / 89 / 69% with 0.3).
+    #: with the rows of rest at HOME (this machine, seed 0: 92 / 96 / 89 / 69% with 0.3; with 0.1 see
+    #: ``rest_steps``). The quick run's three seeds moved the same way.
     lam: float = 0.1
 
     def __post_init__(self) -> None:
