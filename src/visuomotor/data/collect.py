@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from visuomotor.data.episodes import EpisodeWriter
+from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.data.handover import HandoverAgent, trim_to_handover
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
 from visuomotor.envs.expert import ExpertPlanningError, ScriptedExpert
@@ -95,6 +95,25 @@ class CollectConfig:
         ]
 
 
+def _handover_demo(
+    env: Any, policy: Any, expert: ScriptedExpert, item: dict[str, Any], config: CollectConfig
+) -> tuple[Episode | None, str]:
+    """One planned episode driven by ``policy`` until the expert takes over: the expert's part (or
+    ``None``) and the outcome: the state it took over in, ``"policy_done"`` or ``"expert_failed"``."""
+    lo, hi = config.handover_steps
+    after = int(np.random.default_rng([item["seed"], 31]).integers(lo, hi + 1))
+    agent = HandoverAgent(env.unwrapped, policy, expert, after, config.policy_feature_shift)
+    try:
+        result = rollout(env, agent, item["seed"], item["options"], record=True)
+    except (ExpertPlanningError, IKError):  # the expert cannot go on from where the policy left
+        return None, "expert_failed"
+    if agent.handover_step is None:
+        return None, "policy_done"
+    if not result.success or result.episode is None:
+        return None, "expert_failed"
+    return trim_to_handover(result.episode, agent.handover_step), str(agent.handover_state)
+
+
 def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
     """Record the planned episodes with the scripted expert; keep the successful ones.
 
@@ -129,28 +148,12 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
         for item in bar:
             if policy is None:
                 result = rollout(env, expert, item["seed"], item["options"], record=True)
-                if result.success and result.episode is not None:
-                    writer.append(result.episode)
-                else:
-                    failed.append(item["seed"])
-                bar.set_postfix(demos=writer.count, failed=len(failed))
-                continue
-            lo, hi = config.handover_steps
-            after = int(np.random.default_rng([item["seed"], 31]).integers(lo, hi + 1))
-            agent = HandoverAgent(base, policy, expert, after, config.policy_feature_shift)
-            try:
-                result = rollout(env, agent, item["seed"], item["options"], record=True)
-            except (ExpertPlanningError, IKError):  # the expert cannot go on from where the policy left
-                handovers[item["seed"]] = "expert_failed"
-                failed.append(item["seed"])
-                continue
-            if agent.handover_step is None:
-                handovers[item["seed"]] = "policy_done"
-            elif result.success and result.episode is not None:
-                writer.append(trim_to_handover(result.episode, agent.handover_step))
-                handovers[item["seed"]] = str(agent.handover_state)
+                episode = result.episode if result.success else None
             else:
-                handovers[item["seed"]] = "expert_failed"
+                episode, handovers[item["seed"]] = _handover_demo(env, policy, expert, item, config)
+            if episode is not None:
+                writer.append(episode)
+            elif handovers.get(item["seed"]) != "policy_done":
                 failed.append(item["seed"])
             bar.set_postfix(demos=writer.count, failed=len(failed))
     finally:

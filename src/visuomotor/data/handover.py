@@ -91,22 +91,23 @@ class HandoverAgent:
         if self.handover_step is None:
             return []
         h = self.handover_step
-        return [
-            UnitSegment(u.name, u.from_state, u.to_state, u.t_start + h, u.t_end + h)
-            for u in self.expert.units(total_steps - h)
-        ]
+        return shift_units(self.expert.units(total_steps - h), h)
+
+
+def shift_units(units: list[UnitSegment], by: int) -> list[UnitSegment]:
+    """The same units ``by`` steps later (earlier when negative)."""
+    return [replace(u, t_start=u.t_start + by, t_end=u.t_end + by) for u in units]
 
 
 def trim_to_handover(episode: Episode, step: int) -> Episode:
     """The recorded episode from row ``step`` on (the expert's part), its units re-indexed from 0; the
     step is kept in ``reset_options["handover_step"]``."""
-    units = episode.units or []
     return replace(
         episode,
         images=episode.images[step:],
         joints=episode.joints[step:],
         actions=episode.actions[step:],
         states=episode.states[step:],
-        units=[UnitSegment(u.name, u.from_state, u.to_state, u.t_start - step, u.t_end - step) for u in units],
+        units=shift_units(episode.units or [], -step),
         reset_options={**episode.reset_options, "handover_step": int(step)},
     )

@@ -75,7 +75,21 @@ class ScriptedExpert:
     def reset(self, seed: int) -> None:
         """Start a new episode (call after ``env.reset``); the expert's noise comes from ``seed``."""
         self.rng = np.random.default_rng([int(seed), 7919])
-        self.state = self.env.task_graph.start_state
+        self._begin(self.env.task_graph.start_state, align=False)
+
+    def take_over(self, state: str) -> None:
+        """Continue an episode someone else drove so far: plan from the arm's present joints, as if the
+        episode had just arrived in attractor ``state``; units are counted from this step on. Someone
+        else's posture need not be the expert's (its wrist keeps the paddle level, its last joint follows
+        the first), so the first unit starts by moving there in joint space."""
+        if state not in self.env.task_graph.states:
+            states = list(self.env.task_graph.states)
+            raise ValueError(f"take_over: unknown state {state!r}; the task's states: {states}")
+        self._begin(state, align=True)
+
+    def _begin(self, state: str, align: bool) -> None:
+        """Plan afresh from attractor ``state`` and the arm's measured joints, no unit open."""
+        self.state = state
         self.segments: list[UnitSegment] = []
         self._open: tuple[Unit, int] | None = None
         self.done = False
@@ -84,26 +98,7 @@ class ScriptedExpert:
         self._queue: list[np.ndarray] = []
         self._phases: list[Phase] = []
         self._aborted = False
-        self._align = False
-
-    def take_over(self, state: str) -> None:
-        """Continue an episode someone else drove so far: plan from the arm's present joints, as if the
-        episode had just arrived in attractor ``state``; units are counted from this step on."""
-        if state not in self.env.task_graph.states:
-            states = list(self.env.task_graph.states)
-            raise ValueError(f"take_over: unknown state {state!r}; the task's states: {states}")
-        self.state = state
-        self.segments = []
-        self._open = None
-        self.done = False
-        self._t = 0
-        self._q_cmd = self.env.joints()
-        self._queue = []
-        self._phases = []
-        self._aborted = False
-        # Someone else's posture need not be the expert's (its wrist keeps the paddle level, its last
-        # joint follows the first): the first unit starts by moving there in joint space.
-        self._align = True
+        self._align = align
 
     @property
     def current_unit(self) -> str | None:

@@ -181,14 +181,12 @@ class AttractorLSTM(nn.Module):
     def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
         chained sequence (``bounds``), else at each sequence's last valid step."""
-        f = self.config.feature_dim
+        diff = (p - batch["y"])[..., self.config.feature_dim :]
         if "bounds" in batch:
-            pred, _ = boundary_states(p[..., f:], batch["bounds"], batch["bound_state"])
-            true, _ = boundary_states(batch["y"][..., f:], batch["bounds"], batch["bound_state"])
+            at, _ = boundary_states(diff, batch["bounds"], batch["bound_state"])
         else:
-            rows, last = torch.arange(len(p)), (batch["lengths"] - 1).clamp_min(0)
-            pred, true = p[rows, last, f:], batch["y"][rows, last, f:]
-        return ((pred - true) ** 2).sum(-1).mean()
+            at = diff[torch.arange(len(p)), (batch["lengths"] - 1).clamp_min(0)]
+        return (at**2).sum(-1).mean()
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """``L_predict + lambda * L_constraint`` (Kase et al. 2019, eqs. for L_predict and L_constraint).
@@ -202,9 +200,10 @@ class AttractorLSTM(nn.Module):
             batch["x"], batch["start"], batch["lengths"], batch.get("noise"), batch.get("joint_noise")
         )
         mask = batch["mask"].unsqueeze(-1)
-        sq = ((p - batch["y"]) ** 2 * mask).sum(-1)
-        l_pred = sq.sum() / mask.sum().clamp_min(1)
-        l_joint = ((p - batch["y"]) ** 2 * mask)[..., self.config.feature_dim :].sum() / mask.sum().clamp_min(1)
+        masked = (p - batch["y"]) ** 2 * mask
+        steps = mask.sum().clamp_min(1)
+        l_pred = masked.sum(-1).sum() / steps
+        l_joint = masked[..., self.config.feature_dim :].sum() / steps
         metrics = {"predict": l_pred.item(), "joint_mse": l_joint.item() / self.config.joint_dim}
         if self.config.arrival_weight > 0:
             l_arrive = self.arrival_error(p, batch)

@@ -362,14 +362,14 @@ def rest_at_end(
     row's."""
     if steps == 0:
         return demo
-    out = dict(demo)
-    for key in ("features", "joints", "features_aug"):
-        if key in demo:
-            out[key] = torch.cat([demo[key], final[key][-1:].expand(steps, -1)])
+    rows = {key: final[key][-1:] for key in ("features", "joints", "features_aug") if key in demo}
     rest_action = final["actions"][-1:]
     if posture is not None:
-        out["joints"] = torch.cat([demo["joints"], posture[None].to(demo["joints"].dtype).expand(steps, -1)])
+        rows["joints"] = posture[None].to(demo["joints"].dtype)
         rest_action = posture[None].numpy().astype(demo["actions"].dtype)
+    out = dict(demo)
+    for key, row in rows.items():
+        out[key] = torch.cat([demo[key], row.expand(steps, -1)])
     *head, last = demo["units"]
     out["units"] = [*head, replace(last, t_end=last.t_end + steps)]
     out["actions"] = np.concatenate([demo["actions"], np.repeat(rest_action, steps, axis=0)])

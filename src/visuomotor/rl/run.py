@@ -111,7 +111,7 @@ class RLConfig:
 #: step only (at every step they drew the tip straight to the push end, past the object); **(v15)** each
 #: stage keeps the sampled controller of lowest rollout cost (``keep="best"``): its last updates often undo
 #: the pushes (the fitted linear models of the soft contact predict gains the rollouts do not show).
-#: Reacher keeps its best sampled controller too **(v16)**: on another machine the last one left one
+#: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Reacher-v5": {
