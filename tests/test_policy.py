@@ -154,6 +154,30 @@ def test_blend_coefficient_mixes_measured_and_predicted_inputs():
             inp = a * batch["x"][:, t + 1] + (1 - a) * pred
 
 
+@pytest.mark.parametrize("residual", [True, False])
+def test_open_feature_unroll_equals_the_step_by_step_unroll_and_its_gradients(residual):
+    # The training unroll (features' share of the gates for all steps at once) against the general
+    # step-by-step one through nn.LSTMCell, with start-state and joint noise, padded lengths.
+    model = _model(blend_joints=0.1, residual=residual)
+    batch = _batch(model)
+    g = torch.Generator().manual_seed(2)
+    noise, joint_noise = torch.randn(3, 16, generator=g) * 0.1, torch.randn(3, 6, 3, generator=g) * 0.1
+    args = (batch["x"], batch["start"], batch["lengths"], noise, joint_noise)
+    grads = []
+    outs = []
+    for unroll in (model._rollout_open_features, model._rollout_blend):
+        model.zero_grad()
+        out = unroll(*args)
+        (out[0].square().sum() + out[2].square().sum()).backward()
+        outs.append(out)
+        grads.append([p.grad.clone() for p in model.parameters()])
+    for a, b in zip(*outs, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+    for a, b in zip(*grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+    assert model.rollout(*args)[0].grad_fn is not None
+
+
 def test_attractor_decoding_on_a_hand_made_trajectory():
     att = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
     dec = AttractorDecoder(att, ("HOME", "AT_BLOCK", "READY"), threshold=1.0)

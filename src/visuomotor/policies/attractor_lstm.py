@@ -158,12 +158,33 @@ class AttractorLSTM(nn.Module):
         Returns predictions ``[B, T, D]``, hidden+cell states ``[B, T, 2H]`` and the final state of each
         sequence (after its last valid step) ``[B, 2H]``. ``noise [B, 2H]`` is added to the initial states,
         ``joint_noise [B, T, J]`` to the joint inputs.
+
+        With the image features fully open loop (``blend_features = 1``, the default) the unroll takes
+        :meth:`_rollout_open_features`, the same equations with the feature half of the work done for all
+        steps at once; otherwise :meth:`_rollout_blend`, the step-by-step form.
         """
+        if self.config.blend_features == 1.0:
+            return self._rollout_open_features(x, start, lengths, noise, joint_noise)
+        return self._rollout_blend(x, start, lengths, noise, joint_noise)
+
+    def _start_states(self, start: torch.Tensor, noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        h0, c0 = self.initial_state(start)
+        if noise is None:
+            return h0, c0
+        h = self.config.hidden
+        return h0 + noise[:, :h], c0 + noise[:, h:]
+
+    def _rollout_blend(
+        self,
+        x: torch.Tensor,
+        start: torch.Tensor,
+        lengths: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        joint_noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`rollout` step by step through :meth:`step`, for any blend."""
         b, t, _ = x.shape
-        hc = self.initial_state(start)
-        if noise is not None:
-            h = self.config.hidden
-            hc = (hc[0] + noise[:, :h], hc[1] + noise[:, h:])
+        hc = self._start_states(start, noise)
         preds, states = [], []
         pred = x[:, 0]
         for k in range(t):
@@ -177,6 +198,59 @@ class AttractorLSTM(nn.Module):
         p, s = torch.stack(preds, 1), torch.stack(states, 1)
         final = s[torch.arange(b), (lengths - 1).clamp_min(0)]
         return p, s, final
+
+    def _rollout_open_features(
+        self,
+        x: torch.Tensor,
+        start: torch.Tensor,
+        lengths: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        joint_noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`rollout` when the image features are measured at every step (``blend_features = 1``).
+
+        The LSTM equations of :class:`torch.nn.LSTMCell` (gates ``i, f, g, o``) written out, so that what
+        does not depend on the closed loop is computed for all steps in one matrix product: the
+        features' share of the gates (``W_ih[:, :Df] f_t + b_ih + b_hh``) before the loop, the feature
+        predictions from the stacked hidden states after it. Per step only the fed-back joints, the
+        recurrence and the joint head remain (about half the operations of :meth:`_rollout_blend`,
+        which gives the same values up to float rounding; the tests hold the two together).
+        """
+        b, t, _ = x.shape
+        f = self.config.feature_dim
+        w_ih, w_hh = self.cell.weight_ih, self.cell.weight_hh
+        bias = self.cell.bias_ih + self.cell.bias_hh
+        w_head, b_head = self.head.weight, self.head.bias
+        gates_f = torch.matmul(x[..., :f], w_ih[:, :f].T) + bias if f else bias.expand(b, t, -1)
+        # One view per step by ``unbind``: its backward is one stack, where indexing step by step would
+        # allocate and fill a gradient of the whole ``[B, T, 4H]`` tensor at every step.
+        gates_f = gates_f.unbind(1)
+        w_j, w_hh_t, w_hj, b_hj = w_ih[:, f:].T, w_hh.T, w_head[f:].T, b_head[f:]
+        a = self.config.blend_joints
+        h, c = self._start_states(start, noise)
+        hs, cs, joints = [], [], []
+        j = x[:, 0, f:]
+        for k in range(t):
+            if k > 0:
+                if a:
+                    j = a * x[:, k, f:] + (1.0 - a) * j
+                if joint_noise is not None:  # on the fed-back joints
+                    j = j + joint_noise[:, k]
+            gi, gf, gg, go = torch.addmm(torch.addmm(gates_f[k], j, w_j), h, w_hh_t).chunk(4, 1)
+            c = torch.addcmul(gf.sigmoid() * c, gi.sigmoid(), gg.tanh())
+            h = go.sigmoid() * c.tanh()
+            out_j = torch.addmm(b_hj, h, w_hj)
+            j = j + out_j if self.config.residual else out_j
+            hs.append(h)
+            cs.append(c)
+            joints.append(j)
+        hh = torch.stack(hs, 1)
+        out_f = torch.matmul(hh, w_head[:f].T) + b_head[:f]
+        pred_f = x[..., :f] + out_f if self.config.residual else out_f
+        p = torch.cat([pred_f, torch.stack(joints, 1)], dim=-1)
+        s_all = torch.cat([hh, torch.stack(cs, 1)], dim=-1)
+        final = s_all[torch.arange(b), (lengths - 1).clamp_min(0)]
+        return p, s_all, final
 
     def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
