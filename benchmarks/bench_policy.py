@@ -1,6 +1,7 @@
 """Attractor-LSTM speed: the control step (encode one 64x64 image + one LSTM step) and training
 sequences/s through the framework's loop against a bare PyTorch loop of the same model over the same
-tensors in memory, at the project's default shapes and at the peer-comparison shapes of DESIGN.md
+tensors in memory (and the same bare loop with the model unrolled step by step through ``nn.LSTMCell``,
+the baseline of the training unroll), at the project's default shapes and at the peer-comparison shapes of DESIGN.md
 (T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
 
 Run: ``.venv/bin/python benchmarks/bench_policy.py``. Prints a table, writes
@@ -92,6 +93,25 @@ def control_steps(
     return {name: {"median_ms": statistics.median(v), "p95_ms": float(np.percentile(v, 95))} for name, v in lat.items()}
 
 
+class _StepByStep(AttractorLSTM):
+    """The same model unrolled step by step through ``nn.LSTMCell`` (the general blend path): the
+    baseline of the training unroll."""
+
+    rollout = AttractorLSTM._rollout_blend
+
+
+def _bare_pass(model: AttractorLSTM, opt: torch.optim.Optimizer, mats: list[dict[str, torch.Tensor]]) -> float:
+    """Seconds for one bare pass of Adam steps over the batches, clipping gradients as ``fit`` does."""
+    t0 = time.perf_counter()
+    for b in mats:
+        loss, _ = model.loss(b)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    return time.perf_counter() - t0
+
+
 def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, name: str) -> dict[str, float]:
     d = 2 + joints
     seqs = _sequences(n, t, d)
@@ -103,18 +123,16 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     model = AttractorLSTM(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     torch.manual_seed(0)
+    step_model = _StepByStep(cfg)
+    step_opt = torch.optim.Adam(step_model.parameters(), lr=3e-3)
+    torch.manual_seed(0)
     fw_model = AttractorLSTM(cfg)
-    # Interleave the two (bare pass, framework epoch, ...) so that drift of this shared machine hits both.
-    bare_rates, fw_rates = [], []
+    # Interleave the three (bare pass, step-by-step pass, framework epoch, ...) so that drift of this
+    # shared machine hits all of them.
+    bare_rates, step_rates, fw_rates = [], [], []
     for r in range(1, ROUNDS + 1):
-        t0 = time.perf_counter()
-        for b in mats:
-            loss, _ = model.loss(b)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # as fit() does
-            opt.step()
-        bare_rates.append(n / (time.perf_counter() - t0))
+        bare_rates.append(n / _bare_pass(model, opt, mats))
+        step_rates.append(n / _bare_pass(step_model, step_opt, mats))
         result = fit(
             fw_model,
             lambda e: SequenceBatches(seqs, batch, 0, e),
@@ -128,6 +146,7 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     bare, epoch = statistics.median(bare_rates[1:]), statistics.median(fw_rates[1:])
     return {
         "bare_sequences_per_s": bare,
+        "step_by_step_sequences_per_s": statistics.median(step_rates[1:]),
         "framework_sequences_per_s": epoch,
         "overhead": 1 - epoch / bare,
         "rounds": ROUNDS,
@@ -160,15 +179,17 @@ def main() -> None:
             row.update(training(hidden, joints, t, batch, n, tmp, name))
             rows.append(row)
     print(
-        "| shapes | hidden | joints | T | batch | control step median | p95 | bare seq/s | framework seq/s | overhead |"
+        "| shapes | hidden | joints | T | batch | control step median | p95 | bare seq/s | framework seq/s | overhead "
+        "| step-by-step unroll seq/s | speed-up |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(
             f"| {r['shapes']} | {r['hidden']} | {r['joints']} | {r['T']} | {r['batch']} "
             f"| {r['control_median_ms']:.3f} ms "
             f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
-            f"| {r['overhead'] * 100:.1f}% |"
+            f"| {r['overhead'] * 100:.1f}% | {r['step_by_step_sequences_per_s']:.0f} "
+            f"| {r['bare_sequences_per_s'] / r['step_by_step_sequences_per_s']:.2f} x |"
         )
     base = control["default_modules_as_trained"]["median_ms"]
     for name, r in control.items():

@@ -67,7 +67,8 @@ class DemoConfig:
     rest_posture: str = "start"
     #: The constraint's weight (``PolicyTrainConfig.lam``). **(design choice, docs/policy.md, v16)** 0.1
     #: with the rows of rest at HOME (this machine, seed 0: 92 / 96 / 89 / 69% with 0.3; with 0.1 see
-    #: ``rest_steps``). The quick run's three seeds moved the same way.
+    #: ``rest_steps``). The quick run uses 0.03 (v17: trained 4 / 4 / 3 of 5 over seeds 0-2 against
+    #: 2 / 3 / 3 with 0.1; its 400 steps leave the arm short of HOME more often with a stronger pull).
     lam: float = 0.1
 
     def __post_init__(self) -> None:
@@ -78,6 +79,7 @@ class DemoConfig:
             self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
+            self.lam = 0.03
 
     @property
     def demos_per_position(self) -> int:
