@@ -97,7 +97,7 @@ class _StepByStep(AttractorLSTM):
     """The same model unrolled step by step through ``nn.LSTMCell`` (the general blend path): the
     baseline of the training unroll."""
 
-    rollout = AttractorLSTM._rollout_blend
+    _rollout_open_features = AttractorLSTM._rollout_blend
 
 
 def _bare_pass(model: AttractorLSTM, opt: torch.optim.Optimizer, mats: list[dict[str, torch.Tensor]]) -> float:

@@ -162,20 +162,18 @@ def test_open_feature_unroll_equals_the_step_by_step_unroll_and_its_gradients(re
     batch = _batch(model)
     g = torch.Generator().manual_seed(2)
     noise, joint_noise = torch.randn(3, 16, generator=g) * 0.1, torch.randn(3, 6, 3, generator=g) * 0.1
-    args = (batch["x"], batch["start"], batch["lengths"], noise, joint_noise)
-    grads = []
-    outs = []
+    grads, outs = [], []
     for unroll in (model._rollout_open_features, model._rollout_blend):
         model.zero_grad()
-        out = unroll(*args)
-        (out[0].square().sum() + out[2].square().sum()).backward()
+        h0, c0 = model.initial_state(batch["start"])
+        out = unroll(batch["x"], (h0 + noise[:, :8], c0 + noise[:, 8:]), joint_noise)
+        (out[0].square().sum() + out[1][:, -1].square().sum()).backward()
         outs.append(out)
         grads.append([p.grad.clone() for p in model.parameters()])
     for a, b in zip(*outs, strict=True):
         assert torch.allclose(a, b, atol=1e-6)
     for a, b in zip(*grads, strict=True):
         assert torch.allclose(a, b, atol=1e-5)
-    assert model.rollout(*args)[0].grad_fn is not None
 
 
 def test_attractor_decoding_on_a_hand_made_trajectory():

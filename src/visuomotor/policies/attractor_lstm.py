@@ -163,31 +163,22 @@ class AttractorLSTM(nn.Module):
         :meth:`_rollout_open_features`, the same equations with the feature half of the work done for all
         steps at once; otherwise :meth:`_rollout_blend`, the step-by-step form.
         """
-        if self.config.blend_features == 1.0:
-            return self._rollout_open_features(x, start, lengths, noise, joint_noise)
-        return self._rollout_blend(x, start, lengths, noise, joint_noise)
-
-    def _start_states(self, start: torch.Tensor, noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         h0, c0 = self.initial_state(start)
-        if noise is None:
-            return h0, c0
-        h = self.config.hidden
-        return h0 + noise[:, :h], c0 + noise[:, h:]
+        if noise is not None:
+            h = self.config.hidden
+            h0, c0 = h0 + noise[:, :h], c0 + noise[:, h:]
+        unroll = self._rollout_open_features if self.config.blend_features == 1.0 else self._rollout_blend
+        p, s = unroll(x, (h0, c0), joint_noise)
+        final = s[torch.arange(len(x)), (lengths - 1).clamp_min(0)]
+        return p, s, final
 
     def _rollout_blend(
-        self,
-        x: torch.Tensor,
-        start: torch.Tensor,
-        lengths: torch.Tensor,
-        noise: torch.Tensor | None = None,
-        joint_noise: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`rollout` step by step through :meth:`step`, for any blend."""
-        b, t, _ = x.shape
-        hc = self._start_states(start, noise)
+        self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor], joint_noise: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`rollout`'s predictions and states step by step through :meth:`step`, for any blend."""
         preds, states = [], []
         pred = x[:, 0]
-        for k in range(t):
+        for k in range(x.shape[1]):
             inp = x[:, 0] if k == 0 else self.blend * x[:, k] + (1.0 - self.blend) * pred
             if joint_noise is not None and k > 0:  # on the fed-back joints
                 f = self.config.feature_dim
@@ -195,19 +186,13 @@ class AttractorLSTM(nn.Module):
             pred, hc = self.step(inp, hc)
             preds.append(pred)
             states.append(torch.cat(hc, dim=1))
-        p, s = torch.stack(preds, 1), torch.stack(states, 1)
-        final = s[torch.arange(b), (lengths - 1).clamp_min(0)]
-        return p, s, final
+        return torch.stack(preds, 1), torch.stack(states, 1)
 
     def _rollout_open_features(
-        self,
-        x: torch.Tensor,
-        start: torch.Tensor,
-        lengths: torch.Tensor,
-        noise: torch.Tensor | None = None,
-        joint_noise: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`rollout` when the image features are measured at every step (``blend_features = 1``).
+        self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor], joint_noise: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`rollout`'s predictions and states when the image features are measured at every step
+        (``blend_features = 1``).
 
         The LSTM equations of :class:`torch.nn.LSTMCell` (gates ``i, f, g, o``) written out, so that what
         does not depend on the closed loop is computed for all steps in one matrix product: the
@@ -227,7 +212,7 @@ class AttractorLSTM(nn.Module):
         gates_f = gates_f.unbind(1)
         w_j, w_hh_t, w_hj, b_hj = w_ih[:, f:].T, w_hh.T, w_head[f:].T, b_head[f:]
         a = self.config.blend_joints
-        h, c = self._start_states(start, noise)
+        h, c = hc
         hs, cs, joints = [], [], []
         j = x[:, 0, f:]
         for k in range(t):
@@ -248,9 +233,7 @@ class AttractorLSTM(nn.Module):
         out_f = torch.matmul(hh, w_head[:f].T) + b_head[:f]
         pred_f = x[..., :f] + out_f if self.config.residual else out_f
         p = torch.cat([pred_f, torch.stack(joints, 1)], dim=-1)
-        s_all = torch.cat([hh, torch.stack(cs, 1)], dim=-1)
-        final = s_all[torch.arange(b), (lengths - 1).clamp_min(0)]
-        return p, s_all, final
+        return p, torch.cat([hh, torch.stack(cs, 1)], dim=-1)
 
     def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
