@@ -148,12 +148,13 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
         for item in bar:
             if policy is None:
                 result = rollout(env, expert, item["seed"], item["options"], record=True)
-                episode = result.episode if result.success else None
+                episode, outcome = (result.episode if result.success else None), "expert"
             else:
-                episode, handovers[item["seed"]] = _handover_demo(env, policy, expert, item, config)
+                episode, outcome = _handover_demo(env, policy, expert, item, config)
+                handovers[item["seed"]] = outcome
             if episode is not None:
                 writer.append(episode)
-            elif handovers.get(item["seed"]) != "policy_done":
+            elif outcome != "policy_done":  # the policy finishing by itself is no failure
                 failed.append(item["seed"])
             bar.set_postfix(demos=writer.count, failed=len(failed))
     finally:

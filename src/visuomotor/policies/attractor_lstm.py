@@ -89,6 +89,12 @@ def boundary_states(
     return states[rows, bounds[valid]], bound_state[valid]
 
 
+def last_steps(seq: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Each padded sequence's row at its last valid step: ``seq [B, T, ...]``, ``lengths [B]`` ->
+    ``[B, ...]`` (row 0 for an empty sequence)."""
+    return seq[torch.arange(len(seq)), (lengths - 1).clamp_min(0)]
+
+
 class AttractorLSTM(nn.Module):
     """``x_t [B, D] -> x_{t+1} [B, D]`` with learnable initial states ``H0 [S, 2, hidden]``."""
 
@@ -169,8 +175,7 @@ class AttractorLSTM(nn.Module):
             h0, c0 = h0 + noise[:, :h], c0 + noise[:, h:]
         unroll = self._rollout_open_features if self.config.blend_features == 1.0 else self._rollout_blend
         p, s = unroll(x, (h0, c0), joint_noise)
-        final = s[torch.arange(len(x)), (lengths - 1).clamp_min(0)]
-        return p, s, final
+        return p, s, last_steps(s, lengths)
 
     def _rollout_blend(
         self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor], joint_noise: torch.Tensor | None
@@ -242,7 +247,7 @@ class AttractorLSTM(nn.Module):
         if "bounds" in batch:
             at, _ = boundary_states(diff, batch["bounds"], batch["bound_state"])
         else:
-            at = diff[torch.arange(len(p)), (batch["lengths"] - 1).clamp_min(0)]
+            at = last_steps(diff, batch["lengths"])
         return (at**2).sum(-1).mean()
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
