@@ -75,6 +75,35 @@ def test_kl_bound_is_met_when_active(bound):
     assert cost.expected(mu_n, sig_n) < cost.expected(mu_o, sig_o)
 
 
+def test_step_adaptation_compares_predicted_and_actual_improvement():
+    """``adapt_step``: predicted = c_prev(p_prev) - c_prev(p); the actual improvement is measured by the
+    model-based estimate under the new fit (``"laplace"``) or by the samples' mean cost (``"samples"``);
+    ``mult = predicted / (2 max(1e-4, predicted - actual))`` in [0.1, 5] scales the step."""
+    from visuomotor.rl.learner import ConditionState, LearnerConfig, adapt_step
+
+    def state() -> ConditionState:
+        st = ConditionState(controller=None, prior=None)  # type: ignore[arg-type]
+        st.last_cost, st.predicted_old, st.predicted_new = 120.0, 100.0, 60.0  # predicted improvement 40
+        return st
+
+    lap, samp = LearnerConfig(step_rule="laplace"), LearnerConfig(step_rule="samples")
+    st = state()
+    adapt_step(st, 70.0, lap)  # actual 100 - 70 = 30: mult = 40 / (2 * 10) = 2
+    assert st.step_mult == pytest.approx(2.0)
+    st = state()
+    adapt_step(st, 70.0, samp)  # actual 120 - 70 = 50 > predicted: mult = 40 / (2e-4), capped at 5
+    assert st.step_mult == pytest.approx(5.0)
+    st = state()
+    adapt_step(st, 130.0, lap)  # worse than before: actual -30, mult = 40 / (2 * 70)
+    assert st.step_mult == pytest.approx(40 / 140)
+    st = state()
+    st.step_mult = 0.02
+    adapt_step(st, 200.0, lap)  # 40 / 280 = 0.14 -> 0.0029, held at min_step_mult
+    assert st.step_mult == pytest.approx(lap.min_step_mult)
+    with pytest.raises(ValueError, match="step_rule"):
+        LearnerConfig(step_rule="mc")
+
+
 def test_non_positive_definite_quu_gives_positive_definite_update():
     T, dx, du = 10, 3, 2
     dyn, cost, *_ = _linear_system(T, dx, du)
@@ -367,9 +396,13 @@ def test_point_weights_favour_points_the_tip_does_not_explain():
     w = point_weights(probe)
     # Kept points only, x and y each; (1 - R^2_tip) clipped at 0 and normalised to mean 1.
     np.testing.assert_allclose(w, np.repeat([0.1, 0.7, 0.0], 2) / (0.8 / 3))
+    # "object": max(0, R^2_object - R^2_tip) -> 0, 0.3, 0 -> normalised to mean 1.
+    np.testing.assert_allclose(point_weights(probe, "object"), np.repeat([0.0, 3.0, 0.0], 2))
     assert point_weights({"points": [], "note": "not a spatial encoder"}) is None
     with pytest.raises(ValueError, match="feature_points"):
-        CostWeights(feature_points="object")
+        CostWeights(feature_points="objects")
+    with pytest.raises(ValueError, match="feature_ramp"):
+        CostWeights(feature_ramp="linear")
 
 
 def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_object():
@@ -414,6 +447,23 @@ def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_o
         from visuomotor.rl.run import config_for_env
 
         config_for_env("Pusher-v5", vision_start="both")
+
+
+def test_mapped_feature_target_reads_as_the_goal_with_the_least_change():
+    """``mapped_target``: the object map reads the moved target as the goal, and the move lies in the
+    map's row space (no change the map cannot see)."""
+    from visuomotor.rl.pipeline import mapped_target
+    from visuomotor.rl.run import config_for_env
+
+    rng = np.random.default_rng(1)
+    A, a, f, goal = rng.normal(size=(2, 6)), rng.normal(size=2), rng.normal(size=6), np.array([0.45, -0.05])
+    g = mapped_target(f, (A, a), goal)
+    np.testing.assert_allclose(A @ g + a, goal, atol=1e-9)
+    null = scipy.linalg.null_space(A)  # [6, 4]: directions the map does not read
+    np.testing.assert_allclose(null.T @ (g - f), 0.0, atol=1e-9)
+    assert config_for_env("Pusher-v5").feature_target == "image"
+    with pytest.raises(ValueError, match="feature_target"):
+        config_for_env("Pusher-v5", feature_target="goal")
 
 
 def test_rl_demo_quick_end_to_end(tmp_path):

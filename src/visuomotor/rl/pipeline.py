@@ -143,6 +143,17 @@ def fit_object_map(features: np.ndarray, objects: np.ndarray, ridge: float = 1e-
     return w[:-1].T, w[-1]
 
 
+def mapped_target(features: np.ndarray, object_map: tuple[np.ndarray, np.ndarray], goal: np.ndarray) -> np.ndarray:
+    """The least change of ``features`` (a goal image's) after which ``object_map = (A, a)`` reads the
+    object at ``goal``: ``f + A^+ (goal - (A f + a))`` (``RLConfig.feature_target = "mapped"``).
+
+    In Pusher's goal image the palm stands against the object where a push ends, and a point that
+    follows the object in the rollouts is drawn towards the palm: read through the map, the image's
+    target put the object 7-10 cm short of the goal (docs/rl.md, v18)."""
+    A, a = object_map
+    return features + np.linalg.pinv(A) @ (np.asarray(goal, dtype=np.float64) - (A @ features + a))
+
+
 def _stage2_frames(images: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Every frame ``[N, H, W, 3]`` of the stage-2 rollouts and the state recorded with it ``[N, 4]``
     (object xy, tip xy)."""
@@ -232,11 +243,16 @@ def run_rl(
             targets = [goal_features(task, builder, c) for c in range(task.n_conditions)]
             rng = np.random.default_rng([config.seed, 4])
             inits, start_rollouts = [], 0
-            if config.vision_start == "map":
+            object_map = None
+            if config.vision_start == "map" or config.feature_target == "mapped":
                 object_map, map_r2 = stage2_object_map(builder.encoder, images)
                 atomic_write_json(
                     out / "object_map.json", {"r2": map_r2, "A": object_map[0].tolist(), "a": object_map[1].tolist()}
                 )
+            if config.feature_target == "mapped":
+                assert object_map is not None
+                targets = [mapped_target(t, object_map, task.goal_xy(c, np.zeros(2))) for c, t in enumerate(targets)]
+            if config.vision_start == "map":
                 inits = [
                     vision_init(ctrl, oracle_builder.layout, builder, object_map=object_map) for ctrl in oracle_ctrl
                 ]
@@ -248,8 +264,8 @@ def run_rl(
                         vision_init(ctrl, oracle_builder.layout, builder, r.X[:, oracle_builder.layout["object"]])
                     )
             weights = None
-            if config.costs.feature_points == "not_arm":
-                weights = point_weights(json.loads(probe_path.read_text()))
+            if config.costs.feature_points != "equal":
+                weights = point_weights(json.loads(probe_path.read_text()), config.costs.feature_points)
             vision_doc, controllers = _stage(
                 config,
                 task,
@@ -315,15 +331,21 @@ def write_rollout_video(
     write_video(path, frames)
 
 
-def point_weights(probe: dict[str, Any]) -> np.ndarray | None:
-    """Per-coordinate weights of the kept points for ``CostWeights.feature_points = "not_arm"``: each
+def point_weights(probe: dict[str, Any], kind: str = "not_arm") -> np.ndarray | None:
+    """Per-coordinate weights of the kept points (``CostWeights.feature_points``): ``"not_arm"``, each
     point's ``max(0, 1 - R^2_tip)`` (how little the tip's own position explains its image motion; no
-    object information used), normalised to mean 1, repeated for its x and y; ``None`` (equal weights)
-    for an encoder without points (the CAE)."""
+    object information used); ``"object"``, ``max(0, R^2_object - R^2_tip)`` (the object positions of
+    the stage-2 rollouts, which stage 1's state recorded). Normalised to mean 1, repeated for each
+    point's x and y; ``None`` (equal weights) for an encoder without points (the CAE)."""
+    if kind not in ("not_arm", "object"):
+        raise ValueError(f"point_weights: kind must be 'not_arm' or 'object', got {kind!r}")
     kept = [r for r in probe["points"] if r["kept"]]
     if not kept:
         return None
-    w = np.array([max(0.0, 1.0 - r["r2_tip"]) for r in kept], dtype=np.float64)
+    if kind == "object":
+        w = np.array([max(0.0, r["r2_object"] - r["r2_tip"]) for r in kept], dtype=np.float64)
+    else:
+        w = np.array([max(0.0, 1.0 - r["r2_tip"]) for r in kept], dtype=np.float64)
     w = w / w.mean() if w.sum() > 0 else np.ones(len(kept))
     return np.repeat(w, 2)
 

@@ -34,6 +34,9 @@ def _check_choices(config: Any, **choices: tuple[str, ...]) -> None:
             raise ValueError(f"{type(config).__name__}.{name} must be one of {list(allowed)}, got {value!r}")
 
 
+FEATURE_WEIGHTS = ("equal", "not_arm", "object")
+
+
 @dataclass
 class CostWeights:
     """Weights of the cost terms (``0.5 l2 d^2 + 0.5 l1 log(alpha + d^2)`` each, distances in metres;
@@ -51,14 +54,19 @@ class CostWeights:
     #: Time profile of the vision and blind costs' target terms (tip to the push end, feature points to
     #: the goal image's): ``constant``, ``quadratic`` or ``final`` (:func:`costs.time_weights`).
     target_ramp: str = "constant"
-    #: Per-point weights of the vision cost's feature term: ``equal``, or ``not_arm`` — each kept point
+    #: Time profile of the vision cost's feature term alone; ``"same"`` follows ``target_ramp``.
+    feature_ramp: str = "same"
+    #: Per-point weights of the vision cost's feature term: ``equal``; ``not_arm`` — each kept point
     #: weighted by how little of its image motion the tip's own position explains (``1 - R^2`` of an
     #: affine fit on the stage-2 rollouts, from the robot's kinematics alone; mean 1), so points that
-    #: only follow the arm count less (:func:`pipeline.point_weights`).
+    #: only follow the arm count less; or ``object`` — each kept point weighted by how much more of its
+    #: image motion the object's position explains than the tip's (``max(0, R^2_object - R^2_tip)`` on
+    #: the stage-2 rollouts, whose object positions are stage 1's state; mean 1), so the term measures
+    #: the object's way to the goal and not the arm's (:func:`pipeline.point_weights`).
     feature_points: str = "equal"
 
     def __post_init__(self) -> None:
-        _check_choices(self, target_ramp=RAMPS, feature_points=("equal", "not_arm"))
+        _check_choices(self, target_ramp=RAMPS, feature_points=FEATURE_WEIGHTS, feature_ramp=("same", *RAMPS))
 
 
 @dataclass
@@ -87,11 +95,16 @@ class RLConfig:
     #: from the features to the object's position fitted on the stage-2 rollouts (the object positions
     #: recorded there: the stage-1 state, not the images).
     vision_start: str = "fold"
+    #: The vision cost's feature-point targets (:func:`pipeline.goal_targets`): ``"image"``, the
+    #: encoder's features of an image of the goal configuration (the paper's); ``"mapped"``, those
+    #: features moved by the least change that makes the stage-2 object map
+    #: (:func:`pipeline.stage2_object_map`) read them as the object at the goal.
+    feature_target: str = "image"
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
-        _check_choices(self, keep=("last", "best"), vision_start=("fold", "map"))
+        _check_choices(self, keep=("last", "best"), vision_start=("fold", "map"), feature_target=("image", "mapped"))
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
@@ -274,7 +287,7 @@ def make_cost(
                 weight=w.features,
                 name="features",
                 per_dim=feature_weights,
-                ramp=ramp,
+                ramp=ramp if w.feature_ramp == "same" else w.feature_ramp,
                 **dist,
             )
         )
