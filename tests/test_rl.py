@@ -298,6 +298,50 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     fit = json.loads((mapped / "object_map.json").read_text())
     assert np.isfinite(fit["r2"]) and np.array(fit["A"]).shape == (2, (doc["state_dim"] - 8) // 2)
     assert json.loads((mapped / "results.json").read_text())["trials_per_condition"] == 23
+    # Stage 4 with its dynamics prior seeded by the stage-2 rollouts: the same trials, the prior seeded.
+    seeded = tmp_path / "p"
+    seeded.mkdir()
+    for name in ("oracle", "encoder"):
+        shutil.copytree(out / name, seeded / name)
+    shutil.copyfile(out / "images.h5", seeded / "images.h5")
+    args[args.index(str(mapped))] = str(seeded)
+    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_prior=images", "--quiet"]) == 0
+    res = json.loads((seeded / "vision" / "results.json").read_text())
+    assert (
+        res["prior_trajectories"] == [3]
+        and json.loads((seeded / "results.json").read_text())["trials_per_condition"] == doc["trials_per_condition"]
+    )
+
+
+def test_recorded_steps_give_the_live_states(tmp_path):
+    """``StateBuilder.recorded`` rebuilds a rollout's vision states from its joints, velocities, tip and
+    images exactly; ``stage2_trajectories`` replays an image file per condition."""
+    from visuomotor.encoders import build_encoder
+    from visuomotor.rl.pipeline import collect_images, stage2_trajectories
+    from visuomotor.rl.run import config_for_env, initial_controller, rollout
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
+
+    cfg = config_for_env("Reacher-v5", out=str(tmp_path))
+    task = GymTask("Reacher-v5", render=True)
+    try:
+        encoder = build_encoder("spatial", {"image_size": 64, "channels": (8, 8, 4)}).eval()
+        vision, oracle = StateBuilder(task, "vision", encoder), StateBuilder(task, "oracle")
+        ctrl = initial_controller(task, oracle, 0, cfg)
+        ctrl.K[:] = 0.0  # open loop: the same torques whatever the state kind
+        open_loop = LinearGaussianController(np.zeros((ctrl.T, ctrl.du, vision.dim)), ctrl.k, ctrl.cov)
+        live = rollout(task, vision, open_loop, 0, np.random.default_rng(0), cfg.perturbation, images=True)
+        n = task.spec.arm_joints
+        vision.reset()
+        replay = np.stack([vision.recorded(live.X[t, : 2 * n], live.tip[t], live.images[t]) for t in range(ctrl.T)])
+        np.testing.assert_allclose(replay, live.X, atol=1e-12)
+        collect_images(cfg, task, oracle, [ctrl], tmp_path / "images.h5", 2)
+        ((X, U),) = stage2_trajectories(vision, tmp_path / "images.h5", 1)
+        assert X.shape == (2, task.spec.horizon, vision.dim) and U.shape == (2, task.spec.horizon, task.du)
+        with pytest.raises(ValueError, match="object"):
+            oracle.recorded(live.X[0, : 2 * n], live.tip[0])
+    finally:
+        task.close()
 
 
 def test_pusher_initial_controller_pushes_with_a_level_palm():

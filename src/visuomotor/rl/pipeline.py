@@ -71,7 +71,8 @@ def collect_images(
     for c, ctrl in enumerate(controllers):
         for _ in range(per_condition):
             r = rollout(task, builder, ctrl, c, rng, config.perturbation, images=True)
-            states = np.concatenate([r.object_xy, r.tip], axis=1)
+            # object xy, tip, joint velocities: what a vision state needs besides the image and joints
+            states = np.concatenate([r.object_xy, r.tip, r.X[:, builder.layout["joint_velocities"]]], axis=1)
             writer.append(
                 Episode(
                     images=r.images,
@@ -166,6 +167,42 @@ def _stage2_frames(images: str | Path) -> tuple[np.ndarray, np.ndarray]:
             frames.append(ep.images)
             states.append(ep.states[:, :4])
     return np.concatenate(frames), np.concatenate(states)
+
+
+def stage2_trajectories(
+    builder: StateBuilder, images: str | Path, conditions: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The stage-2 rollouts as ``builder``'s states, per condition: ``(X [N, T, dx], U [N, T, du])``,
+    each step's state built from the recorded joints, joint velocities, tip and camera image exactly as
+    a live step is (:meth:`StateBuilder.recorded`). They seed stage 4's dynamics prior
+    (``RLConfig.vision_prior = "images"``): trajectories of the controllers stage 4 starts from, which
+    cost no extra trial."""
+    from visuomotor.data.episodes import EpisodeDataset
+
+    n, d = builder.task.spec.arm_joints, builder.task.spec.tip_dims
+    per: list[tuple[list[np.ndarray], list[np.ndarray]]] = [([], []) for _ in range(conditions)]
+    with EpisodeDataset(images) as ds:
+        for i in range(len(ds)):
+            ep = ds.load(i)
+            c = int(ep.reset_options["condition"])
+            if ep.states.shape[1] < 2 + d + n:
+                raise ValueError(
+                    f"{images} holds no joint velocities (recorded before they were stored); delete it so "
+                    "that stage 2 records its rollouts again"
+                )
+            if c >= conditions:
+                continue
+            builder.reset()
+            qvel = ep.states[:, 2 + d : 2 + d + n]
+            X = np.stack(
+                [
+                    builder.recorded(np.concatenate([ep.joints[t], qvel[t]]), ep.states[t, 2 : 2 + d], ep.images[t])
+                    for t in range(len(ep.images))
+                ]
+            )
+            per[c][0].append(X)
+            per[c][1].append(ep.actions.astype(np.float64))
+    return [(np.stack(xs), np.stack(us)) for xs, us in per]
 
 
 def _r2(y: np.ndarray, pred: np.ndarray) -> float:
@@ -266,6 +303,9 @@ def run_rl(
             weights = None
             if config.costs.feature_points != "equal":
                 weights = point_weights(json.loads(probe_path.read_text()), config.costs.feature_points)
+            prior_data = None
+            if config.vision_prior == "images":
+                prior_data = stage2_trajectories(builder, images, min(config.initial_conditions, task.n_conditions))
             vision_doc, controllers = _stage(
                 config,
                 task,
@@ -274,6 +314,7 @@ def run_rl(
                 controllers=inits,
                 feature_targets=targets,
                 feature_weights=weights,
+                prior_data=prior_data,
                 progress=progress,
             )
             # Image collection used image_rollouts per condition; the fold's object path one more.

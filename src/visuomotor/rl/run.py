@@ -100,11 +100,21 @@ class RLConfig:
     #: features moved by the least change that makes the stage-2 object map
     #: (:func:`pipeline.stage2_object_map`) read them as the object at the goal.
     feature_target: str = "image"
+    #: Stage 4's dynamics prior before its first iteration: ``"none"`` (its own samples only) or
+    #: ``"images"``, seeded with the stage-2 image rollouts replayed as vision states
+    #: (:func:`pipeline.stage2_trajectories`; no extra trial).
+    vision_prior: str = "none"
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
             raise ValueError(f"RLConfig.state must be one of {list(STATES)}, got {self.state!r}")
-        _check_choices(self, keep=("last", "best"), vision_start=("fold", "map"), feature_target=("image", "mapped"))
+        _check_choices(
+            self,
+            keep=("last", "best"),
+            vision_start=("fold", "map"),
+            feature_target=("image", "mapped"),
+            vision_prior=("none", "images"),
+        )
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
@@ -363,9 +373,13 @@ def train_stage(
     controllers: list[LinearGaussianController] | None = None,
     feature_targets: list[np.ndarray] | None = None,
     feature_weights: np.ndarray | None = None,
+    prior_data: list[tuple[np.ndarray, np.ndarray]] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the learner for ``config.iterations`` on every condition, then the test rollouts."""
+    """Run the learner for ``config.iterations`` on every condition, then the test rollouts.
+
+    ``prior_data``: per condition, trajectories ``(X [N, T, dx], U [N, T, du])`` that seed its dynamics
+    prior before the first iteration (they count as no trial: they were run and counted elsewhere)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([config.seed, 1])
@@ -383,6 +397,10 @@ def train_stage(
         )
         for c in conds
     ]
+    if prior_data is not None:
+        seed_rng = np.random.default_rng([config.seed, 6])
+        for st, (Xp, Up) in zip(states, prior_data, strict=True):
+            st.prior.update(Xp, Up, seed_rng)
     trials = dict.fromkeys(conds, 0)
     cost_curve: list[float] = []
     distance_curve: list[float] = []
@@ -430,6 +448,7 @@ def train_stage(
         "seconds": train_seconds,
         "kept": config.keep,
         "kept_iteration": [it for it, _ in kept],
+        "prior_trajectories": [len(X) for X, _ in prior_data] if prior_data else [0] * len(conds),
         "history": [s.history for s in states],
     }
     atomic_write_json(out / "config.json", {"kind": "rl_stage", "config": asdict(config), "layout": _layout(builder)})

@@ -57,17 +57,31 @@ class StateBuilder:
     def __call__(self) -> np.ndarray:
         """The state now (renders and encodes the camera image for ``vision``)."""
         task = self.task
-        tip = task.tip()
-        tip_vel = np.zeros_like(tip) if self._prev_tip is None else (tip - self._prev_tip) / task.dt
-        self._prev_tip = tip
-        parts = [task.proprio(), tip, tip_vel]
         if self.kind == "oracle":
-            parts += [task.object_xy(), task.object_velocity()]
-        elif self.kind == "vision":
+            return self._compose(task.proprio(), task.tip(), [task.object_xy(), task.object_velocity()])
+        if self.kind == "vision":
             self.last_image = task.render()
-            pos, vel = self.kalman.step(self.features(self.last_image).reshape(-1, 2))
-            parts += [pos.reshape(-1), vel.reshape(-1)]
-        return np.concatenate(parts)
+            return self.recorded(task.proprio(), task.tip(), self.last_image)
+        return self._compose(task.proprio(), task.tip(), [])
+
+    def recorded(self, proprio: np.ndarray, tip: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+        """The state of one recorded step (joints and velocities, tip, and for ``vision`` the camera
+        image), built exactly as a live step is; call :meth:`reset` before each recording."""
+        if self.kind == "oracle":
+            raise ValueError("the oracle state needs the object's position, which a recording does not hold")
+        extra: list[np.ndarray] = []
+        if self.kind == "vision":
+            if image is None:
+                raise ValueError("the vision state needs the camera image")
+            pos, vel = self.kalman.step(self.features(image).reshape(-1, 2))
+            extra = [pos.reshape(-1), vel.reshape(-1)]
+        return self._compose(proprio, tip, extra)
+
+    def _compose(self, proprio: np.ndarray, tip: np.ndarray, extra: list[np.ndarray]) -> np.ndarray:
+        tip = np.asarray(tip, dtype=np.float64)
+        tip_vel = np.zeros_like(tip) if self._prev_tip is None else (tip - self._prev_tip) / self.task.dt
+        self._prev_tip = tip
+        return np.concatenate([np.asarray(proprio, dtype=np.float64), tip, tip_vel, *extra])
 
     def select(self, name: str) -> np.ndarray:
         """Selection matrix ``[width, dim]`` of one part of the state."""
