@@ -134,6 +134,8 @@ class RLConfig:
 #: step only (at every step they drew the tip straight to the push end, past the object); **(v15)** each
 #: stage keeps the sampled controller of lowest rollout cost (``keep="best"``): its last updates often undo
 #: the pushes (the fitted linear models of the soft contact predict gains the rollouts do not show).
+#: Stage 4 seeds its dynamics prior with the stage-2 image rollouts (``vision_prior="images"``) **(v18)**:
+#: vision 5.68 / 7.11 / 7.10 cm over seeds 0-2 against 6.88 / 8.82 / 8.73 without.
 #: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -151,6 +153,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "init_variance": 0.1,
         "costs": {"tip_object": 0.1, "target_ramp": "final"},
         "keep": "best",
+        "vision_prior": "images",
     },
 }
 
