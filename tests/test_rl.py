@@ -287,23 +287,23 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     again = json.loads((tmp_path / "v.json").read_text())
     assert again["final_distance_cm"] == doc["final_distance_cm"] and again["trials_per_condition"] == 24
     assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp
+
+    def stages_1_to_3(folder):  # a run folder holding this run's stages 1-3: only stage 4 runs there
+        folder.mkdir()
+        for name in ("oracle", "encoder"):
+            shutil.copytree(out / name, folder / name)
+        shutil.copyfile(out / "images.h5", folder / "images.h5")
+        return folder
+
     # Stage 4 alone again, started from the object feedback mapped onto the points (no fold rollout).
-    mapped = tmp_path / "m"
-    mapped.mkdir()
-    for name in ("oracle", "encoder"):
-        shutil.copytree(out / name, mapped / name)
-    shutil.copyfile(out / "images.h5", mapped / "images.h5")
+    mapped = stages_1_to_3(tmp_path / "m")
     args[args.index(str(out))] = str(mapped)
     assert main([*args, "--set", "test_rollouts=2", "--set", "vision_start=map", "--quiet"]) == 0
     fit = json.loads((mapped / "object_map.json").read_text())
     assert np.isfinite(fit["r2"]) and np.array(fit["A"]).shape == (2, (doc["state_dim"] - 8) // 2)
     assert json.loads((mapped / "results.json").read_text())["trials_per_condition"] == 23
     # Stage 4 with its dynamics prior seeded by the stage-2 rollouts: the same trials, the prior seeded.
-    seeded = tmp_path / "p"
-    seeded.mkdir()
-    for name in ("oracle", "encoder"):
-        shutil.copytree(out / name, seeded / name)
-    shutil.copyfile(out / "images.h5", seeded / "images.h5")
+    seeded = stages_1_to_3(tmp_path / "p")
     args[args.index(str(mapped))] = str(seeded)
     assert main([*args, "--set", "test_rollouts=2", "--set", "vision_prior=images", "--quiet"]) == 0
     res = json.loads((seeded / "vision" / "results.json").read_text())

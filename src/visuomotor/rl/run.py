@@ -95,10 +95,10 @@ class RLConfig:
     #: from the features to the object's position fitted on the stage-2 rollouts (the object positions
     #: recorded there: the stage-1 state, not the images).
     vision_start: str = "fold"
-    #: The vision cost's feature-point targets (:func:`pipeline.goal_targets`): ``"image"``, the
-    #: encoder's features of an image of the goal configuration (the paper's); ``"mapped"``, those
-    #: features moved by the least change that makes the stage-2 object map
-    #: (:func:`pipeline.stage2_object_map`) read them as the object at the goal.
+    #: The vision cost's feature-point targets: ``"image"``, the encoder's features of an image of the
+    #: goal configuration (:func:`pipeline.goal_features`, the paper's); ``"mapped"``, those features
+    #: moved by the least change that makes the stage-2 object map (:func:`pipeline.stage2_object_map`)
+    #: read them as the object at the goal (:func:`pipeline.mapped_target`).
     feature_target: str = "image"
     #: Stage 4's dynamics prior before its first iteration: ``"none"`` (its own samples only) or
     #: ``"images"``, seeded with the stage-2 image rollouts replayed as vision states
