@@ -41,6 +41,13 @@ RL_MIN_PRESENCE = 0.1
 RL_POINTS = 32
 
 
+def stage2_columns(task: GymTask) -> dict[str, slice]:
+    """The columns of a stage-2 episode's ``states``: object xy, tip, joint velocities (what a vision
+    state needs besides the image and the joints)."""
+    d, n = task.spec.tip_dims, task.spec.arm_joints
+    return {"object": slice(0, 2), "tip": slice(2, 2 + d), "joint_velocities": slice(2 + d, 2 + d + n)}
+
+
 def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
     out = Path(config.out) / name
     if (out / "results.json").is_file() and (out / "controllers.safetensors").is_file():
@@ -71,7 +78,7 @@ def collect_images(
     for c, ctrl in enumerate(controllers):
         for _ in range(per_condition):
             r = rollout(task, builder, ctrl, c, rng, config.perturbation, images=True)
-            # object xy, tip, joint velocities: what a vision state needs besides the image and joints
+            # the columns of stage2_columns, in its order
             states = np.concatenate([r.object_xy, r.tip, r.X[:, builder.layout["joint_velocities"]]], axis=1)
             writer.append(
                 Episode(
@@ -179,13 +186,13 @@ def stage2_trajectories(
     cost no extra trial."""
     from visuomotor.data.episodes import EpisodeDataset
 
-    n, d = builder.task.spec.arm_joints, builder.task.spec.tip_dims
+    cols = stage2_columns(builder.task)
     per: list[tuple[list[np.ndarray], list[np.ndarray]]] = [([], []) for _ in range(conditions)]
     with EpisodeDataset(images) as ds:
         for i in range(len(ds)):
             ep = ds.load(i)
             c = int(ep.reset_options["condition"])
-            if ep.states.shape[1] < 2 + d + n:
+            if ep.states.shape[1] < cols["joint_velocities"].stop:
                 raise ValueError(
                     f"{images} holds no joint velocities (recorded before they were stored); delete it so "
                     "that stage 2 records its rollouts again"
@@ -193,13 +200,9 @@ def stage2_trajectories(
             if c >= conditions:
                 continue
             builder.reset()
-            qvel = ep.states[:, 2 + d : 2 + d + n]
-            X = np.stack(
-                [
-                    builder.recorded(np.concatenate([ep.joints[t], qvel[t]]), ep.states[t, 2 : 2 + d], ep.images[t])
-                    for t in range(len(ep.images))
-                ]
-            )
+            proprio = np.concatenate([ep.joints, ep.states[:, cols["joint_velocities"]]], axis=1)
+            tip = ep.states[:, cols["tip"]]
+            X = np.stack([builder.recorded(proprio[t], tip[t], ep.images[t]) for t in range(len(ep.images))])
             per[c][0].append(X)
             per[c][1].append(ep.actions.astype(np.float64))
     return [(np.stack(xs), np.stack(us)) for xs, us in per]

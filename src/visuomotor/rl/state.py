@@ -61,8 +61,7 @@ class StateBuilder:
             return self._compose(task.proprio(), task.tip(), [task.object_xy(), task.object_velocity()])
         if self.kind == "vision":
             self.last_image = task.render()
-            return self.recorded(task.proprio(), task.tip(), self.last_image)
-        return self._compose(task.proprio(), task.tip(), [])
+        return self.recorded(task.proprio(), task.tip(), self.last_image)
 
     def recorded(self, proprio: np.ndarray, tip: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
         """The state of one recorded step (joints and velocities, tip, and for ``vision`` the camera
