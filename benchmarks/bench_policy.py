@@ -1,8 +1,9 @@
 """Attractor-LSTM speed: the control step (encode one 64x64 image + one LSTM step) and training
 sequences/s through the framework's loop against a bare PyTorch loop of the same model over the same
-tensors in memory (and the same bare loop with the model unrolled step by step through ``nn.LSTMCell``,
-the baseline of the training unroll), at the project's default shapes and at the peer-comparison shapes of DESIGN.md
-(T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
+tensors in memory, and the same bare loop with two baselines of the training unroll: the model unrolled step
+by step through ``nn.LSTMCell``, and the closed loop recorded by autograd op by op (the unroll before its
+hand-written backward pass); at the project's default shapes and at the peer-comparison shapes of
+DESIGN.md (T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
 
 Run: ``.venv/bin/python benchmarks/bench_policy.py``. Prints a table, writes
 ``benchmarks/results/policy.json``. Target: control step <= 1 ms median.
@@ -95,9 +96,40 @@ def control_steps(
 
 class _StepByStep(AttractorLSTM):
     """The same model unrolled step by step through ``nn.LSTMCell`` (the general blend path): the
-    baseline of the training unroll."""
+    first baseline of the training unroll."""
 
     _rollout_open_features = AttractorLSTM._rollout_blend
+
+
+class _RecordedLoop(AttractorLSTM):
+    """The training unroll before the hand-written backward pass (docs/policy.md, v17 Finding 1): the
+    features' share of the gates for all steps at once as now, the closed loop recorded by autograd op
+    by op. The second baseline."""
+
+    def _rollout_open_features(
+        self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor], joint_noise: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        t = x.shape[1]
+        f = self.config.feature_dim
+        w_ih, w_hh = self.cell.weight_ih, self.cell.weight_hh
+        w_head, b_head = self.head.weight, self.head.bias
+        gates_f = (torch.matmul(x[..., :f], w_ih[:, :f].T) + self.cell.bias_ih + self.cell.bias_hh).unbind(1)
+        w_j, w_hh_t, w_hj, b_hj = w_ih[:, f:].T, w_hh.T, w_head[f:].T, b_head[f:]
+        (h, c), j = hc, x[:, 0, f:]
+        hs, cs, joints = [], [], []
+        for k in range(t):
+            if k > 0 and joint_noise is not None:
+                j = j + joint_noise[:, k]
+            gi, gf, gg, go = torch.addmm(torch.addmm(gates_f[k], j, w_j), h, w_hh_t).chunk(4, 1)
+            c = torch.addcmul(gf.sigmoid() * c, gi.sigmoid(), gg.tanh())
+            h = go.sigmoid() * c.tanh()
+            j = j + torch.addmm(b_hj, h, w_hj)
+            hs.append(h)
+            cs.append(c)
+            joints.append(j)
+        hh = torch.stack(hs, 1)
+        pred_f = x[..., :f] + torch.matmul(hh, w_head[:f].T) + b_head[:f]
+        return torch.cat([pred_f, torch.stack(joints, 1)], dim=-1), torch.cat([hh, torch.stack(cs, 1)], dim=-1)
 
 
 def _bare_pass(model: AttractorLSTM, opt: torch.optim.Optimizer, mats: list[dict[str, torch.Tensor]]) -> float:
@@ -126,13 +158,17 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     step_model = _StepByStep(cfg)
     step_opt = torch.optim.Adam(step_model.parameters(), lr=3e-3)
     torch.manual_seed(0)
+    rec_model = _RecordedLoop(cfg)
+    rec_opt = torch.optim.Adam(rec_model.parameters(), lr=3e-3)
+    torch.manual_seed(0)
     fw_model = AttractorLSTM(cfg)
-    # Interleave the three (bare pass, step-by-step pass, framework epoch, ...) so that drift of this
-    # shared machine hits all of them.
-    bare_rates, step_rates, fw_rates = [], [], []
+    # Interleave the four (bare pass, step-by-step pass, recorded-loop pass, framework epoch, ...) so
+    # that drift of this shared machine hits all of them.
+    bare_rates, step_rates, rec_rates, fw_rates = [], [], [], []
     for r in range(1, ROUNDS + 1):
         bare_rates.append(n / _bare_pass(model, opt, mats))
         step_rates.append(n / _bare_pass(step_model, step_opt, mats))
+        rec_rates.append(n / _bare_pass(rec_model, rec_opt, mats))
         result = fit(
             fw_model,
             lambda e: SequenceBatches(seqs, batch, 0, e),
@@ -147,6 +183,7 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     return {
         "bare_sequences_per_s": bare,
         "step_by_step_sequences_per_s": statistics.median(step_rates[1:]),
+        "recorded_loop_sequences_per_s": statistics.median(rec_rates[1:]),
         "framework_sequences_per_s": epoch,
         "overhead": 1 - epoch / bare,
         "rounds": ROUNDS,
@@ -180,16 +217,18 @@ def main() -> None:
             rows.append(row)
     print(
         "| shapes | hidden | joints | T | batch | control step median | p95 | bare seq/s | framework seq/s | overhead "
-        "| step-by-step unroll seq/s | speed-up |"
+        "| step-by-step unroll seq/s | speed-up | recorded loop seq/s | speed-up |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(
             f"| {r['shapes']} | {r['hidden']} | {r['joints']} | {r['T']} | {r['batch']} "
             f"| {r['control_median_ms']:.3f} ms "
             f"| {r['control_p95_ms']:.3f} ms | {r['bare_sequences_per_s']:.0f} | {r['framework_sequences_per_s']:.0f} "
             f"| {r['overhead'] * 100:.1f}% | {r['step_by_step_sequences_per_s']:.0f} "
-            f"| {r['bare_sequences_per_s'] / r['step_by_step_sequences_per_s']:.2f} x |"
+            f"| {r['bare_sequences_per_s'] / r['step_by_step_sequences_per_s']:.2f} x "
+            f"| {r['recorded_loop_sequences_per_s']:.0f} "
+            f"| {r['bare_sequences_per_s'] / r['recorded_loop_sequences_per_s']:.2f} x |"
         )
     base = control["default_modules_as_trained"]["median_ms"]
     for name, r in control.items():

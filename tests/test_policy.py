@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from visuomotor.envs import COMPOUND_PUSH_GRAPH
-from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
+from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig, ClosedLoopUnroll
 from visuomotor.policies.runner import UNDEFINED, AttractorDecoder, AttractorPolicy, units_from_states
 from visuomotor.robot import UnsafeCommandError
 
@@ -174,6 +174,27 @@ def test_open_feature_unroll_equals_the_step_by_step_unroll_and_its_gradients(re
         assert torch.allclose(a, b, atol=1e-6)
     for a, b in zip(*grads, strict=True):
         assert torch.allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize(("blend", "residual"), [(0.0, True), (0.3, True), (0.0, False)])
+def test_hand_written_bptt_passes_gradcheck(blend, residual):
+    # The closed-loop unroll's backward pass against finite differences in float64, every input that
+    # takes a gradient at once (the gates, the initial state, the three weight matrices, the head bias).
+    g = torch.Generator().manual_seed(3)
+    b, t, n, j = 2, 5, 3, 2
+    gates = torch.randn(b, t, 4 * n, generator=g, dtype=torch.float64, requires_grad=True)
+    measured = torch.randn(b, t, j, generator=g, dtype=torch.float64)
+    noise = 0.1 * torch.randn(b, t, j, generator=g, dtype=torch.float64)
+    h0, c0 = (torch.randn(b, n, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    w_j, w_hh = (0.5 * torch.randn(k, 4 * n, generator=g, dtype=torch.float64) for k in (j, n))
+    w_hj, b_hj = 0.5 * torch.randn(n, j, generator=g, dtype=torch.float64), torch.randn(j, dtype=torch.float64)
+    for w in (w_j, w_hh, w_hj, b_hj):
+        w.requires_grad_(True)
+
+    def unroll(gates, h0, c0, w_j, w_hh, w_hj, b_hj):
+        return ClosedLoopUnroll.apply(gates, measured, noise, h0, c0, w_j, w_hh, w_hj, b_hj, blend, residual)
+
+    assert torch.autograd.gradcheck(unroll, (gates, h0, c0, w_j, w_hh, w_hj, b_hj))
 
 
 def test_attractor_decoding_on_a_hand_made_trajectory():

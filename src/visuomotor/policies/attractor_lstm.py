@@ -95,6 +95,118 @@ def last_steps(seq: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     return seq[torch.arange(len(seq)), (lengths - 1).clamp_min(0)]
 
 
+class ClosedLoopUnroll(torch.autograd.Function):
+    """The LSTM over its own joint predictions, with the backward pass written out (BPTT by hand).
+
+    Per step ``k`` (the equations of :class:`torch.nn.LSTMCell`, gates ``i, f, g, o``; METHODS A3):
+
+    ``j_k = a m_k + (1 - a) jhat_{k-1} + n_k`` (``j_0 = m_0``: measured joints ``m``, blend ``a``, noise
+    ``n``), ``z_k = G_k + j_k W_j + h_{k-1} W_hh``, ``c_k = sig(z_f) c_{k-1} + sig(z_i) tanh(z_g)``,
+    ``h_k = sig(z_o) tanh(c_k)``, ``jhat_k = j_k + h_k W_hj + b_hj`` (without ``residual``: no ``j_k``).
+
+    ``G [B, T, 4H]`` is everything in the gates that does not depend on the loop (the image features'
+    share and the biases). Returns ``h [B, T, H]``, ``c [B, T, H]`` and ``jhat [B, T, J]``.
+
+    Why by hand: the loop's tensors are tiny (``[B, 4H]``), so recorded by autograd each step costs
+    ~25 graph nodes of kernel-launch overhead, forward and backward. Here the forward runs without a
+    graph, keeps what the backward needs for all steps at once (the gate derivatives are computed after
+    the loop over the stacked gates), and the backward loop carries only ``dL/dh``, ``dL/dc`` and
+    ``dL/dj`` back through time; the weight gradients are three matrix products over all steps. The
+    gradients equal autograd's up to float rounding (``tests/test_policy.py``, ``gradcheck`` in float64).
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        gates: torch.Tensor,
+        measured: torch.Tensor,
+        noise: torch.Tensor | None,
+        h0: torch.Tensor,
+        c0: torch.Tensor,
+        w_j: torch.Tensor,
+        w_hh: torch.Tensor,
+        w_hj: torch.Tensor,
+        b_hj: torch.Tensor,
+        blend: float,
+        residual: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        t, n = gates.shape[1], h0.shape[1]
+        h, c, j = h0, c0, measured[:, 0]
+        gate_steps = gates.unbind(1)
+        hs, cs, js, inputs, sigs, cands = [], [], [], [], [], []
+        for k in range(t):
+            if k > 0:
+                if blend:
+                    j = blend * measured[:, k] + (1.0 - blend) * j
+                if noise is not None:
+                    j = j + noise[:, k]
+            inputs.append(j)
+            z = torch.addmm(torch.addmm(gate_steps[k], j, w_j), h, w_hh)
+            s = z.sigmoid()  # i, f and o (the g block's sigmoid is unused)
+            g = z[:, 2 * n : 3 * n].tanh()
+            c = torch.addcmul(s[:, n : 2 * n] * c, s[:, :n], g)
+            h = s[:, 3 * n :] * c.tanh()
+            out = torch.addmm(b_hj, h, w_hj)
+            j = j + out if residual else out
+            hs.append(h)
+            cs.append(c)
+            js.append(j)
+            sigs.append(s)
+            cands.append(g)
+        hh, cc, jj = torch.stack(hs, 1), torch.stack(cs, 1), torch.stack(js, 1)
+        ctx.save_for_backward(hh, cc, torch.stack(sigs, 1), torch.stack(cands, 1), torch.stack(inputs, 1), h0, c0)
+        ctx.weights = (w_j, w_hh, w_hj)
+        ctx.blend, ctx.residual = blend, residual
+        return hh, cc, jj
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: Any, d_h: torch.Tensor, d_c: torch.Tensor, d_jhat: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        hh, cc, sig, g, inputs, h0, c0 = ctx.saved_tensors
+        w_j, w_hh, w_hj = ctx.weights
+        blend, residual = ctx.blend, ctx.residual
+        b, t, n = hh.shape
+        i, f, o = sig[..., :n], sig[..., n : 2 * n], sig[..., 3 * n :]
+        c_prev = torch.cat([c0[:, None], cc[:, :-1]], 1)
+        h_prev = torch.cat([h0[:, None], hh[:, :-1]], 1)
+        tc = cc.tanh()
+        # dL/dz = [dc g i', dc c_prev f', dc i (1 - g^2), dh tanh(c) o'] with s' = s (1 - s).
+        gate_factor = torch.cat([g * i * (1 - i), c_prev * f * (1 - f), i * (1 - g * g), tc * o * (1 - o)], -1)
+        cell_factor = o * (1 - tc * tc)  # dh_k -> dc_k
+        w_hj_t, w_hh_t, w_j_t = w_hj.T, w_hh.T, w_j.T
+        d_h_next, d_c_next = torch.zeros_like(h0), torch.zeros_like(c0)
+        d_j_next = torch.zeros_like(inputs[:, 0])  # dL/dj_{k+1}, the next step's joint input
+        steps = zip(
+            d_h.unbind(1),
+            d_c.unbind(1),
+            d_jhat.unbind(1),
+            gate_factor.unbind(1),
+            cell_factor.unbind(1),
+            f.unbind(1),
+            strict=True,
+        )
+        d_zs, d_outs = [], []
+        for dh_k, dc_k, djhat_k, gf_k, cf_k, f_k in reversed(list(steps)):
+            d_out = djhat_k + (d_j_next if blend == 0 else (1.0 - blend) * d_j_next)
+            dh = torch.addmm(dh_k + d_h_next, d_out, w_hj_t)
+            dc = torch.addcmul(dc_k + d_c_next, dh, cf_k)
+            d_z = torch.cat([dc, dc, dc, dh], 1) * gf_k
+            d_c_next = dc * f_k
+            d_h_next = d_z @ w_hh_t
+            d_j_next = torch.addmm(d_out, d_z, w_j_t) if residual else d_z @ w_j_t
+            d_zs.append(d_z)
+            d_outs.append(d_out)
+        d_gates = torch.stack(d_zs[::-1], 1)
+        d_out_all = torch.stack(d_outs[::-1], 1)
+        flat_z = d_gates.reshape(-1, 4 * n)
+        d_w_j = inputs.reshape(b * t, -1).T @ flat_z
+        d_w_hh = h_prev.reshape(b * t, n).T @ flat_z
+        d_w_hj = hh.reshape(b * t, n).T @ d_out_all.reshape(b * t, -1)
+        d_b_hj = d_out_all.sum((0, 1))
+        return d_gates, None, None, d_h_next, d_c_next, d_w_j, d_w_hh, d_w_hj, d_b_hj, None, None
+
+
 class AttractorLSTM(nn.Module):
     """``x_t [B, D] -> x_{t+1} [B, D]`` with learnable initial states ``H0 [S, 2, hidden]``."""
 
@@ -199,12 +311,12 @@ class AttractorLSTM(nn.Module):
         """:meth:`rollout`'s predictions and states when the image features are measured at every step
         (``blend_features = 1``).
 
-        The LSTM equations of :class:`torch.nn.LSTMCell` (gates ``i, f, g, o``) written out, so that what
-        does not depend on the closed loop is computed for all steps in one matrix product: the
+        What does not depend on the closed loop is computed for all steps in one matrix product: the
         features' share of the gates (``W_ih[:, :Df] f_t + b_ih + b_hh``) before the loop, the feature
-        predictions from the stacked hidden states after it. Per step only the fed-back joints, the
-        recurrence and the joint head remain (about half the operations of :meth:`_rollout_blend`,
-        which gives the same values up to float rounding; the tests hold the two together).
+        predictions from the stacked hidden states after it. The loop itself — the fed-back joints, the
+        recurrence and the joint head — is :class:`ClosedLoopUnroll`, whose backward pass is written
+        out (BPTT by hand) instead of recorded by autograd. The same values as :meth:`_rollout_blend`
+        up to float rounding (the tests hold the two together, gradients included).
         """
         b, t, _ = x.shape
         f = self.config.feature_dim
@@ -212,33 +324,22 @@ class AttractorLSTM(nn.Module):
         bias = self.cell.bias_ih + self.cell.bias_hh
         w_head, b_head = self.head.weight, self.head.bias
         gates_f = torch.matmul(x[..., :f], w_ih[:, :f].T) + bias if f else bias.expand(b, t, -1)
-        # One view per step by ``unbind``: its backward is one stack, where indexing step by step would
-        # allocate and fill a gradient of the whole ``[B, T, 4H]`` tensor at every step.
-        gates_f = gates_f.unbind(1)
-        w_j, w_hh_t, w_hj, b_hj = w_ih[:, f:].T, w_hh.T, w_head[f:].T, b_head[f:]
-        a = self.config.blend_joints
-        h, c = hc
-        hs, cs, joints = [], [], []
-        j = x[:, 0, f:]
-        for k in range(t):
-            if k > 0:
-                if a:
-                    j = a * x[:, k, f:] + (1.0 - a) * j
-                if joint_noise is not None:  # on the fed-back joints
-                    j = j + joint_noise[:, k]
-            gi, gf, gg, go = torch.addmm(torch.addmm(gates_f[k], j, w_j), h, w_hh_t).chunk(4, 1)
-            c = torch.addcmul(gf.sigmoid() * c, gi.sigmoid(), gg.tanh())
-            h = go.sigmoid() * c.tanh()
-            out_j = torch.addmm(b_hj, h, w_hj)
-            j = j + out_j if self.config.residual else out_j
-            hs.append(h)
-            cs.append(c)
-            joints.append(j)
-        hh = torch.stack(hs, 1)
+        hh, cc, joints = ClosedLoopUnroll.apply(
+            gates_f,
+            x[..., f:],
+            joint_noise,
+            hc[0],
+            hc[1],
+            w_ih[:, f:].T,
+            w_hh.T,
+            w_head[f:].T,
+            b_head[f:],
+            self.config.blend_joints,
+            self.config.residual,
+        )
         out_f = torch.matmul(hh, w_head[:f].T) + b_head[:f]
         pred_f = x[..., :f] + out_f if self.config.residual else out_f
-        p = torch.cat([pred_f, torch.stack(joints, 1)], dim=-1)
-        return p, torch.cat([hh, torch.stack(cs, 1)], dim=-1)
+        return torch.cat([pred_f, joints], dim=-1), torch.cat([hh, cc], dim=-1)
 
     def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
