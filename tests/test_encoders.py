@@ -281,6 +281,28 @@ def test_spatial_inference_path_equals_the_training_path_and_follows_weight_chan
     assert not torch.allclose(changed, fast, atol=1e-3)
 
 
+def test_folded_layers_by_nnpack_equal_the_plain_convolutions():
+    from visuomotor.encoders.spatial import _run_folded, nnpack_ready
+
+    if not nnpack_ready():
+        pytest.skip("this PyTorch build has no usable NNPACK")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 3, 16, 16, generator=g)
+    layers = [
+        (torch.randn(8, 3, 5, 5, generator=g), torch.randn(8, generator=g), (2, 2), (2, 2)),  # oneDNN
+        (torch.randn(6, 8, 5, 5, generator=g), torch.randn(6, generator=g), (1, 1), (2, 2)),  # NNPACK
+    ]
+    with torch.no_grad():
+        fast = _run_folded(x, layers)
+        h = x
+        for w, b, stride, pad in layers:
+            h = torch.relu(torch.nn.functional.conv2d(h, w, b, stride, pad))
+        one = _run_folded(x[2:3], layers)
+    assert fast.shape == h.shape == (4, 6, 8, 8)
+    assert torch.allclose(fast, h, atol=1e-4, rtol=1e-5)
+    assert torch.allclose(one, fast[2:3], atol=1e-6)  # an image alone as in a batch
+
+
 def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
     from visuomotor.data.frames import FrameSet
     from visuomotor.encoders.train import WindowBatches

@@ -157,3 +157,23 @@ def test_killed_writer_leaves_every_finished_demo(tmp_path, delay):
         assert finished <= len(ds) <= finished + 1
         for i, ep in enumerate(ds):
             assert np.array_equal(ep.images, _episode(t=40, seed=i).images)
+
+
+def test_collect_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch):
+    from visuomotor.data import collect as collect_mod
+
+    monkeypatch.setattr(collect_mod, "CHUNK", 2)  # three jobs for two workers: order across workers
+    config = dict(max_pushes=1, demos_per_position=1, recover_share=0.2, overwrite=True)
+    one = collect_mod.collect(collect_mod.CollectConfig(out=str(tmp_path / "one.h5"), **config), progress=False)
+    two = collect_mod.collect(
+        collect_mod.CollectConfig(out=str(tmp_path / "two.h5"), **config), progress=False, workers=2
+    )
+    assert one["demos"] == two["demos"] == 6 and one["failed"] == two["failed"] == []
+    with EpisodeDataset(tmp_path / "one.h5") as a, EpisodeDataset(tmp_path / "two.h5") as b:
+        assert len(a) == len(b) == 6
+        for x, y in zip(a, b, strict=True):
+            for name in ("images", "joints", "actions", "states"):
+                assert np.array_equal(getattr(x, name), getattr(y, name)), name
+            assert x.units == y.units and x.seed == y.seed and x.reset_options == y.reset_options
+    with pytest.raises(ValueError, match="workers"):
+        collect_mod.collect(collect_mod.CollectConfig(out=str(tmp_path / "x.h5")), workers=0)

@@ -41,7 +41,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         overwrite=args.overwrite,
     )
-    result = collect(config, progress=not args.quiet)
+    result = collect(config, progress=not args.quiet, workers=args.workers)
     print(f"wrote {result['demos']} demos ({result['steps']} steps) to {result['out']} in {result['seconds']:.1f} s")
     if "handover" in result:
         counts = Counter(result["handover"].values())
@@ -264,6 +264,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--image-size", type=int, default=64)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="record in N processes (the expert alone; the same file as one process writes)",
+    )
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_collect)
 

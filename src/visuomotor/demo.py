@@ -52,7 +52,8 @@ class DemoConfig:
     #: demos, the ones ``collect``'s default share records (:attr:`encoder_demos`): trained on all 115 it
     #: kept a single weak point and the policy failed (docs/policy.md).
     recover_share: float = 0.35
-    #: Evaluation worker processes (one PyTorch thread each); the conditions are shared among them.
+    #: Worker processes of the collection (the same file as one process writes) and of the evaluation
+    #: (one PyTorch thread each; the conditions are shared among them).
     workers: int = 2
     #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
     #: **(design choice, docs/policy.md, v16)** 10 (the quick run 20), held at HOME itself
@@ -122,7 +123,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     data = out / "data.h5"
-    collected = collect(config.collect_config(str(data)), progress=progress)
+    collected = collect(config.collect_config(str(data)), progress=progress, workers=config.workers)
     times["collect"] = time.perf_counter() - t0
     summary = summarize(data)
 

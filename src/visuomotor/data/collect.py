@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import time
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -114,14 +117,50 @@ def _handover_demo(
     return trim_to_handover(result.episode, agent.handover_step), str(agent.handover_state)
 
 
-def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
+#: Planned episodes per job of a worker process (``collect(workers > 1)``): each job makes its own
+#: environment and renderer, records its episodes and closes it.
+CHUNK = 8
+
+
+def _expert_chunk(task: str, image_size: int, items: list[dict[str, Any]]) -> list[Episode | None]:
+    """Record planned episodes with the scripted expert in a fresh environment (a worker's job): each
+    successful episode, or ``None`` for a failed one, in plan order."""
+    env = make_task_env(task, image_size=image_size)
+    try:
+        expert = ScriptedExpert(env.unwrapped)
+        results = (rollout(env, expert, item["seed"], item["options"], record=True) for item in items)
+        return [r.episode if r.success else None for r in results]
+    finally:
+        env.close()
+
+
+def _expert_episodes(config: CollectConfig, plan: list[dict[str, Any]], workers: int) -> Iterator[Episode | None]:
+    """The expert's episodes of ``plan`` in plan order, recorded by ``workers`` processes (spawned, one
+    renderer each) :data:`CHUNK` episodes at a time. Every episode is seeded by its plan entry alone
+    (``env.reset(seed)``, the expert's ``reset(seed)``), so the file is the same as one process writes
+    (tested)."""
+    chunks = [plan[i : i + CHUNK] for i in range(0, len(plan), CHUNK)]
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        jobs = [pool.submit(_expert_chunk, config.task, config.image_size, c) for c in chunks]
+        for job in jobs:
+            yield from job.result()
+    finally:  # stopped early (an error, an interrupt): the jobs not yet started are dropped
+        pool.shutdown(cancel_futures=True)
+
+
+def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> dict[str, Any]:
     """Record the planned episodes with the scripted expert; keep the successful ones.
 
     Returns ``{"out", "demos", "failed", "steps", "seconds"}``. Each finished demo is on disk as soon
-    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`). With ``from_policy`` also
+    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`); with ``workers > 1`` (the
+    expert alone, not ``from_policy``) the episodes are recorded in that many processes and written in
+    plan order as they arrive: the same file. With ``from_policy`` also
     ``"handover"``: per episode seed, the state the expert took over in, ``"policy_done"`` (the policy
     ended the episode before a handover, successfully or not) or ``"expert_failed"``.
     """
+    if workers < 1:
+        raise ValueError(f"collect: workers must be >= 1, got {workers}")
     plan = config.plan()
     env = make_task_env(config.task, image_size=config.image_size)
     base = env.unwrapped
@@ -131,6 +170,9 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
         from visuomotor.policies.runner import load_policy_folder
 
         policy = load_policy_folder(config.from_policy, base.max_joint_step)
+    parallel = workers > 1 and policy is None
+    if parallel:  # the workers render; this process only writes
+        env.close()
     handovers: dict[int, str] = {}
     start = time.perf_counter()
     failed: list[int] = []
@@ -143,10 +185,13 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
         overwrite=config.overwrite,
         attrs={"collect_config": asdict(config)},
     )
+    recorded = _expert_episodes(config, plan, workers) if parallel else None
     try:
-        bar = tqdm(plan, desc="collect", unit="demo", disable=not progress)
-        for item in bar:
-            if policy is None:
+        bar = tqdm(total=len(plan), desc="collect", unit="demo", disable=not progress)
+        for item in plan:
+            if recorded is not None:
+                episode, outcome = next(recorded), "expert"
+            elif policy is None:
                 result = rollout(env, expert, item["seed"], item["options"], record=True)
                 episode, outcome = (result.episode if result.success else None), "expert"
             else:
@@ -156,8 +201,12 @@ def collect(config: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 writer.append(episode)
             elif outcome != "policy_done":  # the policy finishing by itself is no failure
                 failed.append(item["seed"])
+            bar.update()
             bar.set_postfix(demos=writer.count, failed=len(failed))
+        bar.close()
     finally:
+        if recorded is not None:
+            recorded.close()
         writer.close()
         env.close()
     doc: dict[str, Any] = {

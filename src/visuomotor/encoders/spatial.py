@@ -165,11 +165,41 @@ class SpatialAEConfig:
         return self.channels[-1]
 
 
-def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, int, int]]) -> torch.Tensor:
-    """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)``, channels-last."""
-    h = x.contiguous(memory_format=torch.channels_last)
+_NNPACK: bool | None = None
+
+
+def nnpack_ready() -> bool:
+    """Whether this PyTorch build's NNPACK is usable (asking also initialises it)."""
+    global _NNPACK
+    if _NNPACK is None:
+        _NNPACK = bool(getattr(torch, "_nnpack_available", lambda: False)())
+    return _NNPACK
+
+
+def _by_nnpack(stride: tuple[int, ...]) -> bool:
+    """Stride-1 convolutions go through NNPACK outside autograd: its fast (Winograd / FFT) algorithms
+    run the 5x5 layers here ~2x faster than oneDNN at batch 1 and 256 alike, deterministic and equal
+    from batch size to batch size (docs/benchmarks.md). The strided first layer stays on oneDNN, which
+    is faster for it."""
+    return tuple(stride) == (1, 1) and nnpack_ready()
+
+
+def _layout(weight: torch.Tensor, stride: tuple[int, ...]) -> torch.Tensor:
+    """A folded weight in the memory layout its convolution runs fastest with."""
+    fmt = torch.contiguous_format if _by_nnpack(stride) else torch.channels_last
+    return weight.contiguous(memory_format=fmt)
+
+
+def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, Any, Any]]) -> torch.Tensor:
+    """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)`` (no autograd): stride-1
+    layers by NNPACK where available (:func:`_by_nnpack`), the others by oneDNN in channels-last."""
+    h = x
     for weight, bias, stride, padding in layers:
-        h = F.relu(F.conv2d(h, weight, bias, stride, padding), inplace=True)
+        if _by_nnpack(stride):
+            h = torch._nnpack_spatial_convolution(h.contiguous(), weight, bias, padding)
+        else:
+            h = F.conv2d(h.contiguous(memory_format=torch.channels_last), weight, bias, stride, padding)
+        h = F.relu(h, inplace=True)
     return h
 
 
@@ -204,9 +234,10 @@ class SpatialAutoencoder(ImageEncoder):
         """All points flattened ``[B, 2C]`` as ``(x0, y0, x1, y1, ...)``.
 
         Outside training and autograd (the control loop, feature extraction for the policy) the
-        convolutions run through :meth:`_inference_layers`: batch norm folded into each convolution and
-        the tensors in channels-last layout, ~20% faster on a CPU at batch 1 and equal to the training
-        path within float32 rounding (``tests/test_encoders.py``).
+        convolutions run through :meth:`_inference_layers`: batch norm folded into each convolution, the
+        stride-1 layers by NNPACK and the first in channels-last layout (:func:`_run_folded`), ~2x faster
+        on a CPU than the modules as trained and equal to them within float32 rounding
+        (``tests/test_encoders.py``).
         """
         if self.training or torch.is_grad_enabled():
             return self.points_and_distribution(x)[0].flatten(1)
@@ -239,7 +270,7 @@ class SpatialAutoencoder(ImageEncoder):
         if getattr(self, "_kept_head_key", None) != key:
             idx = torch.nonzero(self.kept > 0.5).flatten()
             lo, hi = self.selected(self.feature_min[None]), self.selected(self.feature_max[None])
-            weight = last[0][idx].contiguous(memory_format=torch.channels_last)
+            weight = _layout(last[0][idx], last[2])
             self._kept_head_cache = (weight, last[1][idx].contiguous(), lo, 2.0 / (hi - lo).clamp_min(1e-6))
             self._kept_head_key = key
         return self._kept_head_cache
@@ -262,7 +293,7 @@ class SpatialAutoencoder(ImageEncoder):
                 if bn is not None:
                     scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
                     w, b = w * scale[:, None, None, None], (b - bn.running_mean) * scale + bn.bias.detach()
-                layers.append((w.contiguous(memory_format=torch.channels_last), b, conv.stride, conv.padding))
+                layers.append((_layout(w, conv.stride), b, conv.stride, conv.padding))
             self._folded, self._folded_version = layers, version
             self._fold_count = getattr(self, "_fold_count", 0) + 1
         return self._folded
