@@ -303,6 +303,23 @@ def test_folded_layers_by_nnpack_equal_the_plain_convolutions():
     assert torch.allclose(one, fast[2:3], atol=1e-6)  # an image alone as in a batch
 
 
+def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
+    # train-policy computes the image features on the caller's threads and trains on one: its result
+    # must not depend on how many threads the features took.
+    torch.manual_seed(0)
+    enc = SpatialAutoencoder(SpatialAEConfig()).eval()
+    imgs = torch.randint(0, 256, (40, 3, 64, 64), dtype=torch.uint8)
+    threads = torch.get_num_threads()
+    try:
+        out = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out.append(enc.encode(imgs))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(out[0], out[1])
+
+
 def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
     from visuomotor.data.frames import FrameSet
     from visuomotor.encoders.train import WindowBatches

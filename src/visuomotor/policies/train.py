@@ -477,19 +477,11 @@ def calibrate_decoding(model: AttractorLSTM, seqs: Sequences) -> dict[str, Any]:
 def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Train the LSTM and write the policy folder (holding its encoder as ``encoder/``).
 
-    Runs on one PyTorch thread: a step of this small recurrent model is Python and kernel-launch
-    overhead, so a second thread only slows it (docs/policy.md), and the result then does not depend on
-    the machine's core count.
+    The training runs on one PyTorch thread: a step of this small recurrent model is a sequence of tiny
+    kernels, so a second thread only slows it (docs/policy.md), and the result then does not depend on
+    the machine's core count. The image features are computed before, on the caller's threads (the
+    encoder's inference gives the same bits on one thread or two, tested).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _train_policy(config, resume, progress)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> dict[str, Any]:
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
@@ -527,7 +519,60 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
     train = build_sequences([demos[i] for i in train_ids], *seq_args)
     val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
-    result = fit(
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = _fit_policy(model, mcfg, config, train, val, out, resume, progress)
+        seconds = time.perf_counter() - t0
+        decoding = calibrate_decoding(model, train)
+    finally:
+        torch.set_num_threads(threads)
+    enc_dir = out / "encoder"
+    enc_dir.mkdir(parents=True, exist_ok=True)
+    for name in ENCODER_FILES:
+        src = Path(config.encoder) / name
+        if src.is_file():
+            shutil.copyfile(src, enc_dir / name)
+    extra = {
+        "train": asdict(config),
+        "task_graph": graph.to_dict(),
+        "decoding": decoding,
+        "data": {
+            "path": config.data,
+            "extra": list(config.extra_data),
+            "train_demos": train_ids,
+            "val_demos": val_ids,
+            "train_sequences": len(train),
+            "val_sequences": len(val),
+        },
+        "best_epoch": result["best_epoch"],
+        "best_val_loss": result["best_val"],
+        "train_seconds": seconds,
+    }
+    save_checkpoint(out, "policy", "attractor_lstm", asdict(mcfg), model.state_dict(), extra)
+    _loss_plot(out, result["history"])
+    return {
+        "out": str(out),
+        "seconds": seconds,
+        "best_epoch": result["best_epoch"],
+        "best_val_loss": result["best_val"],
+        "decoding": decoding,
+    }
+
+
+def _fit_policy(
+    model: AttractorLSTM,
+    mcfg: AttractorLSTMConfig,
+    config: PolicyTrainConfig,
+    train: Sequences,
+    val: Sequences,
+    out: Path,
+    resume: bool,
+    progress: bool,
+) -> dict[str, Any]:
+    """:func:`~visuomotor.training.loop.fit` over the sequences' batches (the seeded training batches with
+    their noise and feature holds, the validation batches as they are)."""
+    return fit(
         model,
         lambda e: SequenceBatches(
             train,
@@ -560,39 +605,6 @@ def _train_policy(config: PolicyTrainConfig, resume: bool, progress: bool) -> di
         desc=f"train-policy {config.effective_constraint}",
         run_config=asdict(config),
     )
-    seconds = time.perf_counter() - t0
-    decoding = calibrate_decoding(model, train)
-    enc_dir = out / "encoder"
-    enc_dir.mkdir(parents=True, exist_ok=True)
-    for name in ENCODER_FILES:
-        src = Path(config.encoder) / name
-        if src.is_file():
-            shutil.copyfile(src, enc_dir / name)
-    extra = {
-        "train": asdict(config),
-        "task_graph": graph.to_dict(),
-        "decoding": decoding,
-        "data": {
-            "path": config.data,
-            "extra": list(config.extra_data),
-            "train_demos": train_ids,
-            "val_demos": val_ids,
-            "train_sequences": len(train),
-            "val_sequences": len(val),
-        },
-        "best_epoch": result["best_epoch"],
-        "best_val_loss": result["best_val"],
-        "train_seconds": seconds,
-    }
-    save_checkpoint(out, "policy", "attractor_lstm", asdict(mcfg), model.state_dict(), extra)
-    _loss_plot(out, result["history"])
-    return {
-        "out": str(out),
-        "seconds": seconds,
-        "best_epoch": result["best_epoch"],
-        "best_val_loss": result["best_val"],
-        "decoding": decoding,
-    }
 
 
 def _loss_plot(out: Path, history: list[dict[str, Any]]) -> None:
