@@ -154,8 +154,8 @@ class ClosedLoopUnroll(torch.autograd.Function):
             sigs.append(s)
             cands.append(g)
         hh, cc, jj = torch.stack(hs, 1), torch.stack(cs, 1), torch.stack(js, 1)
-        ctx.save_for_backward(hh, cc, torch.stack(sigs, 1), torch.stack(cands, 1), torch.stack(inputs, 1), h0, c0)
-        ctx.weights = (w_j, w_hh, w_hj)
+        saved = (hh, cc, torch.stack(sigs, 1), torch.stack(cands, 1), torch.stack(inputs, 1), h0, c0)
+        ctx.save_for_backward(*saved, w_j, w_hh, w_hj)
         ctx.blend, ctx.residual = blend, residual
         return hh, cc, jj
 
@@ -163,8 +163,7 @@ class ClosedLoopUnroll(torch.autograd.Function):
     def backward(  # type: ignore[override]
         ctx: Any, d_h: torch.Tensor, d_c: torch.Tensor, d_jhat: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
-        hh, cc, sig, g, inputs, h0, c0 = ctx.saved_tensors
-        w_j, w_hh, w_hj = ctx.weights
+        hh, cc, sig, g, inputs, h0, c0, w_j, w_hh, w_hj = ctx.saved_tensors
         blend, residual = ctx.blend, ctx.residual
         b, t, n = hh.shape
         i, f, o = sig[..., :n], sig[..., n : 2 * n], sig[..., 3 * n :]
