@@ -37,7 +37,11 @@ class DemoConfig:
     out: str = "runs/demo"
     quick: bool = False
     seed: int = 0
-    encoder_epochs: int = 10
+    #: **(design choice, docs/policy.md, v19)** 8 (the quick run 4): on the demo's data the encoder keeps
+    #: the same seven points after 8 epochs as after 10 and its policy meets every target (100 / 100 /
+    #: 94 / 93%), in 80% of the time; after 6 it kept an eighth point and its policy fell to 84 / 72 /
+    #: 86 / 78%.
+    encoder_epochs: int = 8
     policy_epochs: int = 300
     #: Sequences per LSTM training step (``PolicyTrainConfig.batch_size``). **(design choice,
     #: docs/policy.md)** The quick run uses 32 (its whole training split, one step per epoch) with 400
