@@ -303,6 +303,22 @@ def test_folded_layers_by_nnpack_equal_the_plain_convolutions():
     assert torch.allclose(one, fast[2:3], atol=1e-6)  # an image alone as in a batch
 
 
+def test_folded_layers_fall_back_to_onednn_when_nnpack_fails(monkeypatch):
+    from visuomotor.encoders import spatial
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("NNPACK SpatialConvolution_updateOutput failed")
+
+    monkeypatch.setattr(spatial, "_NNPACK", True)
+    monkeypatch.setattr(torch, "_nnpack_spatial_convolution", refuse)
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(2, 4, 8, 8, generator=g), torch.randn(3, 4, 3, 3, generator=g), torch.zeros(3)
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="NNPACK"):
+        out = spatial._run_folded(x, [(w, b, (1, 1), (1, 1))])
+    assert torch.allclose(out, torch.relu(torch.nn.functional.conv2d(x, w, b, 1, 1)), atol=1e-6)
+    assert not spatial.nnpack_ready()  # oneDNN from then on
+
+
 def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
     # train-policy computes the image features on the caller's threads and trains on one: its result
     # must not depend on how many threads the features took.

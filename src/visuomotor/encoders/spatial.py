@@ -12,6 +12,7 @@ Coordinates are in [-1, 1]: x across the image (left to right), y down the image
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -193,10 +194,16 @@ def _layout(weight: torch.Tensor, stride: tuple[int, ...]) -> torch.Tensor:
 def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, Any, Any]]) -> torch.Tensor:
     """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)`` (no autograd): stride-1
     layers by NNPACK where available (:func:`_by_nnpack`), the others by oneDNN in channels-last."""
+    global _NNPACK
     h = x
     for weight, bias, stride, padding in layers:
         if _by_nnpack(stride):
-            h = torch._nnpack_spatial_convolution(h.contiguous(), weight, bias, padding)
+            try:
+                h = torch._nnpack_spatial_convolution(h.contiguous(), weight, bias, padding)
+            except RuntimeError as exc:  # NNPACK refused (a platform or shape it lacks): oneDNN from now on
+                warnings.warn(f"NNPACK convolution failed ({exc}); using oneDNN", RuntimeWarning, stacklevel=2)
+                _NNPACK = False
+                h = F.conv2d(h, weight, bias, stride, padding)
         else:
             h = F.conv2d(h.contiguous(memory_format=torch.channels_last), weight, bias, stride, padding)
         h = F.relu(h, inplace=True)
