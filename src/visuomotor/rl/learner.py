@@ -9,13 +9,24 @@ adapt the KL step from the predicted versus the actual cost improvement.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from visuomotor.rl.controller import LinearGaussianController, trajectory_distribution
 from visuomotor.rl.costs import SumCost, quadratic_approximation
 from visuomotor.rl.dynamics import GMM, DynamicsPrior, fit_dynamics
 from visuomotor.rl.lqr import DualResult, kl_constrained_update
+
+
+def one_blas_thread() -> Any:
+    """A context in which NumPy's and SciPy's BLAS run on one thread (PyTorch's threads untouched).
+
+    The learner's products are of ~50 x 50 matrices over 100 time steps: on this 2-core machine one
+    iteration takes 630-673 ms on one BLAS thread and 1130 ms on two (``benchmarks/bench_rl.py``
+    measures both), and one thread also makes the result independent of the core count."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 @dataclass

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from visuomotor.rl.controller import LinearGaussianController
+from visuomotor.rl.learner import one_blas_thread
 from visuomotor.rl.run import (
     RLConfig,
     load_controllers,
@@ -240,7 +241,36 @@ def run_rl(
     oracle_iterations: int | None = None,
 ) -> dict[str, Any]:
     """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4), its stage 1
-    for ``oracle_iterations`` (default: ``config.iterations``) and stage 4 for ``config.iterations``."""
+    for ``oracle_iterations`` (default: ``config.iterations``) and stage 4 for ``config.iterations``.
+
+    NumPy's and SciPy's BLAS run on one thread throughout (:func:`~visuomotor.rl.learner.one_blas_thread`;
+    PyTorch keeps its threads for the encoder): the learner's matrices are small, so a second thread
+    costs more than it gives, and the result then does not depend on the machine's core count."""
+    with one_blas_thread():
+        return _run_rl(
+            config,
+            encoder_dir,
+            encoder_kind,
+            smoothness,
+            image_rollouts,
+            encoder_epochs,
+            video,
+            progress,
+            oracle_iterations,
+        )
+
+
+def _run_rl(
+    config: RLConfig,
+    encoder_dir: str | None,
+    encoder_kind: str,
+    smoothness: bool,
+    image_rollouts: int,
+    encoder_epochs: int,
+    video: str | None,
+    progress: bool,
+    oracle_iterations: int | None,
+) -> dict[str, Any]:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     task = GymTask(config.env, render=config.state == "vision" or video is not None)
