@@ -231,7 +231,18 @@ class AttractorLSTM(nn.Module):
 
     # ------------------------------------------------------------------ normalisation
     def normalise_joints(self, j: torch.Tensor) -> torch.Tensor:
-        return 2.0 * (j - self.joint_min) / (self.joint_max - self.joint_min).clamp_min(1e-6) - 1.0
+        lo, span = self._joint_span()
+        return 2.0 * (j - lo) / span - 1.0
+
+    def _joint_span(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``joint_min`` and ``(joint_max - joint_min).clamp_min(1e-6)``, the latter recomputed only when
+        a bound changes (it is in the control loop; the same bits as computing it every call)."""
+        lo, hi = self._buffers["joint_min"], self._buffers["joint_max"]
+        key = (lo._version, hi._version, lo.data_ptr(), hi.data_ptr())
+        cached = self.__dict__.get("_span_cache")
+        if cached is None or cached[0] != key:
+            cached = self.__dict__["_span_cache"] = (key, (hi - lo).clamp_min(1e-6))
+        return lo, cached[1]
 
     def denormalise_joints(self, jn: torch.Tensor) -> torch.Tensor:
         return (jn + 1.0) / 2.0 * (self.joint_max - self.joint_min) + self.joint_min
@@ -257,8 +268,13 @@ class AttractorLSTM(nn.Module):
         prediction is still the absolute next step, but a network that is off by a constant no longer
         commands a constant offset from where the arm is (**design choice**, docs/policy.md).
         """
-        h, c = self.cell(x, hc)
-        out = self.head(h)
+        if x.dim() != 2:
+            raise ValueError(f"AttractorLSTM.step takes x [B, D], got {list(x.shape)}")
+        # nn.LSTMCell's and nn.Linear's own kernels, called without the modules' per-call overhead (a
+        # third of a step's time at batch 1; the same bits).
+        p, q = self.cell._parameters, self.head._parameters
+        h, c = torch.lstm_cell(x, hc, p["weight_ih"], p["weight_hh"], p["bias_ih"], p["bias_hh"])
+        out = nn.functional.linear(h, q["weight"], q["bias"])
         return (x + out if self.config.residual else out), (h, c)
 
     def rollout(
