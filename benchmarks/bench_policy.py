@@ -64,10 +64,11 @@ def control_steps(
     kept points, readout window)``, the variants interleaved round by round so that drift of this shared machine hits
     all of them.
 
-    ``path``: ``"encode"`` is the control loop's (folded batch norm, channels-last, the last
-    convolution for the kept channels only); ``"folded"`` computes all 16 points through the folded
-    layers and then picks the kept ones; ``"modules"`` runs the convolutions as trained (separate batch
-    norm, contiguous layout): the baseline.
+    ``path``: ``"encode"`` is the control loop's (folded batch norm and temperature, NNPACK for the
+    stride-1 layers, the last convolution for the kept channels only, ``AttractorLSTM.step``);
+    ``"folded"`` computes all 16 points through the folded layers and then picks the kept ones;
+    ``"modules"`` runs everything as trained, through the modules (separate batch norm, oneDNN,
+    ``nn.LSTMCell`` and ``nn.Linear`` called as modules): the baseline.
     """
     setups = {name: _control_setup(h, j, k, n, w) for name, (h, j, k, _, n, w) in variants.items()}
     image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
@@ -88,7 +89,11 @@ def control_steps(
                         x = encoder.preprocess(image)
                         f = encoder.normalise(encoder.points_and_distribution(x)[0].flatten(1))
                     x = torch.cat([f, model.normalise_joints(j)], dim=1)
-                    _, hc = model.step(x, hc)
+                    if path == "modules":
+                        hc = model.cell(x, hc)
+                        _ = x + model.head(hc[0])
+                    else:
+                        _, hc = model.step(x, hc)
                     if r > 0:  # round 0 warms up
                         lat[name].append((time.perf_counter() - t0) * 1e3)
     return {name: {"median_ms": statistics.median(v), "p95_ms": float(np.percentile(v, 95))} for name, v in lat.items()}

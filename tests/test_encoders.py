@@ -319,7 +319,7 @@ def test_folded_layers_fall_back_to_onednn_when_nnpack_fails(monkeypatch):
     assert not spatial.nnpack_ready()  # oneDNN from then on
 
 
-def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
+def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two_and_alone_or_in_a_batch():
     # train-policy computes the image features on the caller's threads and trains on one: its result
     # must not depend on how many threads the features took.
     torch.manual_seed(0)
@@ -331,9 +331,12 @@ def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
         for n in (1, 2):
             torch.set_num_threads(n)
             out.append(enc.encode(imgs))
+        alone = torch.cat([enc.encode(imgs[i : i + 1]) for i in (0, 17, 39)])
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(out[0], out[1])
+    # The control loop encodes one image at a time: the same bits as the batched features it trained on.
+    assert torch.equal(alone, out[1][[0, 17, 39]])
 
 
 def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
