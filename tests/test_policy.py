@@ -155,6 +155,33 @@ def test_blend_coefficient_mixes_measured_and_predicted_inputs():
 
 
 @pytest.mark.parametrize("residual", [True, False])
+def test_step_gives_the_modules_bits_and_follows_changed_weights_and_joint_bounds(residual):
+    # The control loop's step calls the LSTM cell's and the head's kernels directly, and caches the
+    # joints' span: the same bits as the modules, and nothing stale after a change.
+    model = _model(residual=residual)
+    g = torch.Generator().manual_seed(2)
+    x, h, c = torch.randn(2, 5, generator=g), torch.randn(2, 8, generator=g), torch.randn(2, 8, generator=g)
+    with torch.no_grad():
+        for _ in range(2):
+            pred, (h1, c1) = model.step(x, (h, c))
+            h2, c2 = model.cell(x, (h, c))
+            out = model.head(h2)
+            assert torch.equal(h1, h2) and torch.equal(c1, c2)
+            assert torch.equal(pred, x + out if residual else out)
+            model.head.weight.mul_(-0.5)  # an in-place change reaches the next step
+        j = torch.tensor([[0.1, 0.2, 0.3]])
+        model.joint_min.copy_(torch.tensor([-1.0, 0.0, 0.2]))
+        model.joint_max.copy_(torch.tensor([1.0, 0.5, 0.2]))  # a zero span is clamped, as before
+        expected = 2.0 * (j - model.joint_min) / (model.joint_max - model.joint_min).clamp_min(1e-6) - 1.0
+        assert torch.equal(model.normalise_joints(j), expected)
+        model.joint_max.fill_(2.0)
+        expected = 2.0 * (j - model.joint_min) / (model.joint_max - model.joint_min).clamp_min(1e-6) - 1.0
+        assert torch.equal(model.normalise_joints(j), expected)
+    with pytest.raises(ValueError, match=r"x \[B, D\]"):
+        model.step(x[0], (h, c))
+
+
+@pytest.mark.parametrize("residual", [True, False])
 def test_open_feature_unroll_equals_the_step_by_step_unroll_and_its_gradients(residual):
     # The training unroll (features' share of the gates for all steps at once) against the general
     # step-by-step one through nn.LSTMCell, with start-state and joint noise, padded lengths.
