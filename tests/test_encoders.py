@@ -319,7 +319,7 @@ def test_folded_layers_fall_back_to_onednn_when_nnpack_fails(monkeypatch):
     assert not spatial.nnpack_ready()  # oneDNN from then on
 
 
-def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
+def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two_and_alone_or_in_a_batch():
     # train-policy computes the image features on the caller's threads and trains on one: its result
     # must not depend on how many threads the features took.
     torch.manual_seed(0)
@@ -331,9 +331,12 @@ def test_spatial_encode_gives_the_same_bits_on_one_thread_or_two():
         for n in (1, 2):
             torch.set_num_threads(n)
             out.append(enc.encode(imgs))
+        alone = torch.cat([enc.encode(imgs[i : i + 1]) for i in (0, 17, 39)])
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(out[0], out[1])
+    # The control loop encodes one image at a time: the same bits as the batched features it trained on.
+    assert torch.equal(alone, out[1][[0, 17, 39]])
 
 
 def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
@@ -447,16 +450,27 @@ def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
         enc.fit_normalisation(enc.raw_features(enc.preprocess(imgs)) * 1.1)
         enc.kept.zero_()
         enc.kept[[1, 3]] = 1.0
-    full = enc.normalise(enc.raw_features(enc.preprocess(imgs)))
+    full = enc.normalise(enc.raw_features(enc.preprocess(imgs)))  # the training path (autograd on)
+    with torch.no_grad():
+        folded = enc.normalise(enc.raw_features(enc.preprocess(imgs)))  # all channels, folded layers
     fast = enc.encode(imgs)
-    assert fast.shape == (3, 4) and torch.allclose(fast, full, atol=1e-5)
+    # Within float32 rounding of the points (~1e-7 in [-1, 1]), magnified by the normalisation's
+    # 2 / (hi - lo) (here ~150: three images barely move a point).
+    tol = 2e-7 * float(2.0 / (enc.feature_max - enc.feature_min).min())
+    assert fast.shape == (3, 4) and torch.allclose(fast, full, atol=tol) and torch.allclose(fast, folded, atol=tol)
     with torch.no_grad():
         enc.kept[3] = 0.0  # a new selection, a new range and new weights are not served from a cache
-    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
+    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=tol)
     with torch.no_grad():
         enc.feature_max.mul_(2.0)
         enc.conv[-3].weight.mul_(-1.0)
     assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
+    before = enc.encode(imgs)
+    with torch.no_grad():
+        enc.softmax.log_temperature.add_(1.0)  # the temperature is folded into the last layer: refolded
+    after = enc.encode(imgs)
+    assert torch.allclose(after, enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
+    assert not torch.allclose(after, before, atol=1e-3)
 
 
 def test_painted_shapes_sit_still_in_each_window_and_the_target_stays_clean():

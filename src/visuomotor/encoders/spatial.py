@@ -186,14 +186,19 @@ def _by_nnpack(stride: tuple[int, ...]) -> bool:
 
 
 def _layout(weight: torch.Tensor, stride: tuple[int, ...]) -> torch.Tensor:
-    """A folded weight in the memory layout its convolution runs fastest with."""
-    fmt = torch.contiguous_format if _by_nnpack(stride) else torch.channels_last
-    return weight.contiguous(memory_format=fmt)
+    """A folded weight in the memory layout its convolution runs fastest with: contiguous (NCHW) for
+    NNPACK and for the strided first layer on oneDNN, which then hands NNPACK its input without a copy
+    (v20: 170 against 236 us at batch 1 with the channels-last output and its copy, 70 against 117 ms
+    at batch 256, one thread; docs/benchmarks.md); channels-last for a stride-1 layer on oneDNN (the
+    fallback without NNPACK)."""
+    last = tuple(stride) == (1, 1) and not _by_nnpack(stride)
+    return weight.contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
 
 
 def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, Any, Any]]) -> torch.Tensor:
     """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)`` (no autograd): stride-1
-    layers by NNPACK where available (:func:`_by_nnpack`), the others by oneDNN in channels-last."""
+    layers by NNPACK where available (:func:`_by_nnpack`), the others by oneDNN in the layout of their
+    weight (:func:`_layout`)."""
     global _NNPACK
     h = x
     for weight, bias, stride, padding in layers:
@@ -205,7 +210,8 @@ def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, 
                 _NNPACK = False
                 h = F.conv2d(h, weight, bias, stride, padding)
         else:
-            h = F.conv2d(h.contiguous(memory_format=torch.channels_last), weight, bias, stride, padding)
+            fmt = torch.contiguous_format if weight.is_contiguous() else torch.channels_last
+            h = F.conv2d(h.contiguous(memory_format=fmt), weight, bias, stride, padding)
         h = F.relu(h, inplace=True)
     return h
 
@@ -241,14 +247,14 @@ class SpatialAutoencoder(ImageEncoder):
         """All points flattened ``[B, 2C]`` as ``(x0, y0, x1, y1, ...)``.
 
         Outside training and autograd (the control loop, feature extraction for the policy) the
-        convolutions run through :meth:`_inference_layers`: batch norm folded into each convolution, the
-        stride-1 layers by NNPACK and the first in channels-last layout (:func:`_run_folded`), ~2x faster
-        on a CPU than the modules as trained and equal to them within float32 rounding
-        (``tests/test_encoders.py``).
+        convolutions run through :meth:`_inference_layers`: batch norm folded into each convolution and
+        the softmax's temperature into the last, the stride-1 layers by NNPACK and the first by oneDNN
+        (:func:`_run_folded`), ~2x faster on a CPU than the modules as trained and equal to them within
+        float32 rounding (``tests/test_encoders.py``).
         """
         if self.training or torch.is_grad_enabled():
             return self.points_and_distribution(x)[0].flatten(1)
-        return self.softmax(_run_folded(x, self._inference_layers()), *self._readout()).flatten(1)
+        return self._inference_points(_run_folded(x, self._inference_layers()))
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -256,17 +262,30 @@ class SpatialAutoencoder(ImageEncoder):
 
         In evaluation mode the last convolution and the softmax run for the kept channels only (the
         others' points are never used): the same features as ``normalise(raw_features(x))`` within
-        float32 rounding (``tests/test_encoders.py``), with a third less work in the control loop.
+        float32 rounding, with a third less work in the control loop (``tests/test_encoders.py``).
         """
         if self.training:
             return super().encode(images)
         *body, last = self._inference_layers()
         weight, bias, lo, scale = self._kept_head(last)
         h = _run_folded(self.preprocess(images), [*body, (weight, bias, last[2], last[3])])
-        return (self.softmax(h, *self._readout()).flatten(1) - lo) * scale - 1.0
+        return self._inference_points(h).sub_(lo).mul_(scale).sub_(1.0)
 
-    def _readout(self) -> tuple[int, float]:
-        return self.config.readout_window, self.config.readout_sharpness
+    def _inference_points(self, h: torch.Tensor) -> torch.Tensor:
+        """Points ``[B, 2C]`` of the last layer's maps ``h [B, C, h, w]`` through the folded layers (the
+        temperature already divided out): the softmax, and its expectation over the grid as one matrix
+        product (``[B, C, hw] x [hw, 2]``; Finn et al. 2016, the feature point ``f_c``), or around the
+        peak (``readout_window``)."""
+        b, c, height, width = h.shape
+        dist = F.softmax(h.reshape(b, c, height * width), dim=-1)
+        window = self.config.readout_window
+        if window > 0:
+            return self.softmax.peak_expectation(dist.view(b, c, height, width), window).flatten(1)
+        grid = self.__dict__.get("_grid")
+        if grid is None or grid.device != dist.device or grid.dtype != dist.dtype:
+            grid = torch.stack([self.softmax.pos_x, self.softmax.pos_y], dim=-1).to(dist.dtype)
+            self.__dict__["_grid"] = grid
+        return torch.matmul(dist, grid).flatten(1)
 
     def _kept_head(
         self, last: tuple[torch.Tensor, torch.Tensor, int, int]
@@ -284,22 +303,29 @@ class SpatialAutoencoder(ImageEncoder):
 
     def _inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, int, int]]:
         """The convolutions with batch norm folded in (``w' = w g / sqrt(v + eps)``,
-        ``b' = (b - m) g / sqrt(v + eps) + beta``), rebuilt whenever a weight or statistic changes."""
+        ``b' = (b - m) g / sqrt(v + eps) + beta``) and, in the last, the softmax's division by its
+        temperature ``t / k`` (``k`` the readout sharpness: ``relu(z) k / t = relu(z k / t)`` as
+        ``k / t > 0``); rebuilt whenever a weight, statistic or the temperature changes."""
         # Read straight from the modules' tensor dicts (Module attribute lookup would cost ~10x more in
         # the control loop); the tensor's identity and storage catch a replaced weight, its version an
         # in-place change.
         if not hasattr(self, "_fold_sources"):
             self._fold_sources = [(d, n) for m in self.conv for d in (m._parameters, m._buffers) for n in d]
+            self._fold_sources.append((self.softmax._parameters or self.softmax._buffers, "log_temperature"))
         version = tuple((id(t), t._version, t.data_ptr()) for d, n in self._fold_sources if (t := d[n]) is not None)
+        version += (self.config.readout_sharpness,)
         if getattr(self, "_folded_version", None) != version:
             convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
             norms = [m for m in self.conv if isinstance(m, nn.BatchNorm2d)] or [None] * len(convs)
             layers = []
-            for conv, bn in zip(convs, norms, strict=True):
+            for i, (conv, bn) in enumerate(zip(convs, norms, strict=True)):
                 w, b = conv.weight.detach(), conv.bias.detach()
                 if bn is not None:
                     scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
                     w, b = w * scale[:, None, None, None], (b - bn.running_mean) * scale + bn.bias.detach()
+                if i == len(convs) - 1:
+                    k = self.config.readout_sharpness / self.softmax.temperature.detach()
+                    w, b = w * k, b * k
                 layers.append((_layout(w, conv.stride), b, conv.stride, conv.padding))
             self._folded, self._folded_version = layers, version
             self._fold_count = getattr(self, "_fold_count", 0) + 1
