@@ -44,10 +44,11 @@ class DemoConfig:
     encoder_epochs: int = 8
     policy_epochs: int = 300
     #: Sequences per LSTM training step (``PolicyTrainConfig.batch_size``). **(design choice,
-    #: docs/policy.md)** The quick run uses 32 (its whole training split, one step per epoch) with 400
+    #: docs/policy.md)** The quick run uses 32 (its whole training split, one step per epoch) with 600
     #: epochs: a step costs about the same at 8 or 32 sequences on one thread (the per-time-step Python
-    #: loop dominates), so it trains in ~80 s instead of 144 s, and over three seeds its trained success
-    #: (20 episodes each) was 100 / 80 / 60% against 80 / 100 / 20% with 8 and 250 epochs.
+    #: loop dominates). With 400 epochs (v14-v19) its trained success over 20 episodes was a rounding
+    #: lottery (20 / 80 / 20% over seeds 0-2 after a change of ~4e-6 in the features, 60% before); with
+    #: 600 it is 100 / 80 / 100 / 60% over seeds 0-3, in ~60 s of training on one thread (v20).
     policy_batch_size: int = 8
     episodes: int = 100
     #: **(design choice, docs/policy.md)** The share of disturbed demos in the demo's dataset: 0.35 (40
@@ -80,7 +81,7 @@ class DemoConfig:
         if self.workers < 1:
             raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
         if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 400, 5
+            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 600, 5
             self.policy_batch_size = 32
             self.recover_share = CollectConfig.recover_share
             self.rest_steps = 20
