@@ -42,6 +42,8 @@ class SpatialSoftmax(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
         self.register_buffer("pos_x", xs.reshape(-1), persistent=False)
         self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
+        # Both coordinates side by side, for the expectation as one product (``[.., hw] x [hw, 2]``).
+        self.register_buffer("grid", torch.stack([self.pos_x, self.pos_y], dim=-1), persistent=False)
         iy, ix = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
         self.register_buffer("cell_x", ix.reshape(-1), persistent=False)
         self.register_buffer("cell_y", iy.reshape(-1), persistent=False)
@@ -281,11 +283,7 @@ class SpatialAutoencoder(ImageEncoder):
         window = self.config.readout_window
         if window > 0:
             return self.softmax.peak_expectation(dist.view(b, c, height, width), window).flatten(1)
-        grid = self.__dict__.get("_grid")
-        if grid is None or grid.device != dist.device or grid.dtype != dist.dtype:
-            grid = torch.stack([self.softmax.pos_x, self.softmax.pos_y], dim=-1).to(dist.dtype)
-            self.__dict__["_grid"] = grid
-        return torch.matmul(dist, grid).flatten(1)
+        return torch.matmul(dist, self.softmax.grid).flatten(1)
 
     def _kept_head(
         self, last: tuple[torch.Tensor, torch.Tensor, int, int]
