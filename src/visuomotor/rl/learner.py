@@ -8,6 +8,8 @@ adapt the KL step from the predicted versus the actual cost improvement.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +29,25 @@ def one_blas_thread() -> Any:
     iteration takes 630-673 ms on one BLAS thread and 1130 ms on two (``benchmarks/bench_rl.py``
     measures both), and one thread also makes the result independent of the core count."""
     return threadpool_limits(limits=1, user_api="blas")
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """NumPy's and SciPy's BLAS (:func:`one_blas_thread`) and PyTorch's intra-op pool on one thread,
+    restored on exit.
+
+    The vision pipeline trains its encoder in PyTorch, whose float sums follow its thread count: with the
+    pool pinned here, ``visuomotor rl`` and ``demo --pipeline spatial-rl`` give the documented figures
+    (measured with ``OMP_NUM_THREADS=1``) whatever the environment or the core count says."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with one_blas_thread():
+            yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @dataclass

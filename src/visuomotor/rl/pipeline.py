@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from visuomotor.rl.controller import LinearGaussianController
-from visuomotor.rl.learner import one_blas_thread
+from visuomotor.rl.learner import one_thread
 from visuomotor.rl.run import (
     RLConfig,
     load_controllers,
@@ -243,10 +243,10 @@ def run_rl(
     """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4), its stage 1
     for ``oracle_iterations`` (default: ``config.iterations``) and stage 4 for ``config.iterations``.
 
-    NumPy's and SciPy's BLAS run on one thread throughout (:func:`~visuomotor.rl.learner.one_blas_thread`;
-    PyTorch keeps its threads for the encoder): the learner's matrices are small, so a second thread
-    costs more than it gives, and the result then does not depend on the machine's core count."""
-    with one_blas_thread():
+    NumPy's and SciPy's BLAS and PyTorch run on one thread throughout (:func:`~visuomotor.rl.learner.one_thread`):
+    the learner's matrices are small, so a second thread costs more than it gives, and the result, the
+    encoder's training included, then does not depend on the machine's core count or ``OMP_NUM_THREADS``."""
+    with one_thread():
         return _run_rl(
             config,
             encoder_dir,
