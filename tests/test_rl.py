@@ -311,6 +311,15 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
         res["prior_trajectories"] == [3]
         and json.loads((seeded / "results.json").read_text())["trials_per_condition"] == doc["trials_per_condition"]
     )
+    # Stage 4 starting from the KL step multiplier stage 1 ended with (a new learner starts at 1).
+    inherited = stages_1_to_3(tmp_path / "s")
+    args[args.index(str(seeded))] = str(inherited)
+    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_step=inherit", "--quiet"]) == 0
+    stage1 = json.loads((inherited / "oracle" / "results.json").read_text())["history"]
+    first = json.loads((inherited / "vision" / "results.json").read_text())["history"][0][0]
+    assert first["step_mult"] == stage1[0][-1]["step_mult"] != 1.0
+    assert stage1[0][0]["step_mult"] == 1.0  # the same base bound, scaled by the inherited multiplier
+    assert first["kl_bound"] == pytest.approx(first["step_mult"] * stage1[0][0]["kl_bound"])
 
 
 def test_recorded_steps_give_the_live_states(tmp_path):

@@ -339,6 +339,9 @@ def _run_rl(
             prior_data = None
             if config.vision_prior == "images":
                 prior_data = stage2_trajectories(builder, images, min(config.initial_conditions, task.n_conditions))
+            step_mults = None
+            if config.vision_step == "inherit":  # stage 1's multiplier at its last update, per condition
+                step_mults = [h[-1]["step_mult"] for h in oracle_doc["history"]]
             vision_doc, controllers = _stage(
                 config,
                 task,
@@ -348,6 +351,7 @@ def _run_rl(
                 feature_targets=targets,
                 feature_weights=weights,
                 prior_data=prior_data,
+                step_mults=step_mults,
                 progress=progress,
             )
             # Image collection used image_rollouts per condition; the fold's object path one more.

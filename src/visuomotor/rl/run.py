@@ -104,6 +104,11 @@ class RLConfig:
     #: ``"images"``, seeded with the stage-2 image rollouts replayed as vision states
     #: (:func:`pipeline.stage2_trajectories`; no extra trial).
     vision_prior: str = "none"
+    #: Stage 4's KL step multiplier per condition at its first iteration: ``"reset"`` (1, as a new
+    #: learner) or ``"inherit"``, the multiplier stage 1 ended with on that condition (its start is stage
+    #: 1's controller re-expressed, so the step that the predictions on it earned carries over; the
+    #: multiplier still adapts from there within ``[min_step_mult, max_step_mult]``).
+    vision_step: str = "reset"
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
@@ -114,6 +119,7 @@ class RLConfig:
             vision_start=("fold", "map"),
             feature_target=("image", "mapped"),
             vision_prior=("none", "images"),
+            vision_step=("reset", "inherit"),
         )
         if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
@@ -377,12 +383,14 @@ def train_stage(
     feature_targets: list[np.ndarray] | None = None,
     feature_weights: np.ndarray | None = None,
     prior_data: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    step_mults: list[float] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the learner for ``config.iterations`` on every condition, then the test rollouts.
 
     ``prior_data``: per condition, trajectories ``(X [N, T, dx], U [N, T, du])`` that seed its dynamics
-    prior before the first iteration (they count as no trial: they were run and counted elsewhere)."""
+    prior before the first iteration (they count as no trial: they were run and counted elsewhere).
+    ``step_mults``: per condition, the KL step multiplier of the first iteration (default 1)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([config.seed, 1])
@@ -400,6 +408,9 @@ def train_stage(
         )
         for c in conds
     ]
+    if step_mults is not None:
+        for st, mult in zip(states, step_mults, strict=True):
+            st.step_mult = float(np.clip(mult, config.learner.min_step_mult, config.learner.max_step_mult))
     if prior_data is not None:
         seed_rng = np.random.default_rng([config.seed, 6])
         for st, (Xp, Up) in zip(states, prior_data, strict=True):
