@@ -537,3 +537,23 @@ def test_rl_demo_quick_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert all(f"| {name} |" in report for name in VARIANTS)
     assert (out / "vision" / "final.mp4").stat().st_size > 0
+
+
+def test_one_thread_pins_blas_and_torch_and_restores_them():
+    """``learner.one_thread`` (around the whole ``rl`` pipeline) runs BLAS and PyTorch on one thread, so
+    the vision rows do not follow the environment's thread count; both are restored on exit, error or not."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from visuomotor.rl.learner import one_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(RuntimeError, match="inside"), one_thread():
+            assert torch.get_num_threads() == 1
+            assert all(p["num_threads"] == 1 for p in threadpool_info() if p["user_api"] == "blas")
+            raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
