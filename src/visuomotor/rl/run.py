@@ -141,7 +141,9 @@ class RLConfig:
 #: stage keeps the sampled controller of lowest rollout cost (``keep="best"``): its last updates often undo
 #: the pushes (the fitted linear models of the soft contact predict gains the rollouts do not show).
 #: Stage 4 seeds its dynamics prior with the stage-2 image rollouts (``vision_prior="images"``) **(v18)**:
-#: vision 5.68 / 7.11 / 7.10 cm over seeds 0-2 against 6.88 / 8.82 / 8.73 without.
+#: vision 5.68 / 7.11 / 7.10 cm over seeds 0-2 against 6.88 / 8.82 / 8.73 without. Stage 4 starts from
+#: stage 1's KL step multiplier (``vision_step="inherit"``) **(v21)**: over seeds 0-4 it halves the first
+#: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed.
 #: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -160,6 +162,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "costs": {"tip_object": 0.1, "target_ramp": "final"},
         "keep": "best",
         "vision_prior": "images",
+        "vision_step": "inherit",
     },
 }
 
