@@ -311,10 +311,13 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
         res["prior_trajectories"] == [3]
         and json.loads((seeded / "results.json").read_text())["trials_per_condition"] == doc["trials_per_condition"]
     )
-    # Stage 4 starting from the KL step multiplier stage 1 ended with (a new learner starts at 1).
+    # Stage 4 starting from the KL step multiplier stage 1 ended with (a new learner starts at 1), with
+    # its own number of samples per iteration: 2 iterations x 3 samples instead of 2 x 5.
     inherited = stages_1_to_3(tmp_path / "s")
     args[args.index(str(seeded))] = str(inherited)
-    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_step=inherit", "--quiet"]) == 0
+    sets = ["--set", "test_rollouts=2", "--set", "vision_step=inherit", "--set", "vision_samples=3"]
+    assert main([*args, *sets, "--quiet"]) == 0
+    assert json.loads((inherited / "results.json").read_text())["trials_per_condition"] == 10 + 3 + 1 + 6
     stage1 = json.loads((inherited / "oracle" / "results.json").read_text())["history"]
     first = json.loads((inherited / "vision" / "results.json").read_text())["history"][0][0]
     assert first["step_mult"] == stage1[0][-1]["step_mult"] != 1.0
@@ -530,8 +533,8 @@ def test_rl_demo_quick_end_to_end(tmp_path):
     assert set(doc["states"]) == set(VARIANTS)
     for name, r in doc["states"].items():
         assert np.isfinite(r["final_distance_cm"]["mean"]) and r["final_distance_cm"]["std"] >= 0
-        # quick: 3 iterations x 5 rollouts; vision 2 x 5 (stage 1) + 4 image rollouts + 1 fold rollout + 2 x 5
-        assert r["trials_per_condition"] == (25 if name.startswith("vision") else 15)
+        # quick: 3 iterations x 5 rollouts; vision 2 x 5 (stage 1) + 4 image rollouts + 1 fold rollout + 2 x 8
+        assert r["trials_per_condition"] == (31 if name.startswith("vision") else 15)
         assert len(r["cost_per_iteration"]) == (2 if name.startswith("vision") else 3)
         assert len(r["kept_iteration"]) == 2 and all(0 <= i < 3 for i in r["kept_iteration"])
     report = (out / "report.md").read_text()

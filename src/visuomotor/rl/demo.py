@@ -29,7 +29,8 @@ class RLDemoConfig:
 
     def settings(self) -> dict[str, Any]:
         """Iterations per run (oracle and blind), of the vision pipeline's stage 1 and stage 4 (5 rollouts
-        each), image rollouts per condition: the vision pipeline's trials stay within 150 per condition."""
+        each; on Pusher stage 4 takes 8, ``RLConfig.vision_samples``), image rollouts per condition: the
+        vision pipeline's trials stay within 150 per condition (Pusher: 10 x 5 + 10 + 1 + 11 x 8 = 149)."""
         if self.quick:
             return {
                 "iterations": 3,
@@ -43,7 +44,7 @@ class RLDemoConfig:
         return {
             "iterations": 20,
             "vision_stage1": 10,
-            "vision_stage4": 15,
+            "vision_stage4": 11,
             "initial_conditions": 4,
             "test_rollouts": 10,
             "image_rollouts": 10,

@@ -343,7 +343,7 @@ def _run_rl(
             if config.vision_step == "inherit":  # stage 1's multiplier at its last update, per condition
                 step_mults = [h[-1]["step_mult"] for h in oracle_doc["history"]]
             vision_doc, controllers = _stage(
-                config,
+                replace(config, samples=config.vision_samples or config.samples),
                 task,
                 builder,
                 "vision",

@@ -109,6 +109,10 @@ class RLConfig:
     #: 1's controller re-expressed, so the step that the predictions on it earned carries over; the
     #: multiplier still adapts from there within ``[min_step_mult, max_step_mult]``).
     vision_step: str = "reset"
+    #: Rollouts per condition and iteration of the vision pipeline's stage 4 (0: ``samples``, as stage 1).
+    #: More samples per update steady the step adaptation and the kept controller's choice, both measured
+    #: on the samples' mean cost under the 2 cm perturbation.
+    vision_samples: int = 0
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
@@ -125,6 +129,8 @@ class RLConfig:
             raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
             raise ValueError(f"RLConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
+        if self.vision_samples == 1 or self.vision_samples < 0:
+            raise ValueError(f"RLConfig.vision_samples must be 0 (as samples) or >= 2, got {self.vision_samples}")
         if isinstance(self.learner, dict):
             self.learner = LearnerConfig(**self.learner)
         if isinstance(self.costs, dict):
@@ -143,7 +149,8 @@ class RLConfig:
 #: Stage 4 seeds its dynamics prior with the stage-2 image rollouts (``vision_prior="images"``) **(v18)**:
 #: vision 5.68 / 7.11 / 7.10 cm over seeds 0-2 against 6.88 / 8.82 / 8.73 without. Stage 4 starts from
 #: stage 1's KL step multiplier (``vision_step="inherit"``) **(v21)**: over seeds 0-4 it halves the first
-#: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed.
+#: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed; and it takes 8
+#: rollouts per iteration for 11 iterations instead of 5 for 15 (149 trials per condition in all) **(v21)**.
 #: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -163,6 +170,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "keep": "best",
         "vision_prior": "images",
         "vision_step": "inherit",
+        "vision_samples": 8,
     },
 }
 
