@@ -457,7 +457,13 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--encoder", default=None, help="encoder folder for --state vision (else the pipeline trains one)")
     rl.add_argument("--out", required=True, help="run folder")
     rl.add_argument("--iterations", type=int, default=10)
-    rl.add_argument("--samples", type=int, default=5, help="rollouts per condition and iteration")
+    rl.add_argument(
+        "--samples",
+        type=int,
+        default=5,
+        help="rollouts per condition and iteration (Pusher's vision stage 4 takes --set vision_samples, default 8; "
+        "vision_samples=0 follows --samples)",
+    )
     rl.add_argument("--initial-conditions", type=int, default=4)
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--json", default=None, help="write final distance, trials and cost curve here")
