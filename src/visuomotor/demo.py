@@ -27,6 +27,7 @@ from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
 from visuomotor.evaluation.trajectory import trajectory_rmse
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
+from visuomotor.training.loop import one_torch_thread
 
 
 @dataclass
@@ -198,11 +199,8 @@ def evaluate_conditions(config: DemoConfig, pol_dir: str, progress: bool = True)
     with its own renderer and one PyTorch thread, so the outcome does not depend on the number of
     workers); ``run --json`` documents by condition, in ``CONDITIONS`` order."""
     if config.workers <= 1:
-        threads = torch.get_num_threads()
-        try:
+        with one_torch_thread():
             return {c: _evaluate_condition(config, pol_dir, c, progress) for c in CONDITIONS}
-        finally:
-            torch.set_num_threads(threads)
     with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in CONDITIONS}
         docs = {}

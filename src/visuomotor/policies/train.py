@@ -26,7 +26,7 @@ from visuomotor.encoders.train import distract_episode, split_demos
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
 from visuomotor.training.checkpoint import save_checkpoint
-from visuomotor.training.loop import TrainConfig, fit
+from visuomotor.training.loop import TrainConfig, fit, one_torch_thread
 
 ENCODER_FILES = ("config.json", "model.safetensors", "keypoints.json")
 
@@ -519,14 +519,10 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     train = build_sequences([demos[i] for i in train_ids], *seq_args)
     val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         result = _fit_policy(model, mcfg, config, train, val, out, resume, progress)
         seconds = time.perf_counter() - t0
         decoding = calibrate_decoding(model, train)
-    finally:
-        torch.set_num_threads(threads)
     enc_dir = out / "encoder"
     enc_dir.mkdir(parents=True, exist_ok=True)
     for name in ENCODER_FILES:

@@ -39,15 +39,10 @@ def one_thread() -> Iterator[None]:
     The vision pipeline trains its encoder in PyTorch, whose float sums follow its thread count: with the
     pool pinned here, ``visuomotor rl`` and ``demo --pipeline spatial-rl`` give the documented figures
     (measured with ``OMP_NUM_THREADS=1``) whatever the environment or the core count says."""
-    import torch
+    from visuomotor.training.loop import one_torch_thread
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with one_blas_thread():
-            yield
-    finally:
-        torch.set_num_threads(before)
+    with one_torch_thread(), one_blas_thread():
+        yield
 
 
 @dataclass

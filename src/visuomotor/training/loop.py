@@ -9,10 +9,11 @@ one. A non-finite loss stops training before the step, so no checkpoint is ever 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,20 @@ from visuomotor.training.checkpoint import (
     optimizer_to_tensors,
     save_tensors,
 )
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """PyTorch's intra-op pool on one thread, its previous size restored on exit (error or not).
+
+    Float sums follow the thread count, so work that must give the same bits on any machine (policy
+    training, the demo's evaluation, the RL pipeline's encoder) runs inside this."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @dataclass
