@@ -533,6 +533,11 @@ def test_rl_demo_quick_end_to_end(tmp_path):
     assert set(doc["states"]) == set(VARIANTS)
     for name, r in doc["states"].items():
         assert np.isfinite(r["final_distance_cm"]["mean"]) and r["final_distance_cm"]["std"] >= 0
+        assert np.isfinite(r["unseen_distance_cm"]["mean"])
+        if name == "oracle_gps":  # the oracle run's 3 x 5 rollouts, then 2 GPS iterations x 5
+            assert r["trials_per_condition"] == 25 and len(r["cost_per_iteration"]) == 2
+            assert r["kept_iteration"] == 1  # iteration 0 samples the controllers: the policy sampled at 1
+            continue
         # quick: 3 iterations x 5 rollouts; vision 2 x 5 (stage 1) + 4 image rollouts + 1 fold rollout + 2 x 8
         assert r["trials_per_condition"] == (31 if name.startswith("vision") else 15)
         assert len(r["cost_per_iteration"]) == (2 if name.startswith("vision") else 3)
@@ -540,6 +545,9 @@ def test_rl_demo_quick_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert all(f"| {name} |" in report for name in VARIANTS)
     assert (out / "vision" / "final.mp4").stat().st_size > 0
+    # oracle_gps started from the oracle run's controllers: the same learner stage, not a new one.
+    oracle = json.loads((out / "oracle" / "results.json").read_text())
+    assert json.loads((out / "oracle_gps" / "controllers" / "results.json").read_text()) == oracle
 
 
 def test_one_thread_pins_blas_and_torch_and_restores_them():

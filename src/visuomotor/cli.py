@@ -205,6 +205,7 @@ def cmd_rl(args: argparse.Namespace) -> int:
         samples=args.samples,
         initial_conditions=args.initial_conditions,
         seed=args.seed,
+        gps=args.gps or None,
     )
     config = apply_overrides(config, args.set or [])
     doc = run_rl(
@@ -221,6 +222,10 @@ def cmd_rl(args: argparse.Namespace) -> int:
         f"{config.test_rollouts} test rollouts x {config.initial_conditions} conditions, "
         f"{doc['trials_per_condition']} trials per condition -> {args.out}"
     )
+    if doc.get("unseen", {}).get("positions"):
+        u = doc["unseen"]
+        who = "the policy" if doc.get("gps") else "the nearest condition's controller"
+        print(f"  held-out object positions ({who}): {u['mean_cm']:.2f} +- {u['std_cm']:.2f} cm")
     if args.json:
         atomic_write_json(args.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
     return 0
@@ -478,6 +483,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="change a setting of the run: an RLConfig field (init_variance=0.3), learner.FIELD or costs.FIELD; "
         "repeatable",
+    )
+    rl.add_argument(
+        "--gps",
+        action="store_true",
+        help="guided policy search after the controllers (vision: as stage 5): one neural-network policy over "
+        "the conditions for --set gps_iterations (default 10), tested on the conditions and on held-out "
+        "object positions (docs/gps.md)",
     )
     rl.add_argument("--quiet", action="store_true", help="no progress bar")
     rl.set_defaults(func=cmd_rl)

@@ -2,8 +2,10 @@
 
 ``OUT/oracle``, ``OUT/blind`` and ``OUT/vision`` (the full pipeline: oracle stage -> images -> spatial
 encoder -> vision stage); ``OUT/vision_no_smoothness`` and ``OUT/vision_cae`` reuse the vision run's
-stage-1 controllers and images (the same trials) and train their own encoder. ``OUT/results.json`` =
-``{"states": {name: {"final_distance_cm", "trials_per_condition", "cost_per_iteration"}}}``.
+stage-1 controllers and images (the same trials) and train their own encoder; ``OUT/oracle_gps`` runs
+guided policy search from the oracle run's controllers (their trials counted too). ``OUT/results.json``
+= ``{"states": {name: {"final_distance_cm", "trials_per_condition", "cost_per_iteration", ...}}}``, each
+entry with its held-out positions' distance (``unseen_distance_cm``).
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from visuomotor.rl.pipeline import JSON_KEYS, run_rl
 from visuomotor.rl.run import config_for_env
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 
-VARIANTS = ("oracle", "vision", "vision_no_smoothness", "vision_cae", "blind")
+#: The issue's five state kinds, then guided policy search from the oracle controllers.
+VARIANTS = ("oracle", "vision", "vision_no_smoothness", "vision_cae", "blind", "oracle_gps")
 
 
 @dataclass
@@ -40,6 +43,7 @@ class RLDemoConfig:
                 "test_rollouts": 3,
                 "image_rollouts": 4,
                 "epochs": 2,
+                "gps_iterations": 2,
             }
         return {
             "iterations": 20,
@@ -49,6 +53,7 @@ class RLDemoConfig:
             "test_rollouts": 10,
             "image_rollouts": 10,
             "epochs": 10,
+            "gps_iterations": 10,
         }
 
 
@@ -58,8 +63,10 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
     s = config.settings()
     results: dict[str, Any] = {}
     for name in VARIANTS:
-        state = "vision" if name.startswith("vision") else name
+        state = "vision" if name.startswith("vision") else name.removesuffix("_gps")
         folder = out / name
+        if name == "oracle_gps" and not (folder / "controllers").exists():  # the oracle run's controllers
+            shutil.copytree(out / "oracle", folder / "controllers")
         if name in ("vision_no_smoothness", "vision_cae"):  # same stage-1 controllers and images
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "oracle").exists():
@@ -74,6 +81,8 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             initial_conditions=s["initial_conditions"],
             test_rollouts=s["test_rollouts"],
             seed=config.seed,
+            gps=name.endswith("_gps") or None,
+            gps_iterations=s["gps_iterations"],
         )
         doc = run_rl(
             rl_config,
@@ -85,7 +94,11 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             progress=progress,
             oracle_iterations=s["vision_stage1"],
         )
-        results[name] = {**{k: doc[k] for k in JSON_KEYS}, "kept_iteration": doc["kept_iteration"]}
+        results[name] = {
+            **{k: doc[k] for k in JSON_KEYS},
+            "kept_iteration": doc["kept_iteration"],
+            "unseen_distance_cm": {"mean": doc["unseen"]["mean_cm"], "std": doc["unseen"]["std_cm"]},
+        }
     atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})
     atomic_write_text(out / "report.md", report(results, config))
     return results
@@ -93,13 +106,18 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
 
 def table(results: dict[str, Any]) -> str:
     lines = [
-        "| state | final distance (cm), mean +- std | trials per condition | kept iteration per condition |",
-        "| --- | --- | --- | --- |",
+        "| state | final distance (cm), mean +- std | trials per condition | kept iteration per condition "
+        "| held-out positions (cm) |",
+        "| --- | --- | --- | --- | --- |",
     ]
     for name, r in results.items():
-        d = r["final_distance_cm"]
-        kept = ", ".join(str(i) for i in r["kept_iteration"])
-        lines.append(f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} | {kept} |")
+        d, u = r["final_distance_cm"], r["unseen_distance_cm"]
+        kept = r["kept_iteration"]
+        kept = ", ".join(str(i) for i in kept) if isinstance(kept, list) else f"{kept} (one policy)"
+        lines.append(
+            f"| {name} | {d['mean']:.2f} +- {d['std']:.2f} | {r['trials_per_condition']} | {kept} "
+            f"| {u['mean']:.2f} +- {u['std']:.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -108,7 +126,9 @@ def report(results: dict[str, Any], config: RLDemoConfig) -> str:
         f"# Spatial-autoencoder RL on {config.env}{' (quick)' if config.quick else ''}\n\n"
         f"Final object-to-goal distance over the test rollouts (object perturbed within 2 cm of each initial\n"
         f"condition), and every rollout of every stage counted per condition. The kept iteration is the\n"
-        f"sampled controller each condition returns (0: the stage's start; vision: of stage 4).\n\n{table(results)}\n\n"
+        f"sampled controller each condition returns (0: the stage's start; vision: of stage 4; oracle_gps: the\n"
+        f"one policy's). Held-out positions: the object starts between two conditions, where no training\n"
+        f"rollout put it, run by the nearest condition's controller (oracle_gps: the policy).\n\n{table(results)}\n\n"
         "Cost curves: `*/curves.png` (vision: `vision/vision/curves.png`); video of the final vision "
         "controllers with the feature points: `vision/final.mp4`.\n"
     )

@@ -135,33 +135,43 @@ def tuples(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2)
 
 
-def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = None, reg: float = 1e-6) -> LinearDynamics:
-    """Per-time-step linear-Gaussian dynamics from samples ``X [N, T, dx]``, ``U [N, T, du]``.
-
-    With ``prior`` the NIW posterior covariance (module docstring) replaces the empirical one; ``reg`` is
-    added to the ``[x, u]`` block before conditioning. Vectorised over time.
-    """
-    n, _, dx = X.shape
-    du = U.shape[2]
-    nxu = dx + du
-    Z = tuples(X, U)
-    mu = Z.mean(0)  # [T-1, D]
+def niw_regression(
+    Z: np.ndarray, n_in: int, prior: tuple[np.ndarray, np.ndarray, float, float] | None = None, reg: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-time-step linear-Gaussian regression of the last columns of ``Z [N, T, D]`` on its first
+    ``n_in``: ``z_out ~ N(F_t z_in + f_t, cov_t)`` from the samples' mean and covariance at each step,
+    with ``prior = (mu0 [T, D], Phi [T, D, D], m, n0)`` the NIW posterior (module docstring) in place of
+    the empirical covariance. ``reg`` is added to the input block before conditioning. Vectorised over
+    time; returns ``F [T, D - n_in, n_in]``, ``f [T, D - n_in]``, ``cov [T, D - n_in, D - n_in]``."""
+    n = Z.shape[0]
+    mu = Z.mean(0)  # [T, D]
     diff = Z - mu[None]
     emp = np.einsum("nti,ntj->tij", diff, diff, optimize=True) / n
     if prior is not None:
-        mu0, phi, m, n0 = prior.evaluate_steps(Z)
+        mu0, phi, m, n0 = prior
         d0 = mu - mu0
         sig = (phi + n * emp + (n * m) / (n + m) * np.einsum("ti,tj->tij", d0, d0)) / (n + n0)
     else:
         sig = emp
     sig = 0.5 * (sig + np.swapaxes(sig, 1, 2))
-    sig[:, :nxu, :nxu] += reg * np.eye(nxu)
-    s_in = sig[:, :nxu, :nxu]
-    s_cross = sig[:, :nxu, nxu:]
-    F = np.swapaxes(np.linalg.solve(s_in, s_cross), 1, 2)  # [T-1, dx, nxu]
-    f = mu[:, nxu:] - np.einsum("tij,tj->ti", F, mu[:, :nxu])
-    cov = sig[:, nxu:, nxu:] - F @ s_in @ np.swapaxes(F, 1, 2)
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    sig[:, :n_in, :n_in] += reg * np.eye(n_in)
+    s_in = sig[:, :n_in, :n_in]
+    s_cross = sig[:, :n_in, n_in:]
+    F = np.swapaxes(np.linalg.solve(s_in, s_cross), 1, 2)
+    f = mu[:, n_in:] - np.einsum("tij,tj->ti", F, mu[:, :n_in])
+    cov = sig[:, n_in:, n_in:] - F @ s_in @ np.swapaxes(F, 1, 2)
+    return F, f, 0.5 * (cov + np.swapaxes(cov, 1, 2))
+
+
+def fit_dynamics(X: np.ndarray, U: np.ndarray, prior: DynamicsPrior | None = None, reg: float = 1e-6) -> LinearDynamics:
+    """Per-time-step linear-Gaussian dynamics from samples ``X [N, T, dx]``, ``U [N, T, du]``.
+
+    With ``prior`` the NIW posterior covariance (module docstring) replaces the empirical one; ``reg`` is
+    added to the ``[x, u]`` block before conditioning (:func:`niw_regression`). Vectorised over time.
+    """
+    n, _, dx = X.shape
+    Z = tuples(X, U)
+    F, f, cov = niw_regression(Z, dx + U.shape[2], None if prior is None else prior.evaluate_steps(Z), reg)
     x0 = X[:, 0]
     x0_mu = x0.mean(0)
     x0_cov = np.cov(x0, rowvar=False, bias=True).reshape(dx, dx) + 1e-6 * np.eye(dx) if n > 1 else 1e-6 * np.eye(dx)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from visuomotor.rl.controller import LinearGaussianController
+from visuomotor.rl.gps import load_policy, train_gps_stage
 from visuomotor.rl.learner import one_thread
 from visuomotor.rl.run import (
     RLConfig,
@@ -55,6 +56,35 @@ def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **
         return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers.safetensors")
     doc = train_stage(replace(config, out=str(out), state=builder.kind), task, builder, **kw)
     return doc, load_controllers(out / "controllers.safetensors")
+
+
+def gps_stage(
+    config: RLConfig,
+    task: GymTask,
+    builder: StateBuilder,
+    before: dict[str, Any],
+    controllers: list[LinearGaussianController],
+    **kw: Any,
+) -> tuple[dict[str, Any], list[Any]]:
+    """The optional last stage (METHODS B2 step 5): guided policy search in ``OUT/gps/`` for
+    ``config.gps_iterations``, started from the previous stage's controllers (``before`` its results).
+    Returns the run's results — the policy's, with trials per condition
+    counting both stages and ``stages`` holding each stage's figures — and the policy once per condition.
+    ``config.gps_step`` says whether the stage starts from a KL step multiplier of 1 or the previous
+    stage's last."""
+    out = Path(config.out) / "gps"
+    if not ((out / "results.json").is_file() and (out / "policy.safetensors").is_file()):
+        stage = replace(config, out=str(out), state=builder.kind, iterations=config.gps_iterations)
+        mults = [h[-1]["step_mult"] for h in before["history"]] if config.gps_step == "inherit" else None
+        train_gps_stage(stage, task, builder, controllers=controllers, step_mults=mults, **kw)
+    gps_doc = json.loads((out / "results.json").read_text())
+    doc = dict(gps_doc)
+    doc["trials_per_condition"] = before["trials_per_condition"] + gps_doc["trials_per_condition"]
+    keys = (*JSON_KEYS, "unseen")
+    stages = before["stages"] if "stages" in before else {"controllers": {k: before[k] for k in keys if k in before}}
+    doc["stages"] = {**stages, "gps": {k: gps_doc[k] for k in keys}}
+    policy = load_policy(out)
+    return doc, [policy] * len(gps_doc["per_condition_cm"])
 
 
 def collect_images(
@@ -242,6 +272,8 @@ def run_rl(
 ) -> dict[str, Any]:
     """``visuomotor rl``: one state kind; ``vision`` runs the whole pipeline (stages 1-4), its stage 1
     for ``oracle_iterations`` (default: ``config.iterations``) and stage 4 for ``config.iterations``.
+    With ``config.gps`` a last stage (:func:`gps_stage`) trains one policy from the controllers: oracle
+    and blind then write the learner's stage to ``OUT/controllers/`` and the policy's to ``OUT/gps/``.
 
     NumPy's and SciPy's BLAS and PyTorch run on one thread throughout (:func:`~visuomotor.rl.learner.one_thread`):
     the learner's matrices are small, so a second thread costs more than it gives, and the result, the
@@ -277,8 +309,12 @@ def _run_rl(
     try:
         if config.state != "vision":
             builder = StateBuilder(task, config.state)
-            doc = train_stage(config, task, builder, progress=progress)
-            controllers = load_controllers(out / "controllers.safetensors")
+            if config.gps:  # the learner in OUT/controllers/, then guided policy search from it
+                doc, controllers = _stage(config, task, builder, "controllers", progress=progress)
+                doc, controllers = gps_stage(config, task, builder, doc, controllers, progress=progress)
+            else:
+                doc = train_stage(config, task, builder, progress=progress)
+                controllers = load_controllers(out / "controllers.safetensors")
         else:
             oracle_builder = StateBuilder(task, "oracle")
             stage1 = replace(config, iterations=oracle_iterations or config.iterations)
@@ -366,9 +402,20 @@ def _run_rl(
                 "oracle": {k: oracle_doc[k] for k in JSON_KEYS},
                 "image_rollouts_per_condition": image_rollouts,
                 "encoder": str(enc_dir),
-                "vision": {k: vision_doc[k] for k in JSON_KEYS},
+                "vision": {k: vision_doc[k] for k in (*JSON_KEYS, "unseen") if k in vision_doc},
             }
             doc["feature_targets"] = [t.tolist() for t in targets]
+            if config.gps:  # stage 5, from stage 4's controllers
+                doc, controllers = gps_stage(
+                    config,
+                    task,
+                    builder,
+                    doc,
+                    controllers,
+                    feature_targets=targets,
+                    feature_weights=weights,
+                    progress=progress,
+                )
             atomic_write_json(out / "results.json", doc)
         atomic_write_json(
             out / "run_config.json",

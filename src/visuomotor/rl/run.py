@@ -20,7 +20,8 @@ from tqdm import tqdm
 
 from visuomotor.rl.controller import LinearGaussianController
 from visuomotor.rl.costs import RAMPS, ActionCost, DistanceCost, SumCost
-from visuomotor.rl.learner import LearnerConfig, new_condition_state, update_condition
+from visuomotor.rl.gps import PolicyConfig
+from visuomotor.rl.learner import ConditionState, LearnerConfig, new_condition_state, update_condition
 from visuomotor.rl.state import StateBuilder
 from visuomotor.rl.tasks import STATES, GymTask, Rollout
 from visuomotor.training.checkpoint import atomic_write_json
@@ -85,6 +86,15 @@ class RLConfig:
     kd: float = 0.5
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     costs: CostWeights = field(default_factory=CostWeights)
+    #: Guided policy search (``rl --gps``, :mod:`visuomotor.rl.gps`; METHODS B2 step 5): after the
+    #: learner's controllers (for ``vision``, stage 4's) a last stage of ``gps_iterations`` trains one
+    #: neural-network policy over the conditions from them.
+    gps: bool = False
+    gps_iterations: int = 10
+    #: The GPS stage's first KL step multiplier per condition: ``"reset"`` (1: its bound is to the
+    #: linearised policy, another reference than the learner's) or ``"inherit"`` (the learner's last).
+    gps_step: str = "reset"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
     #: Which controller a stage returns per condition: ``"last"`` (the final update, never sampled) or
     #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
     #: cost; the learner's own measurement, like a best checkpoint by validation loss).
@@ -124,9 +134,10 @@ class RLConfig:
             feature_target=("image", "mapped"),
             vision_prior=("none", "images"),
             vision_step=("reset", "inherit"),
+            gps_step=("reset", "inherit"),
         )
-        if self.iterations < 1 or self.initial_conditions < 1 or self.test_rollouts < 1:
-            raise ValueError("RLConfig: iterations, initial_conditions and test_rollouts must be >= 1")
+        if min(self.iterations, self.initial_conditions, self.test_rollouts, self.gps_iterations) < 1:
+            raise ValueError("RLConfig: iterations, gps_iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
             raise ValueError(f"RLConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
         if self.vision_samples == 1 or self.vision_samples < 0:
@@ -135,6 +146,8 @@ class RLConfig:
             self.learner = LearnerConfig(**self.learner)
         if isinstance(self.costs, dict):
             self.costs = CostWeights(**self.costs)
+        if isinstance(self.policy, dict):
+            self.policy = PolicyConfig(**self.policy)
         LearnerConfig(**asdict(self.learner))
 
 
@@ -171,6 +184,11 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "vision_prior": "images",
         "vision_step": "inherit",
         "vision_samples": 8,
+        # GPS (docs/gps.md): a 64-unit policy imitated the initial controllers to 10.5-12.7 cm against
+        # their 6.6, a 128-unit one to 6.7; starting from the learner's KL step gave 5.12 / 7.20 / 7.29 cm
+        # over seeds 0-2 against 6.39 / 7.36 / 8.60 from a fresh one (Reacher: the fresh step is better).
+        "policy": {"hidden": 128},
+        "gps_step": "inherit",
     },
 }
 
@@ -181,22 +199,28 @@ def config_for_env(env: str, **overrides: Any) -> RLConfig:
     return RLConfig(env=env, **kw)
 
 
+#: The nested settings of :class:`RLConfig` that ``--set GROUP.FIELD=VALUE`` reaches.
+GROUPS = ("learner", "costs", "policy")
+
+
 def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
     """``config`` with ``FIELD=VALUE`` settings applied (``rl --set``): a field of :class:`RLConfig`
-    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``) or of its
-    :class:`CostWeights` (``costs.tip_object``); each value is converted to the field's type and the
-    result is validated as a new config would be."""
+    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``), of its
+    :class:`CostWeights` (``costs.tip_object``) or of its GPS :class:`PolicyConfig` (``policy.hidden``);
+    each value is converted to the field's type and the result is validated as a new config would be."""
     top = asdict(config)
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep:
             raise ValueError(f"--set takes FIELD=VALUE, got {pair!r}")
         group, _, name = key.rpartition(".")
-        if group not in ("", "learner", "costs"):
-            raise ValueError(f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD or costs.FIELD")
+        if group not in ("", *GROUPS):
+            raise ValueError(
+                f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD, costs.FIELD or policy.FIELD"
+            )
         target = top if not group else top[group]
-        if name not in target or (not group and name in ("learner", "costs")):
-            known = sorted(k for k in target if k not in ("learner", "costs"))
+        if name not in target or (not group and name in GROUPS):
+            known = sorted(k for k in target if k not in GROUPS)
             raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
         current = target[name]
         try:
@@ -241,9 +265,13 @@ def rollout(
     perturbation: float,
     noise: bool = True,
     images: bool = False,
+    shift: np.ndarray | None = None,
 ) -> Rollout:
-    """Run one rollout of ``controller``; the object (target) perturbed within ``perturbation``."""
+    """Run one rollout of ``controller``; the object (target) perturbed within ``perturbation`` around
+    ``conditions[condition] + shift`` (``shift`` places it at a position no condition has)."""
     offset = disc_offset(rng, perturbation)
+    if shift is not None:
+        offset = offset + np.asarray(shift, dtype=np.float64)
     task.reset(condition, offset, seed=int(rng.integers(2**31)))
     builder.reset()
     T = controller.T
@@ -405,27 +433,9 @@ def train_stage(
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([config.seed, 1])
-    conds = list(range(min(config.initial_conditions, task.n_conditions)))
-    T = task.spec.horizon
-    states = [
-        new_condition_state(
-            controllers[c] if controllers else initial_controller(task, builder, c, config), config.learner
-        )
-        for c in conds
-    ]
-    costs = [
-        make_cost(
-            task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c], feature_weights
-        )
-        for c in conds
-    ]
-    if step_mults is not None:
-        for st, mult in zip(states, step_mults, strict=True):
-            st.step_mult = float(np.clip(mult, config.learner.min_step_mult, config.learner.max_step_mult))
-    if prior_data is not None:
-        seed_rng = np.random.default_rng([config.seed, 6])
-        for st, (Xp, Up) in zip(states, prior_data, strict=True):
-            st.prior.update(Xp, Up, seed_rng)
+    conds, states, costs = stage_setup(
+        config, task, builder, controllers, feature_targets, feature_weights, prior_data, step_mults
+    )
     trials = dict.fromkeys(conds, 0)
     cost_curve: list[float] = []
     distance_curve: list[float] = []
@@ -458,28 +468,101 @@ def train_stage(
         kept = [(config.iterations, s.controller) for s in states]
     final = [ctrl for _, ctrl in kept]
     test = evaluate(config, task, builder, final)
+    unseen = evaluate_unseen(config, task, builder, final)
     save_controllers(out / "controllers.safetensors", final)
-    doc = {
+    doc = stage_document(
+        config,
+        builder,
+        test,
+        unseen,
+        trials,
+        cost_curve,
+        distance_curve,
+        train_seconds,
+        [it for it, _ in kept],
+        prior_data,
+        states,
+    )
+    write_stage(out, "rl_stage", config, builder, doc)
+    return doc
+
+
+def stage_setup(
+    config: RLConfig,
+    task: GymTask,
+    builder: StateBuilder,
+    controllers: list[LinearGaussianController] | None,
+    feature_targets: list[np.ndarray] | None,
+    feature_weights: np.ndarray | None,
+    prior_data: list[tuple[np.ndarray, np.ndarray]] | None,
+    step_mults: list[float] | None,
+) -> tuple[list[int], list[ConditionState], list[SumCost]]:
+    """A stage's conditions, the learner's state for each (its start controller — ``controllers`` or
+    :func:`initial_controller` —, its first step multiplier and its prior seeded with ``prior_data``) and
+    each condition's cost (:func:`train_stage`'s arguments)."""
+    conds = list(range(min(config.initial_conditions, task.n_conditions)))
+    T = task.spec.horizon
+    states = [
+        new_condition_state(
+            controllers[c] if controllers else initial_controller(task, builder, c, config), config.learner
+        )
+        for c in conds
+    ]
+    costs = [
+        make_cost(
+            task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c], feature_weights
+        )
+        for c in conds
+    ]
+    if step_mults is not None:
+        for st, mult in zip(states, step_mults, strict=True):
+            st.step_mult = float(np.clip(mult, config.learner.min_step_mult, config.learner.max_step_mult))
+    if prior_data is not None:
+        seed_rng = np.random.default_rng([config.seed, 6])
+        for st, (Xp, Up) in zip(states, prior_data, strict=True):
+            st.prior.update(Xp, Up, seed_rng)
+    return conds, states, costs
+
+
+def stage_document(
+    config: RLConfig,
+    builder: StateBuilder,
+    test: dict[str, Any],
+    unseen: dict[str, Any],
+    trials: dict[int, int],
+    cost_curve: list[float],
+    distance_curve: list[float],
+    seconds: float,
+    kept_iteration: Any,
+    prior_data: list[tuple[np.ndarray, np.ndarray]] | None,
+    states: list[ConditionState],
+) -> dict[str, Any]:
+    """A stage's ``results.json``: the ``--json`` keys, then the test details and the learner's history."""
+    return {
         "final_distance_cm": {"mean": test["mean_cm"], "std": test["std_cm"]},
         "trials_per_condition": int(max(trials.values())),
         "cost_per_iteration": cost_curve,
         "train_distance_cm_per_iteration": [100 * d for d in distance_curve],
         "per_condition_cm": test["per_condition_cm"],
+        "unseen": unseen,
         "test_rollouts_per_condition": config.test_rollouts,
         "env": config.env,
         "state": config.state,
         "state_dim": builder.dim,
         "samples": config.samples,
-        "seconds": train_seconds,
+        "seconds": seconds,
         "kept": config.keep,
-        "kept_iteration": [it for it, _ in kept],
-        "prior_trajectories": [len(X) for X, _ in prior_data] if prior_data else [0] * len(conds),
+        "kept_iteration": kept_iteration,
+        "prior_trajectories": [len(X) for X, _ in prior_data] if prior_data else [0] * len(states),
         "history": [s.history for s in states],
     }
-    atomic_write_json(out / "config.json", {"kind": "rl_stage", "config": asdict(config), "layout": _layout(builder)})
+
+
+def write_stage(out: Path, kind: str, config: RLConfig, builder: StateBuilder, doc: dict[str, Any]) -> None:
+    """A stage folder's ``config.json`` (the full config and the state layout), ``results.json`` and plots."""
+    atomic_write_json(out / "config.json", {"kind": kind, "config": asdict(config), "layout": _layout(builder)})
     atomic_write_json(out / "results.json", doc)
     _plots(out, doc)
-    return doc
 
 
 def evaluate(
@@ -496,6 +579,33 @@ def evaluate(
         per.append([100 * v for v in d])
     flat = np.array(per).reshape(-1)
     return {"mean_cm": float(flat.mean()), "std_cm": float(flat.std()), "per_condition_cm": per}
+
+
+def evaluate_unseen(config: RLConfig, task: GymTask, builder: StateBuilder, controllers: list[Any]) -> dict[str, Any]:
+    """Final distances at the task's held-out object positions (:attr:`TaskSpec.unseen`, none of them an
+    initial condition): ``test_rollouts`` noise-free rollouts each, perturbed within ``perturbation`` like
+    every other rollout, run by the controller of the nearest condition (one shared policy: the same for
+    all). Returns the mean, std, per-position distances (cm) and which condition's controller ran."""
+    rng = np.random.default_rng([config.seed, 7])
+    conds = np.asarray(task.spec.conditions[: len(controllers)], dtype=np.float64)
+    per, nearest = [], []
+    for pos in task.spec.unseen:
+        c = int(np.argmin(np.linalg.norm(conds - np.asarray(pos), axis=1)))
+        shift = np.asarray(pos) - conds[c]
+        d = [
+            rollout(task, builder, controllers[c], c, rng, config.perturbation, noise=False, shift=shift).final_distance
+            for _ in range(config.test_rollouts)
+        ]
+        per.append([100 * v for v in d])
+        nearest.append(c)
+    flat = np.array(per).reshape(-1)
+    return {
+        "mean_cm": float(flat.mean()) if flat.size else float("nan"),
+        "std_cm": float(flat.std()) if flat.size else float("nan"),
+        "per_position_cm": per,
+        "positions": [list(p) for p in task.spec.unseen],
+        "controller_of_condition": nearest,
+    }
 
 
 def _layout(builder: StateBuilder) -> dict[str, list[int]]:
@@ -527,6 +637,7 @@ __all__ = [
     "RLConfig",
     "apply_overrides",
     "evaluate",
+    "evaluate_unseen",
     "json",
     "load_controllers",
     "rollout",

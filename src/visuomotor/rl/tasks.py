@@ -53,6 +53,9 @@ class TaskSpec:
     conditions: tuple[tuple[float, float], ...]
     tip_dims: int
     horizon: int
+    #: Held-out object (target) positions for testing generalisation: the midpoints of neighbouring
+    #: conditions, never an initial condition of training (``run.evaluate_unseen``).
+    unseen: tuple[tuple[float, float], ...] = ()
 
 
 SPECS: dict[str, TaskSpec] = {
@@ -68,10 +71,19 @@ SPECS: dict[str, TaskSpec] = {
         ((0.50, -0.20), (0.40, -0.20), (0.55, -0.15), (0.35, -0.15)),
         3,
         100,
+        ((0.45, -0.20), (0.525, -0.175), (0.375, -0.175)),
     ),
     # Target positions (world x, y) within the 2-link arm's reach.
     "Reacher-v5": TaskSpec(
-        "Reacher-v5", 2, "fingertip", "target", None, ((0.12, 0.10), (-0.10, 0.12), (0.05, -0.15), (0.15, -0.05)), 2, 50
+        "Reacher-v5",
+        2,
+        "fingertip",
+        "target",
+        None,
+        ((0.12, 0.10), (-0.10, 0.12), (0.05, -0.15), (0.15, -0.05)),
+        2,
+        50,
+        ((0.01, 0.11), (0.10, -0.10), (0.135, 0.025)),
     ),
 }
 
