@@ -153,6 +153,7 @@ def test_gps_stage_writes_a_policy_counts_trials_and_is_reproducible(tmp_path):
         assert cfg["kind"] == "gps_stage" and cfg["config"]["policy"]["steps"] == 50
         assert cfg["config"]["iterations"] == 3
     doc = docs[0]
+    assert json.loads((tmp_path / "a" / "results.json").read_text()) == doc  # the run's own results
     assert doc["gps"] is True and doc["trials_per_condition"] == 10 + 15  # both stages count
     assert set(doc) >= {"final_distance_cm", "trials_per_condition", "cost_per_iteration", "unseen"}
     assert set(doc["stages"]) == {"controllers", "gps"}

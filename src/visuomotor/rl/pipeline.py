@@ -312,6 +312,7 @@ def _run_rl(
             if config.gps:  # the learner in OUT/controllers/, then guided policy search from it
                 doc, controllers = _stage(config, task, builder, "controllers", progress=progress)
                 doc, controllers = gps_stage(config, task, builder, doc, controllers, progress=progress)
+                atomic_write_json(out / "results.json", doc)
             else:
                 doc = train_stage(config, task, builder, progress=progress)
                 controllers = load_controllers(out / "controllers.safetensors")
