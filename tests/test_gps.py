@@ -167,3 +167,21 @@ def test_gps_stage_writes_a_policy_counts_trials_and_is_reproducible(tmp_path):
     assert doc["final_distance_cm"] == docs[1]["final_distance_cm"]
     with pytest.raises(ValueError, match="sampling"):
         PolicyConfig(sampling="both")
+
+    # Deleting gps/ reruns GPS alone on the same controllers; gps_samples=previous starts it from the
+    # learner's last rollouts too (its priors and first S-step), no trial more.
+    import shutil
+
+    from visuomotor.rl.run import load_samples
+
+    shutil.rmtree(tmp_path / "a" / "gps")
+    before = (tmp_path / "a" / "controllers" / "results.json").read_text()
+    stored = load_samples(tmp_path / "a" / "controllers" / "samples.safetensors")
+    assert [x.shape[:2] for x, _ in stored] == [(10, 50), (10, 50)]  # 2 iterations x 5 rollouts each
+    args = ["rl", "--env", "Reacher-v5", "--state", "oracle", "--gps", "--out", str(tmp_path / "a"), "--quiet"]
+    args += ["--iterations", "2", "--initial-conditions", "2", "--set", "test_rollouts=2", "--set", "gps_iterations=3"]
+    args += ["--set", "policy.steps=50", "--set", "policy.first_steps=100", "--set", "gps_samples=previous"]
+    assert main(args) == 0
+    again = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert (tmp_path / "a" / "controllers" / "results.json").read_text() == before
+    assert again["prior_trajectories"] == [10, 10] and again["trials_per_condition"] == 25

@@ -260,6 +260,10 @@ def train_gps_stage(
     """MDGPS for ``config.iterations`` (module docstring), then the test rollouts of the policy on the
     conditions and at the task's held-out positions; the arguments are :func:`run.train_stage`'s.
 
+    ``prior_data`` (the previous stage's last rollouts per condition, :func:`run.load_samples`) seeds
+    the dynamics priors and joins the first S-step's states (its targets: the start controllers' means
+    there); neither counts as a trial.
+
     Writes ``policy.safetensors`` / ``policy.json`` (the kept policy: of those sampled, the one whose
     rollouts had the lowest mean cost over all conditions when ``keep="best"``, else the last),
     ``controllers.safetensors`` (the last C-step's controllers), ``config.json``, ``results.json``."""
@@ -300,8 +304,13 @@ def train_gps_stage(
             samples.append(rolls)
         X = [np.stack([r.X for r in rolls]) for rolls in samples]
         if it == 0:  # the policy first catches up with the controllers it starts from, on their samples
-            policy.set_normalisation(np.concatenate(X))
-            train_policy(policy, X, [st.controller for st in states], config.policy, rng, config.policy.first_steps)
+            first = (
+                X
+                if prior_data is None
+                else [np.concatenate([Xp, Xi]) for (Xp, _), Xi in zip(prior_data, X, strict=True)]
+            )
+            policy.set_normalisation(np.concatenate(first))
+            train_policy(policy, first, [st.controller for st in states], config.policy, rng, config.policy.first_steps)
         it_costs, it_dist = [], []
         for st, pp, cost, rolls, Xi in zip(states, pol_priors, costs, samples, X, strict=True):
             st.controller = linearise(policy, Xi, pp, rng)  # the C-step's reference: the policy on its samples

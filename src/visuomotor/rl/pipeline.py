@@ -23,6 +23,7 @@ from visuomotor.rl.learner import one_thread
 from visuomotor.rl.run import (
     RLConfig,
     load_controllers,
+    load_samples,
     push_tip_target,
     rollout,
     train_stage,
@@ -63,11 +64,14 @@ def gps_stage(
     task: GymTask,
     builder: StateBuilder,
     before: dict[str, Any],
+    before_dir: str | Path,
     controllers: list[LinearGaussianController],
     **kw: Any,
 ) -> tuple[dict[str, Any], list[Any]]:
     """The optional last stage (METHODS B2 step 5): guided policy search in ``OUT/gps/`` for
-    ``config.gps_iterations``, started from the previous stage's controllers (``before`` its results).
+    ``config.gps_iterations``, started from the previous stage's controllers (``before`` its results,
+    ``before_dir`` its folder; with ``config.gps_samples="previous"`` its last rollouts seed GPS's priors
+    and first S-step).
     Returns the run's results — the policy's, with trials per condition
     counting both stages and ``stages`` holding each stage's figures — and the policy once per condition.
     ``config.gps_step`` says whether the stage starts from a KL step multiplier of 1 or the previous
@@ -76,7 +80,9 @@ def gps_stage(
     if not ((out / "results.json").is_file() and (out / "policy.safetensors").is_file()):
         stage = replace(config, out=str(out), state=builder.kind, iterations=config.gps_iterations)
         mults = [h[-1]["step_mult"] for h in before["history"]] if config.gps_step == "inherit" else None
-        train_gps_stage(stage, task, builder, controllers=controllers, step_mults=mults, **kw)
+        samples = Path(before_dir) / "samples.safetensors"
+        prior = load_samples(samples) if config.gps_samples == "previous" and samples.is_file() else None
+        train_gps_stage(stage, task, builder, controllers=controllers, step_mults=mults, prior_data=prior, **kw)
     gps_doc = json.loads((out / "results.json").read_text())
     doc = dict(gps_doc)
     doc["trials_per_condition"] = before["trials_per_condition"] + gps_doc["trials_per_condition"]
@@ -311,7 +317,9 @@ def _run_rl(
             builder = StateBuilder(task, config.state)
             if config.gps:  # the learner in OUT/controllers/, then guided policy search from it
                 doc, controllers = _stage(config, task, builder, "controllers", progress=progress)
-                doc, controllers = gps_stage(config, task, builder, doc, controllers, progress=progress)
+                doc, controllers = gps_stage(
+                    config, task, builder, doc, out / "controllers", controllers, progress=progress
+                )
                 atomic_write_json(out / "results.json", doc)
             else:
                 doc = train_stage(config, task, builder, progress=progress)
@@ -412,6 +420,7 @@ def _run_rl(
                     task,
                     builder,
                     doc,
+                    out / "vision",
                     controllers,
                     feature_targets=targets,
                     feature_weights=weights,

@@ -94,6 +94,12 @@ class RLConfig:
     #: The GPS stage's first KL step multiplier per condition: ``"reset"`` (1: its bound is to the
     #: linearised policy, another reference than the learner's) or ``"inherit"`` (the learner's last).
     gps_step: str = "reset"
+    #: What the GPS stage starts from besides the controllers: ``"none"``, or ``"previous"``, the previous
+    #: stage's last rollouts per condition (``samples.safetensors``: its dynamics priors' trajectories) for
+    #: its own priors and its first S-step (more states to imitate on, no extra trial). ``previous``
+    #: **(v22, docs/gps.md)**: Reacher 1.01 / 2.48 cm (conditions / held out, seeds 0-2) against 1.46 /
+    #: 2.75 with ``none``; Pusher 5.79 / 5.16 against 6.54 / 5.64.
+    gps_samples: str = "previous"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     #: Which controller a stage returns per condition: ``"last"`` (the final update, never sampled) or
     #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
@@ -135,6 +141,7 @@ class RLConfig:
             vision_prior=("none", "images"),
             vision_step=("reset", "inherit"),
             gps_step=("reset", "inherit"),
+            gps_samples=("none", "previous"),
         )
         if min(self.iterations, self.initial_conditions, self.test_rollouts, self.gps_iterations) < 1:
             raise ValueError("RLConfig: iterations, gps_iterations, initial_conditions and test_rollouts must be >= 1")
@@ -406,6 +413,30 @@ def save_controllers(path: Path, controllers: list[LinearGaussianController]) ->
     tmp.replace(path)
 
 
+def save_samples(path: Path, states: list[ConditionState]) -> None:
+    """The trajectories each condition's dynamics prior holds at the end of a stage (its last
+    ``learner.prior_max_samples`` rollouts, ``X [N, T, dx]``, ``U [N, T, du]``), for a later stage to
+    start from (:func:`load_samples`; GPS's first S-step and prior)."""
+    from safetensors.numpy import save_file
+
+    tensors = {}
+    for i, st in enumerate(states):
+        if st.prior.X is not None and st.prior.U is not None:
+            tensors.update({f"c{i}.X": np.ascontiguousarray(st.prior.X), f"c{i}.U": np.ascontiguousarray(st.prior.U)})
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(path)
+
+
+def load_samples(path: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per condition ``(X, U)`` as :func:`save_samples` wrote them."""
+    from safetensors.numpy import load_file
+
+    t = load_file(str(path))
+    n = len({k.split(".")[0] for k in t})
+    return [(t[f"c{i}.X"], t[f"c{i}.U"]) for i in range(n)]
+
+
 def load_controllers(path: str | Path) -> list[LinearGaussianController]:
     from safetensors.numpy import load_file
 
@@ -470,6 +501,7 @@ def train_stage(
     test = evaluate(config, task, builder, final)
     unseen = evaluate_unseen(config, task, builder, final)
     save_controllers(out / "controllers.safetensors", final)
+    save_samples(out / "samples.safetensors", states)
     doc = stage_document(
         config,
         builder,
