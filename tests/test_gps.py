@@ -96,6 +96,9 @@ def test_policy_checkpoint_round_trip_and_refuses_other_formats(tmp_path):
         load_policy(tmp_path)
     with pytest.raises(ValueError, match="no policy"):
         load_policy(tmp_path / "missing")
+    (tmp_path / "policy.json").write_text(json.dumps({**meta, "dx": 6}))  # another network than the weights
+    with pytest.raises(ValueError, match="does not match"):
+        load_policy(tmp_path)
 
 
 def test_held_out_positions_place_the_object_where_no_condition_is(tmp_path):

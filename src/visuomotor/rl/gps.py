@@ -52,7 +52,7 @@ class PolicyConfig:
     layers: int = 2
     #: Adam steps per S-step, minibatches of ``batch`` (state, target) pairs drawn from all conditions.
     steps: int = 400
-    #: Adam steps of the first S-step, from the random initial network to the initial controllers.
+    #: Adam steps of the first S-step, from the random network to the controllers the stage starts from.
     first_steps: int = 2000
     batch: int = 128
     lr: float = 1e-3
@@ -126,6 +126,8 @@ class NeuralPolicy(nn.Module):
             return self(torch.from_numpy(X.reshape(N * T, -1)), t).numpy().reshape(N, T, -1)
 
     def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """The action at step ``t``: the mean plus ``chol(S_pi) @ noise`` (standard normal), as a
+        controller's :meth:`~LinearGaussianController.act`."""
         with torch.no_grad():
             u = self(torch.from_numpy(np.asarray(x, dtype=np.float64))[None], torch.tensor([t]))[0].numpy()
         return u if noise is None else u + self._chol @ noise
@@ -241,7 +243,10 @@ def load_policy(path: str | Path) -> NeuralPolicy:
     if meta.get("format") != POLICY_FORMAT:
         raise ValueError(f"{meta_path}: policy format {meta.get('format')!r}, this version reads {POLICY_FORMAT}")
     policy = NeuralPolicy(meta["dx"], meta["du"], meta["T"], PolicyConfig(**meta["config"]))
-    policy.load_state_dict(load_file(str(weights)))
+    try:
+        policy.load_state_dict(load_file(str(weights)))
+    except RuntimeError as err:  # missing or misshapen tensors: not the network policy.json describes
+        raise ValueError(f"{weights} does not match {meta_path}: {err}") from err
     policy.set_covariance(policy.cov.numpy().copy())
     return policy
 
