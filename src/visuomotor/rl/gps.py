@@ -29,7 +29,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -40,6 +40,11 @@ from visuomotor.rl.controller import LinearGaussianController
 from visuomotor.rl.dynamics import GMM, niw_regression
 from visuomotor.rl.learner import update_condition
 from visuomotor.training.checkpoint import atomic_write_json
+
+if TYPE_CHECKING:  # run.py imports this module for PolicyConfig
+    from visuomotor.rl.run import RLConfig
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import GymTask
 
 POLICY_FORMAT = 1
 
@@ -252,9 +257,9 @@ def load_policy(path: str | Path) -> NeuralPolicy:
 
 
 def train_gps_stage(
-    config: Any,
-    task: Any,
-    builder: Any,
+    config: RLConfig,
+    task: GymTask,
+    builder: StateBuilder,
     controllers: list[LinearGaussianController] | None = None,
     feature_targets: list[np.ndarray] | None = None,
     feature_weights: np.ndarray | None = None,
