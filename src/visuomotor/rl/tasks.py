@@ -54,7 +54,8 @@ class TaskSpec:
     tip_dims: int
     horizon: int
     #: Held-out object (target) positions for testing generalisation: the midpoints of neighbouring
-    #: conditions, never an initial condition of training (``run.evaluate_unseen``).
+    #: conditions (Pusher 3.5-5 cm from the nearest, Reacher 7-11 cm), never an initial condition of
+    #: training (``run.evaluate_unseen``).
     unseen: tuple[tuple[float, float], ...] = ()
 
 
