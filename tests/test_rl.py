@@ -461,6 +461,75 @@ def test_point_weights_favour_points_the_tip_does_not_explain():
         CostWeights(feature_ramp="linear")
 
 
+def test_candidate_score_is_the_sharpest_moving_kept_point():
+    from visuomotor.rl.pipeline import candidate_score
+
+    rows = [
+        {"index": 0, "kept": True, "presence_mean": 1.0, "position_std": 0.05},  # on the table: static
+        {"index": 1, "kept": True, "presence_mean": 0.9, "position_std": 0.2},  # sharp and moving: 0.18
+        {"index": 2, "kept": True, "presence_mean": 0.02, "position_std": 0.3},  # diffuse
+        {"index": 3, "kept": False, "presence_mean": 1.0, "position_std": 0.4},  # not kept: not counted
+    ]
+    assert candidate_score({"points": rows}) == pytest.approx(0.18)
+    assert candidate_score({"points": rows[3:]}) == 0.0
+
+
+def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small_dataset, tmp_path):
+    """Stage 3 with K candidates: each trains a few epochs under its own seed, the best-scored one
+    resumes to the full epochs and is the encoder, bit for bit the same as that seed's uninterrupted
+    run; the scores are kept, so a run killed before the copy picks up without training them again."""
+    from safetensors.torch import load_file
+
+    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+    from visuomotor.rl.pipeline import RL_MIN_PRESENCE, RL_POINTS, candidate_score, train_stage3_encoder
+    from visuomotor.rl.run import RLConfig
+
+    cfg = RLConfig(env="Pusher-v5", state="vision", seed=3, encoder_candidates=2, encoder_candidate_epochs=1)
+    enc = tmp_path / "run" / "encoder"
+    enc.parent.mkdir()
+    doc = train_stage3_encoder(cfg, small_dataset, enc, "spatial", True, 2, progress=False)
+    assert doc is not None and [c["seed"] for c in doc["candidates"]] == [3, 1003]
+    scores = [c["score"] for c in doc["candidates"]]
+    assert doc["chosen"] == int(np.argmax(scores)) and all(s >= 0 for s in scores)
+    assert json.loads((tmp_path / "run" / "encoder_candidates.json").read_text()) == doc
+    chosen = doc["candidates"][doc["chosen"]]
+    straight = tmp_path / "straight"
+    train_encoder(
+        EncoderTrainConfig(
+            data=str(small_dataset),
+            out=str(straight),
+            epochs=2,
+            seed=chosen["seed"],
+            colour_jitter=0.0,
+            min_presence=RL_MIN_PRESENCE,
+            points=RL_POINTS,
+        ),
+        progress=False,
+    )
+    a, b = load_file(enc / "model.safetensors"), load_file(straight / "model.safetensors")
+    assert a.keys() == b.keys() and all(_torch_equal(a[k], b[k]) for k in a)
+    assert json.loads((enc / "keypoints.json").read_text()) == json.loads((straight / "keypoints.json").read_text())
+    # Killed after the choice, before the copy: the scores are reused and the result is the same.
+    shutil.rmtree(enc)
+    stamp = (tmp_path / "run" / "encoder_candidates" / "0" / "keypoints.json").stat().st_mtime_ns
+    assert train_stage3_encoder(cfg, small_dataset, enc, "spatial", True, 2, progress=False) == doc
+    assert all(_torch_equal(load_file(enc / "model.safetensors")[k], b[k]) for k in b)
+    if doc["chosen"] != 0:  # the other candidate was not trained again
+        assert (tmp_path / "run" / "encoder_candidates" / "0" / "keypoints.json").stat().st_mtime_ns == stamp
+    assert candidate_score(json.loads((enc / "keypoints.json").read_text())) >= 0
+    # A CAE has no points to score: one encoder, as before.
+    assert train_stage3_encoder(cfg, small_dataset, tmp_path / "cae" / "encoder", "cae", True, 1, False) is None
+    assert not (tmp_path / "cae" / "encoder_candidates").exists()
+    with pytest.raises(ValueError, match="encoder_candidates"):
+        RLConfig(encoder_candidates=0)
+
+
+def _torch_equal(x, y) -> bool:
+    import torch
+
+    return bool(torch.equal(x, y))
+
+
 def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_object():
     """``vision_init`` with an object map: on a state whose features place the object exactly where the
     oracle state has it, the stage-4 start acts as the stage-1 controller does; ``fit_object_map``
@@ -545,6 +614,11 @@ def test_rl_demo_quick_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert all(f"| {name} |" in report for name in VARIANTS)
     assert (out / "vision" / "final.mp4").stat().st_size > 0
+    # Pusher's stage 3 chose each spatial encoder from three seeds; the CAE has no points to score.
+    for name in ("vision", "vision_no_smoothness"):
+        cands = json.loads((out / name / "encoder_candidates.json").read_text())
+        assert [c["seed"] for c in cands["candidates"]] == [0, 1000, 2000] and cands["chosen"] in (0, 1, 2)
+    assert not (out / "vision_cae" / "encoder_candidates.json").exists()
     # oracle_gps started from the oracle run's controllers: the same learner stage, not a new one.
     oracle = json.loads((out / "oracle" / "results.json").read_text())
     assert json.loads((out / "oracle_gps" / "controllers" / "results.json").read_text()) == oracle

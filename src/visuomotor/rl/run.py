@@ -129,6 +129,13 @@ class RLConfig:
     #: More samples per update steady the step adaptation and the kept controller's choice, both measured
     #: on the samples' mean cost under the 2 cm perturbation.
     vision_samples: int = 0
+    #: Stage 3 (spatial encoder only): train this many encoders from different seeds for
+    #: ``encoder_candidate_epochs`` each, continue the one whose most present moving kept point scores
+    #: highest (:func:`pipeline.candidate_score`, no object position used) to the full epochs. 1: one
+    #: encoder, from the run's seed. Candidate ``k`` has seed ``seed + 1000 k`` (candidate 0 is the
+    #: single encoder's own run, so where it is chosen the encoder is the same as with 1).
+    encoder_candidates: int = 1
+    encoder_candidate_epochs: int = 3
 
     def __post_init__(self) -> None:
         if self.state not in STATES:
@@ -147,6 +154,11 @@ class RLConfig:
             raise ValueError("RLConfig: iterations, gps_iterations, initial_conditions and test_rollouts must be >= 1")
         if self.samples < 2:
             raise ValueError(f"RLConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
+        if self.encoder_candidates < 1 or self.encoder_candidate_epochs < 1:
+            raise ValueError(
+                "RLConfig: encoder_candidates and encoder_candidate_epochs must be >= 1, got "
+                f"{self.encoder_candidates} and {self.encoder_candidate_epochs}"
+            )
         if self.vision_samples == 1 or self.vision_samples < 0:
             raise ValueError(f"RLConfig.vision_samples must be 0 (as samples) or >= 2, got {self.vision_samples}")
         if isinstance(self.learner, dict):
@@ -171,6 +183,9 @@ class RLConfig:
 #: stage 1's KL step multiplier (``vision_step="inherit"``) **(v21)**: over seeds 0-4 it halves the first
 #: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed; and it takes 8
 #: rollouts per iteration for 11 iterations instead of 5 for 15 (149 trials per condition in all) **(v21)**.
+#: Stage 3 picks its encoder from three seeds by the sharpest moving kept point (``encoder_candidates``)
+#: **(v23)**: over seeds 0-6 the kept points then follow the object on six seeds of seven (v21: three)
+#: and vision beats blind on every seed where it did not before (docs/rl.md v23).
 #: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -191,6 +206,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
         "vision_prior": "images",
         "vision_step": "inherit",
         "vision_samples": 8,
+        "encoder_candidates": 3,
         # GPS (docs/gps.md): a 64-unit policy imitated the initial controllers to 10.5-12.7 cm against
         # their 6.6, a 128-unit one to 6.7; starting from the learner's KL step gave 5.12 / 7.20 / 7.29 cm
         # over seeds 0-2 against 6.39 / 7.36 / 8.60 from a fresh one (Reacher: the fresh step is better).
