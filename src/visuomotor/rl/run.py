@@ -184,8 +184,8 @@ class RLConfig:
 #: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed; and it takes 8
 #: rollouts per iteration for 11 iterations instead of 5 for 15 (149 trials per condition in all) **(v21)**.
 #: Stage 3 picks its encoder from three seeds by the sharpest moving kept point (``encoder_candidates``)
-#: **(v23)**: over seeds 0-6 the kept points then follow the object on six seeds of seven (v21: three)
-#: and vision beats blind on every seed where it did not before (docs/rl.md v23).
+#: **(v23)**: over seeds 0-8 a kept point then follows the object (R^2 >= 0.99) on eight seeds of nine
+#: and vision beats blind on all nine, 5.48 against 7.31 cm (docs/rl.md v23; v21: 0.33 +- 0.65 cm apart).
 #: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
 #: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
