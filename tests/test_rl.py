@@ -478,11 +478,13 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
     """Stage 3 with K candidates: each trains a few epochs under its own seed, the best-scored one
     resumes to the full epochs and is the encoder, bit for bit the same as that seed's uninterrupted
     run; the scores are kept, so a run killed before the copy picks up without training them again."""
-    from safetensors.torch import load_file
+    from dataclasses import replace
 
-    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
-    from visuomotor.rl.pipeline import RL_MIN_PRESENCE, RL_POINTS, candidate_score, train_stage3_encoder
+    import torch
+
+    from visuomotor.rl.pipeline import candidate_score, train_stage3_encoder
     from visuomotor.rl.run import RLConfig
+    from visuomotor.training.checkpoint import load_tensors
 
     cfg = RLConfig(env="Pusher-v5", state="vision", seed=3, encoder_candidates=2, encoder_candidate_epochs=1)
     enc = tmp_path / "run" / "encoder"
@@ -493,27 +495,18 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
     assert doc["chosen"] == int(np.argmax(scores)) and all(s >= 0 for s in scores)
     assert json.loads((tmp_path / "run" / "encoder_candidates.json").read_text()) == doc
     chosen = doc["candidates"][doc["chosen"]]
-    straight = tmp_path / "straight"
-    train_encoder(
-        EncoderTrainConfig(
-            data=str(small_dataset),
-            out=str(straight),
-            epochs=2,
-            seed=chosen["seed"],
-            colour_jitter=0.0,
-            min_presence=RL_MIN_PRESENCE,
-            points=RL_POINTS,
-        ),
-        progress=False,
-    )
-    a, b = load_file(enc / "model.safetensors"), load_file(straight / "model.safetensors")
-    assert a.keys() == b.keys() and all(_torch_equal(a[k], b[k]) for k in a)
+    # The chosen seed's single encoder, trained straight through (encoder_candidates=1).
+    straight = tmp_path / "straight" / "encoder"
+    single = replace(cfg, seed=chosen["seed"], encoder_candidates=1)
+    assert train_stage3_encoder(single, small_dataset, straight, "spatial", True, 2, progress=False) is None
+    a, b = load_tensors(enc / "model.safetensors"), load_tensors(straight / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((enc / "keypoints.json").read_text()) == json.loads((straight / "keypoints.json").read_text())
     # Killed after the choice, before the copy: the scores are reused and the result is the same.
     shutil.rmtree(enc)
     stamp = (tmp_path / "run" / "encoder_candidates" / "0" / "keypoints.json").stat().st_mtime_ns
     assert train_stage3_encoder(cfg, small_dataset, enc, "spatial", True, 2, progress=False) == doc
-    assert all(_torch_equal(load_file(enc / "model.safetensors")[k], b[k]) for k in b)
+    assert all(torch.equal(load_tensors(enc / "model.safetensors")[k], b[k]) for k in b)
     if doc["chosen"] != 0:  # the other candidate was not trained again
         assert (tmp_path / "run" / "encoder_candidates" / "0" / "keypoints.json").stat().st_mtime_ns == stamp
     assert candidate_score(json.loads((enc / "keypoints.json").read_text())) >= 0
@@ -522,12 +515,6 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
     assert not (tmp_path / "cae" / "encoder_candidates").exists()
     with pytest.raises(ValueError, match="encoder_candidates"):
         RLConfig(encoder_candidates=0)
-
-
-def _torch_equal(x, y) -> bool:
-    import torch
-
-    return bool(torch.equal(x, y))
 
 
 def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_object():
