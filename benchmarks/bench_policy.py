@@ -6,7 +6,9 @@ hand-written backward pass); at the project's default shapes and at the peer-com
 DESIGN.md (T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
 
 Run: ``.venv/bin/python benchmarks/bench_policy.py``. Prints a table, writes
-``benchmarks/results/policy.json``. Target: control step <= 1 ms median.
+``benchmarks/results/policy.json``. Target: control step <= 1 ms median. ``--control-only --json F``
+measures the control step alone (the control loop's path against the modules as trained) and writes
+``F``: what ``scripts/numerics_matrix.py`` runs under each setting (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -195,8 +197,27 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
     }
 
 
+def control_only(path: str) -> None:
+    """The control step at the default shapes against the modules as trained, written to ``path``."""
+    control = control_steps({"default": (64, 5, None, "encode", KEPT, 0), "modules": (64, 5, None, "modules", KEPT, 0)})
+    control["ratio"] = control["default"]["median_ms"] / control["modules"]["median_ms"]
+    control["threads"] = torch.get_num_threads()
+    control["capability"] = torch.backends.cpu.get_cpu_capability()
+    print(json.dumps(control))
+    Path(path).write_text(json.dumps(control, indent=2) + "\n")
+
+
 def main() -> None:
+    import argparse
+
+    p = argparse.ArgumentParser(description="attractor-LSTM speed (docs/benchmarks.md)")
+    p.add_argument("--control-only", action="store_true", help="measure the control step alone")
+    p.add_argument("--json", default="control.json", help="with --control-only: where to write it")
+    args = p.parse_args()
     torch.set_flush_denormal(True)
+    if args.control_only:
+        control_only(args.json)
+        return
     # The control loop's path at both shapes, beside the folded all-points path, the modules as trained
     # (the baseline), the readout around each map's peak and a lighter candidate (3x3 kernels; its
     # encoder quality is not measured).

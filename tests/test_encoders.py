@@ -73,7 +73,7 @@ def test_spatial_encode_uses_the_configured_readout_on_both_paths():
         _, dist = enc.points_and_distribution(x)
         reference = enc.softmax.peak_expectation(dist, 1).flatten(1)
         assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
-        assert torch.allclose(enc.encode(imgs), enc.normalise(reference), atol=1e-5)
+        assert torch.allclose(enc.normalised_features(imgs), enc.normalise(reference), atol=1e-5)
     with pytest.raises(ValueError, match="readout_window"):
         SpatialAEConfig(readout_window=-1)
     from visuomotor.encoders.train import EncoderTrainConfig
@@ -173,7 +173,15 @@ def test_encoder_contract_and_save_load(make, tmp_path):
     assert torch.allclose(enc.encode(imgs.float() / 255), f, atol=1e-6)  # uint8 and float agree
     enc.fit_normalisation(enc.raw_features(enc.preprocess(imgs)))
     f = enc.encode(imgs)
-    assert f.min() >= -1 - 1e-5 and f.max() <= 1 + 1e-5
+    # The contract holds exactly, whatever the kernels round: on the fitted images, on images never seen
+    # (their features fall outside the fitted range), on extreme ones; the unclamped features do leave it.
+    unseen = torch.randint(0, 256, (64, 3, 32, 32), dtype=torch.uint8)
+    extremes = torch.stack([torch.zeros(3, 32, 32), torch.ones(3, 32, 32)]).mul(255).to(torch.uint8)
+    for batch in (imgs, unseen, extremes):
+        g = enc.encode(batch)
+        assert g.min() >= -1.0 and g.max() <= 1.0 and torch.isfinite(g).all()
+    assert enc.normalised_features(unseen).abs().max() > 1.0
+    assert torch.equal(enc.encode(unseen), enc.normalised_features(unseen).clamp(-1, 1))
     from dataclasses import asdict
 
     save_checkpoint(tmp_path, "encoder", enc.kind, asdict(enc.config), enc.state_dict())
@@ -432,7 +440,7 @@ def test_readout_sharpness_lowers_a_distant_spots_pull_and_serves_both_paths():
         x = enc.preprocess(imgs)
         reference = enc.softmax(enc.conv(x), sharpness=3.0).flatten(1)
         assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
-        assert torch.allclose(enc.encode(imgs), enc.normalise(reference), atol=1e-5)
+        assert torch.allclose(enc.normalised_features(imgs), enc.normalise(reference), atol=1e-5)
         assert not torch.allclose(reference, enc.softmax(enc.conv(x)).flatten(1), atol=1e-3)
     with pytest.raises(ValueError, match="readout_sharpness"):
         SpatialAEConfig(readout_sharpness=0.5)
@@ -453,22 +461,26 @@ def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
     full = enc.normalise(enc.raw_features(enc.preprocess(imgs)))  # the training path (autograd on)
     with torch.no_grad():
         folded = enc.normalise(enc.raw_features(enc.preprocess(imgs)))  # all channels, folded layers
-    fast = enc.encode(imgs)
+    fast = enc.normalised_features(imgs)
     # Within float32 rounding of the points (~1e-7 in [-1, 1]), magnified by the normalisation's
     # 2 / (hi - lo) (here ~150: three images barely move a point).
     tol = 2e-7 * float(2.0 / (enc.feature_max - enc.feature_min).min())
     assert fast.shape == (3, 4) and torch.allclose(fast, full, atol=tol) and torch.allclose(fast, folded, atol=tol)
     with torch.no_grad():
         enc.kept[3] = 0.0  # a new selection, a new range and new weights are not served from a cache
-    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=tol)
+    assert torch.allclose(
+        enc.normalised_features(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=tol
+    )
     with torch.no_grad():
         enc.feature_max.mul_(2.0)
         enc.conv[-3].weight.mul_(-1.0)
-    assert torch.allclose(enc.encode(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
-    before = enc.encode(imgs)
+    assert torch.allclose(
+        enc.normalised_features(imgs), enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5
+    )
+    before = enc.normalised_features(imgs)
     with torch.no_grad():
         enc.softmax.log_temperature.add_(1.0)  # the temperature is folded into the last layer: refolded
-    after = enc.encode(imgs)
+    after = enc.normalised_features(imgs)
     assert torch.allclose(after, enc.normalise(enc.raw_features(enc.preprocess(imgs))), atol=1e-5)
     assert not torch.allclose(after, before, atol=1e-3)
 
@@ -507,3 +519,32 @@ def test_painted_shapes_sit_still_in_each_window_and_the_target_stays_clean():
     assert torch.allclose(
         denoise - plain, expected - torch.mean((enc.decode(points) - enc.target(enc.preprocess(noisy))) ** 2), atol=1e-6
     )
+
+
+def test_encode_stays_in_range_on_real_and_unseen_images(small_dataset, small_encoder):
+    """``encode`` keeps its [-1, 1] contract on a real trained encoder: on its own training frames (the
+    range was fitted on them, through another kernel path than the control loop's, so rounding alone
+    could leave it), on changed scenes (shifted table colour, an extra shape) and on random images."""
+    from visuomotor.data.episodes import EpisodeDataset
+    from visuomotor.encoders import load_encoder
+    from visuomotor.encoders.base import hwc_to_chw
+    from visuomotor.encoders.train import distract_episode
+
+    enc = load_encoder(small_encoder)
+    with EpisodeDataset(small_dataset) as ds:
+        frames = np.concatenate([ep.images for ep in ds])
+    rng = np.random.default_rng(0)
+    batches = {
+        "training frames": frames,
+        "changed scenes": distract_episode(frames, rng, shift=0.3),
+        "random": rng.integers(0, 256, size=(64, *frames.shape[1:]), dtype=np.uint8),
+    }
+    outside = 0.0
+    for name, images in batches.items():
+        chw = hwc_to_chw(torch.from_numpy(images))
+        f = torch.cat([enc.encode(chw[i : i + 256]) for i in range(0, len(chw), 256)])
+        assert torch.isfinite(f).all() and f.min() >= -1.0 and f.max() <= 1.0, name
+        one = enc.encode(chw[:1])  # the control loop's batch of one
+        assert one.min() >= -1.0 and one.max() <= 1.0, name
+        outside = max(outside, float(enc.normalised_features(chw[:256]).abs().max()))
+    assert outside > 1.0  # the unclamped features do leave the range on some of these images

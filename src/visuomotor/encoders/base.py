@@ -75,9 +75,16 @@ class ImageEncoder(nn.Module):
         return 2.0 * (self.selected(raw) - lo) / (hi - lo).clamp_min(1e-6) - 1.0
 
     @torch.no_grad()
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """Normalised features ``[B, D]`` of images ``[B, 3, H, W]``."""
+    def normalised_features(self, images: torch.Tensor) -> torch.Tensor:
+        """Features ``[B, D]`` on the training set's scale, not clamped: an image unlike the training
+        frames (or float rounding) can put one slightly outside [-1, 1]."""
         return self.normalise(self.raw_features(self.preprocess(images)))
+
+    @torch.no_grad()
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Normalised features ``[B, D]`` of images ``[B, 3, H, W]``, within [-1, 1] on any input
+        (:meth:`normalised_features` clamped: the LSTM never sees a value outside its training range)."""
+        return self.normalised_features(images).clamp_(-1.0, 1.0)
 
     @torch.no_grad()
     def fit_normalisation(self, raw: torch.Tensor) -> None:

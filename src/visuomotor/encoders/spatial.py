@@ -259,15 +259,16 @@ class SpatialAutoencoder(ImageEncoder):
         return self._inference_points(_run_folded(x, self._inference_layers()))
 
     @torch.no_grad()
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """Normalised kept features ``[B, D]`` of images ``[B, 3, H, W]``.
+    def normalised_features(self, images: torch.Tensor) -> torch.Tensor:
+        """Normalised kept features ``[B, D]`` of images ``[B, 3, H, W]``, not clamped (:meth:`encode`
+        clamps them to [-1, 1]).
 
         In evaluation mode the last convolution and the softmax run for the kept channels only (the
         others' points are never used): the same features as ``normalise(raw_features(x))`` within
         float32 rounding, with a third less work in the control loop (``tests/test_encoders.py``).
         """
         if self.training:
-            return super().encode(images)
+            return super().normalised_features(images)
         *body, last = self._inference_layers()
         weight, bias, lo, scale = self._kept_head(last)
         h = _run_folded(self.preprocess(images), [*body, (weight, bias, last[2], last[3])])

@@ -52,7 +52,8 @@ class StateBuilder:
     @torch.no_grad()
     def features(self, image: np.ndarray) -> np.ndarray:
         chw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
-        return self.encoder.encode(chw)[0].numpy().astype(np.float64)
+        # Not clamped: the filter follows a point past the range of the frames the encoder was fitted on.
+        return self.encoder.normalised_features(chw)[0].numpy().astype(np.float64)
 
     def __call__(self) -> np.ndarray:
         """The state now (renders and encodes the camera image for ``vision``)."""

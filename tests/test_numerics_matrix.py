@@ -1,0 +1,47 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).parents[1] / "scripts" / "numerics_matrix.py"
+
+# Writes what the child process saw: PyTorch's kernel level, its thread pool and oneDNN's ISA cap.
+PROBE = (
+    "import json, os, sys, torch; json.dump({'capability': torch.backends.cpu.get_cpu_capability(), "
+    "'threads': torch.get_num_threads(), 'onednn': os.environ.get('ONEDNN_MAX_CPU_ISA'), "
+    "'seed': int(sys.argv[2])}, open(sys.argv[1] + '/results.json', 'w'))"
+)
+
+
+def test_matrix_runs_the_command_under_each_setting_and_collects_its_figures(tmp_path):
+    out = tmp_path / "m"
+    cmd = [sys.executable, str(SCRIPT), "--out", str(out), "--settings", "native,default,portable", "--seeds", "0,3"]
+    cmd += ["--figure", "threads", "--figure", "capability", "--", sys.executable, "-c", PROBE, "{out}", "{seed}"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    doc = json.loads((out / "matrix.json").read_text())
+    runs = {(r["setting"], r["seed"]): r for r in doc["runs"]}
+    assert set(runs) == {(s, k) for s in ("native", "default", "portable") for k in (0, 3)}
+    assert all(r["rc"] == 0 for r in runs.values())
+    for seed in (0, 3):
+        assert json.loads((out / "default" / f"seed{seed}" / "results.json").read_text())["seed"] == seed
+        assert runs[("default", seed)]["capability"] == "DEFAULT"
+        portable = json.loads((out / "portable" / f"seed{seed}" / "results.json").read_text())
+        assert portable == {"capability": "DEFAULT", "threads": 1, "onednn": "SSE41", "seed": seed}
+    assert runs[("native", 0)]["capability"] == doc["native"]
+    assert doc["summary"]["threads"]["worst"] == 1 and doc["summary"]["threads"]["runs"] == 6
+    assert "| default | 3 | 0 |" in (out / "matrix.md").read_text()
+
+
+def test_matrix_lists_only_what_the_cpu_has_and_refuses_unknown_settings(tmp_path):
+    listed = subprocess.run([sys.executable, str(SCRIPT), "--list"], check=True, capture_output=True, text=True)
+    names = [line.split()[0] for line in listed.stdout.splitlines() if not line.startswith("native kernel")]
+    native = listed.stdout.rsplit("native kernel level: ", 1)[1].strip()
+    assert names[0] == "native" and "portable" in names and ("default" in names) == (native != "DEFAULT")
+    assert ("avx512" in names) is False  # never listed: on an AVX-512 CPU it is native, elsewhere unavailable
+    assert ("avx2" in names) == (native == "AVX512")
+    bad = subprocess.run(
+        [sys.executable, str(SCRIPT), "--out", str(tmp_path), "--settings", "fast", "--", "true"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "unknown setting" in bad.stderr
