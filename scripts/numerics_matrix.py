@@ -11,7 +11,8 @@ result that holds under every setting here is one that should hold on a user's m
 path into ``{out}/results.json`` (``--results NAME`` for another file). ``OUT/matrix.json`` and
 ``OUT/matrix.md`` hold every run's figures and each figure's worst (lowest, or highest with
 ``--lower-is-better``) and mean. ``--settings`` picks named settings (``--list`` shows them) and
-``--check`` only runs the command, for ``make test``-style commands whose exit status is the figure.
+A matrix that was stopped resumes: the runs ``OUT/matrix.json`` already holds for the same command are
+kept (``--rerun`` runs them again). Without ``--figure`` the exit status is the figure (``make test``).
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", default="results.json", help="the results file inside {out}")
     p.add_argument("--lower-is-better", action="store_true", help="the worst figure is the highest")
     p.add_argument("--list", action="store_true", help="list the settings and exit")
+    p.add_argument("--rerun", action="store_true", help="run again what an earlier call of this command recorded")
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND with {out} and {seed}")
     args = p.parse_args(argv)
     native = native_capability()
@@ -101,9 +103,18 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
+    # A matrix that was stopped goes on where it was: runs already recorded for this command are kept.
     runs: list[dict[str, Any]] = []
-    for name in names:
-        for seed in seeds:
+    previous = root / "matrix.json"
+    if previous.is_file() and not args.rerun:
+        doc = json.loads(previous.read_text())
+        if doc.get("command") == command:
+            runs = [r for r in doc["runs"] if r["rc"] == 0]
+    done = {(r["setting"], r["seed"]) for r in runs}
+    for seed in seeds:  # seeds outermost: a matrix stopped early has every setting of its first seeds
+        for name in names:
+            if (name, seed) in done:
+                continue
             out = root / name / f"seed{seed}"
             out.mkdir(parents=True, exist_ok=True)
             argv_run = [a.replace("{out}", str(out)).replace("{seed}", str(seed)) for a in command]

@@ -30,6 +30,13 @@ def test_matrix_runs_the_command_under_each_setting_and_collects_its_figures(tmp
     assert runs[("native", 0)]["capability"] == doc["native"]
     assert doc["summary"]["threads"]["worst"] == 1 and doc["summary"]["threads"]["runs"] == 6
     assert "| default | 3 | 0 |" in (out / "matrix.md").read_text()
+    # Called again with one more seed, it runs only that seed's settings and keeps the recorded runs.
+    first = (out / "native" / "seed0" / "results.json").stat().st_mtime_ns
+    again = [a if a != "0,3" else "0,3,5" for a in cmd]
+    subprocess.run(again, check=True, capture_output=True, text=True)
+    doc = json.loads((out / "matrix.json").read_text())
+    assert sorted(r["setting"] for r in doc["runs"] if r["seed"] == 5) == ["default", "native", "portable"]
+    assert len(doc["runs"]) == 9 and (out / "native" / "seed0" / "results.json").stat().st_mtime_ns == first
 
 
 def test_matrix_lists_only_what_the_cpu_has_and_refuses_unknown_settings(tmp_path):
