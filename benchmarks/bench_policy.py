@@ -40,7 +40,7 @@ def _sequences(n: int, t: int, d: int, seed: int = 0) -> Sequences:
     return Sequences(x, lengths, start, torch.randint(0, 3, (n,), generator=g), ["u"] * n, np.zeros(n, int))
 
 
-KEPT = 8  # the most points the selection criterion keeps (docs/encoders.md); the demo's encoder keeps 2
+KEPT = 8  # the most points the selection keeps (docs/encoders.md); the quick demo's encoders keep 1-8
 
 
 def _control_setup(

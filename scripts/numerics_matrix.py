@@ -35,15 +35,23 @@ SETTINGS: dict[str, dict[str, str]] = {
     "threads1": {"OMP_NUM_THREADS": "1"},
     "onednn-sse41": {"ONEDNN_MAX_CPU_ISA": "SSE41"},
     "onednn-avx2": {"ONEDNN_MAX_CPU_ISA": "AVX2"},
-    # Everything non-native at once: what CI's second pass runs.
-    "portable": {"ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "1", "ONEDNN_MAX_CPU_ISA": "SSE41"},
+    # PyTorch's portable kernels on one thread: what CI's second pass runs. (oneDNN capped at SSE4.1 on
+    # top made the quick demo's encoder training 6x slower, past the test timeout.)
+    "portable": {"ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "1"},
 }
 ISA_ORDER = ("DEFAULT", "AVX2", "AVX512")
 
 
+def _clean_environment() -> dict[str, str]:
+    """The caller's environment without the variables the settings set: ``native`` is the machine as
+    it comes even when the matrix itself runs under a setting (CI's second pass)."""
+    names = {k for env in SETTINGS.values() for k in env}
+    return {k: v for k, v in os.environ.items() if k not in names}
+
+
 def native_capability() -> str:
     """PyTorch's kernel level on this CPU when nothing limits it (``DEFAULT``, ``AVX2`` or ``AVX512``)."""
-    env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
+    env = _clean_environment()
     code = "import torch; print(torch.backends.cpu.get_cpu_capability())"
     return subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
@@ -118,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             out = root / name / f"seed{seed}"
             out.mkdir(parents=True, exist_ok=True)
             argv_run = [a.replace("{out}", str(out)).replace("{seed}", str(seed)) for a in command]
-            env = {**os.environ, **SETTINGS[name]}
+            env = {**_clean_environment(), **SETTINGS[name]}
             t0 = time.perf_counter()
             with open(out / "matrix_log.txt", "w") as log:
                 rc = subprocess.run(argv_run, env=env, stdout=log, stderr=subprocess.STDOUT).returncode

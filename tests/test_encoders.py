@@ -280,6 +280,9 @@ def test_spatial_inference_path_equals_the_training_path_and_follows_weight_chan
         reference = enc.raw_features(x).detach()  # the training path (autograd on)
     with torch.no_grad():
         fast = enc.raw_features(x)  # folded batch norm, channels-last
+    # Points lie in [-1, 1]; the two paths sum the same products (<= 800 per output, a 1024-cell
+    # expectation) in another order, so they differ by a few float32 ulps of O(1) values (~1e-6, whatever
+    # the kernels): 1e-5 leaves ten times that.
     assert torch.allclose(fast, reference, atol=1e-5) and not torch.equal(fast, torch.zeros_like(fast))
     with torch.no_grad():
         enc.conv[0].weight.mul_(-1.0)  # a weight change must not be served from the folded cache

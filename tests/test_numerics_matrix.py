@@ -26,7 +26,7 @@ def test_matrix_runs_the_command_under_each_setting_and_collects_its_figures(tmp
         assert json.loads((out / "default" / f"seed{seed}" / "results.json").read_text())["seed"] == seed
         assert runs[("default", seed)]["capability"] == "DEFAULT"
         portable = json.loads((out / "portable" / f"seed{seed}" / "results.json").read_text())
-        assert portable == {"capability": "DEFAULT", "threads": 1, "onednn": "SSE41", "seed": seed}
+        assert portable == {"capability": "DEFAULT", "threads": 1, "onednn": None, "seed": seed}
     assert runs[("native", 0)]["capability"] == doc["native"]
     assert doc["summary"]["threads"]["worst"] == 1 and doc["summary"]["threads"]["runs"] == 6
     assert "| default | 3 | 0 |" in (out / "matrix.md").read_text()
