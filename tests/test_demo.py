@@ -26,7 +26,7 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
         assert (out / path).is_file(), path
     # Quality levels met by every calibration run of `demo --quick` over seeds x numerics settings
     # (docs/numerics.md): the closed-loop joint path on training positions follows the expert's
-    # (time-aligned RMSE below 0.3 x that of a robot standing still; measured 0.05-0.16, a stalled policy
+    # (time-aligned RMSE below 0.3 x that of a robot standing still; measured 0.048-0.160, a stalled policy
     # 0.4-0.7), and the policy relocates and pushes the block into the goal on at least 3 of its 5
     # trained-position episodes (measured 3-5). Whether the arm then stops within the 0.05 rad of HOME
     # that success also asks turns on the last bits at this training length (success 0-5 of 5), so
