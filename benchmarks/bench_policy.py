@@ -8,7 +8,7 @@ DESIGN.md (T=187 steps, 8 joints, 64x64 RGB, batch 5, recurrent size 50).
 Run: ``.venv/bin/python benchmarks/bench_policy.py``. Prints a table, writes
 ``benchmarks/results/policy.json``. Target: control step <= 1 ms median. ``--control-only --json F``
 measures the control step alone (the control loop's path against the modules as trained) and writes
-``F``: what ``scripts/numerics_matrix.py`` runs under each setting (docs/benchmarks.md).
+``F``: what ``scripts/numerics_matrix.py`` runs under each setting (docs/numerics.md).
 """
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ def control_only(path: str) -> None:
 def main() -> None:
     import argparse
 
-    p = argparse.ArgumentParser(description="attractor-LSTM speed (docs/benchmarks.md)")
+    p = argparse.ArgumentParser(description="attractor-LSTM speed (docs/benchmarks.md, docs/numerics.md)")
     p.add_argument("--control-only", action="store_true", help="measure the control step alone")
     p.add_argument("--json", default="control.json", help="with --control-only: where to write it")
     args = p.parse_args()
