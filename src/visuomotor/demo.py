@@ -38,44 +38,27 @@ class DemoConfig:
     out: str = "runs/demo"
     quick: bool = False
     seed: int = 0
-    #: **(design choice, docs/policy.md, v19)** 8 (the quick run 4): on the demo's data the encoder keeps
-    #: the same seven points after 8 epochs as after 10 and its policy meets every target (100 / 100 /
-    #: 94 / 93%), in 80% of the time; after 6 it kept an eighth point and its policy fell to 84 / 72 /
-    #: 86 / 78%.
+    #: Encoder epochs (the quick run 4): 8 keep the points 10 do, in 80% of the time.
     encoder_epochs: int = 8
     policy_epochs: int = 300
-    #: Sequences per LSTM training step (``PolicyTrainConfig.batch_size``). **(design choice,
-    #: docs/policy.md)** The quick run uses 32 (its whole training split, one step per epoch) with 600
-    #: epochs: a step costs about the same at 8 or 32 sequences on one thread (the per-time-step Python
-    #: loop dominates). With 400 epochs (v14-v19) its trained success over 20 episodes was a rounding
-    #: lottery (20 / 80 / 20% over seeds 0-2 after a change of ~4e-6 in the features, 60% before); with
-    #: 600 it is 100 / 80 / 100 / 60% over seeds 0-3, in ~60 s of training on one thread (v20).
+    #: Sequences per LSTM step; the quick run uses 32 (its whole split) for 600 epochs, since a step costs
+    #: the same at 8 or 32 sequences and 400 epochs left its success to the rounding.
     policy_batch_size: int = 8
     episodes: int = 100
-    #: **(design choice, docs/policy.md)** The share of disturbed demos in the demo's dataset: 0.35 (40
-    #: of 115 demos) instead of ``collect``'s default 0.2 (19 of 94). Same policy seed, 100 episodes:
-    #: disturbed 65 -> 94%, the other conditions equal or better. The encoder trains on the file's first
-    #: demos, the ones ``collect``'s default share records (:attr:`encoder_demos`): trained on all 115 it
-    #: kept a single weak point and the policy failed (docs/policy.md).
+    #: Share of disturbed demos (40 of 115; ``collect``'s default 0.2): it lifts the disturbed condition.
+    #: The encoder trains on the demos ``collect``'s default share records (:attr:`encoder_demos`).
     recover_share: float = 0.35
     #: Worker processes of the collection (the same file as one process writes) and of the evaluation
     #: (one PyTorch thread each; the conditions are shared among them).
     workers: int = 2
-    #: Rows of rest at the end of every demo in the LSTM's training (``PolicyTrainConfig.rest_steps``).
-    #: **(design choice, docs/policy.md, v16)** 10 (the quick run 20), held at HOME itself
-    #: (``rest_posture = "start"``): without them the policy stopped short of HOME with the block in the
-    #: goal (the demo's encoder on this machine: 44 / 44 / 50 / 28% trained / held-out / distractor /
-    #: disturbed; 10 rows at the demos' last posture 88 / 88 / 80 / 70%; at HOME 92 / 96 / 89 / 69%; at
-    #: HOME with lambda 0.1, 100 / 100 / 96 / 94%).
+    #: Rows of rest at the end of every demo (``PolicyTrainConfig.rest_steps``; the quick run 20), so the
+    #: policy learns to come to rest at HOME instead of short of it.
     rest_steps: int = 10
-    #: Where those rows hold the arm (``PolicyTrainConfig.rest_posture``): the demos end on the first step
-    #: that counts as success, 0.02-0.04 rad short of HOME (the tolerance is 0.05), and rest there teaches
-    #: the policy to stop at the tolerance's edge.
+    #: Where those rows hold the arm: HOME itself, since the demos end at the edge of HOME's tolerance.
     rest_posture: str = "start"
-    #: The constraint's weight (``PolicyTrainConfig.lam``). **(design choice, docs/policy.md, v16)** 0.1
-    #: with the rows of rest at HOME (this machine, seed 0: 92 / 96 / 89 / 69% with 0.3; with 0.1 see
-    #: ``rest_steps``). The quick run uses 0.03 (v17: trained 4 / 4 / 3 of 5 over seeds 0-2 against
-    #: 2 / 3 / 3 with 0.1; its 400 steps leave the arm short of HOME more often with a stronger pull).
+    #: The constraint's weight (``PolicyTrainConfig.lam``): 0.1 with the rows of rest at HOME (the quick
+    #: run 0.03: a stronger pull left its short training's arm short of HOME). Figures:
+    #: docs/experiments/policy-history.md.
     lam: float = 0.1
 
     def __post_init__(self) -> None:

@@ -27,7 +27,7 @@ from visuomotor.policies.base import Policy
 class ShiftedEncoder:
     """An encoder whose features carry a steady offset (normalised units, as the LSTM reads them): the
     policy's view of a scene whose points sit a little off, as a changed table colour moves them
-    (docs/policy.md, v15). The offset is set per episode; the images themselves are not changed."""
+    (docs/experiments/policy-history.md). The offset is set per episode; the images themselves are not changed."""
 
     def __init__(self, encoder: ImageEncoder) -> None:
         self.inner = encoder

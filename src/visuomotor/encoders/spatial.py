@@ -69,8 +69,7 @@ class SpatialSoftmax(nn.Module):
 
         The paper's point is the expectation over the whole map, which a second bright spot anywhere in
         the image (a distractor) pulls towards itself through the softmax's tails; around the peak the
-        point follows the strongest response only. **(design choice, not in the paper; docs/encoders.md,
-        "The readout around the peak", and docs/policy.md, v13)**
+        point follows the strongest response only. Not the default (docs/encoders.md).
         """
         b, c, h, w = dist.shape
         p = dist.reshape(b, c, h * w)
@@ -190,8 +189,7 @@ def _by_nnpack(stride: tuple[int, ...]) -> bool:
 def _layout(weight: torch.Tensor, stride: tuple[int, ...]) -> torch.Tensor:
     """A folded weight in the memory layout its convolution runs fastest with: contiguous (NCHW) for
     NNPACK and for the strided first layer on oneDNN, which then hands NNPACK its input without a copy
-    (v20: 170 against 236 us at batch 1 with the channels-last output and its copy, 70 against 117 ms
-    at batch 256, one thread; docs/benchmarks.md); channels-last for a stride-1 layer on oneDNN (the
+    (docs/benchmarks.md); channels-last for a stride-1 layer on oneDNN (the
     fallback without NNPACK)."""
     last = tuple(stride) == (1, 1) and not _by_nnpack(stride)
     return weight.contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)

@@ -49,8 +49,7 @@ class AttractorLSTMConfig:
     input_noise: float = 0.0
     #: Weight of an extra term on the joint error of each unit's *arrival* (the predicted posture at the
     #: step a unit ends, closed loop as in training), ``arrival_weight * mean ||j_pred - j_demo||^2``.
-    #: **(design choice, not in the paper; docs/policy.md, v16)** With the residual output a return
-    #: motion that under-travels is never completed (the arm stalls short of HOME); 0 = off.
+    #: Tried against a return that stalls short of HOME and not adopted (docs/experiments/policy-history.md); 0 = off.
     arrival_weight: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 

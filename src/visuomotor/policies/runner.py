@@ -132,9 +132,8 @@ class AttractorPolicy:
 class EnsemblePolicy:
     """Several attractor policies driving one robot: each member encodes the image and steps its own
     LSTM on the measured joints, and the robot is sent the mean of their commands. The decoded state
-    sequence is the first member's. **(design choice, not in the paper; docs/policy.md, v15)** It asks
-    whether seeds' errors cancel; measured on the compound-push distractor they do not (the members,
-    reading one encoder, fail mostly in the same episodes)."""
+    sequence is the first member's. Not the default: the members, reading one encoder, fail mostly in
+    the same episodes (docs/experiments/policy-history.md)."""
 
     def __init__(self, members: list[AttractorPolicy]) -> None:
         if len(members) < 2:

@@ -48,20 +48,15 @@ class PolicyTrainConfig:
     chain_units: int = 0
     drop_holds: bool = True
     #: Rows of rest appended to every demo's last unit: copies of its final row, the arm at rest where the
-    #: demo ended (HOME, the block in the goal). **(design choice, docs/policy.md)** Without them the
-    #: network has never seen the arm *stay* at HOME: closed loop it stopped 3-4 cm short of HOME with the
-    #: block in the goal (every failure of the quick demo, most of the trained-position ones) or went on
-    #: into ``approach``. 0 = off.
+    #: demo ended (HOME, the block in the goal). Without them the network never sees the arm *stay* at
+    #: HOME and stops short of it or goes on into ``approach``. 0 = off.
     rest_steps: int = 0
     #: Where the rows of rest hold the arm: ``"last"``, the demo's final recorded posture; ``"start"``,
     #: the posture the demos start from (the start state's, e.g. HOME: the median first row of the demos
-    #: that begin there). **(design choice, docs/policy.md, v16)** A demo ends on the first step that
-    #: counts as success, with the arm 0.02-0.04 rad short of HOME (the tolerance is 0.05): rest rows
-    #: there teach the policy to stop at the tolerance's edge, and a little error leaves it outside.
+    #: that begin there). A demo ends on the first step that counts as success, at the edge of HOME's
+    #: tolerance, so ``"last"`` teaches the policy to stop at that edge.
     rest_posture: str = "last"
-    #: The constraint's weight; **(design choice, docs/policy.md)** 0.3: with 1.0 the hidden state reached
-    #: the HOME attractor before the arm reached HOME (trained success 36 / 60% on seeds 1 / 2; 92 / 88%
-    #: with 0.3).
+    #: The constraint's weight: with 1.0 the hidden state reached the HOME attractor before the arm did.
     lam: float = 0.3
     hidden: int = 64
     epochs: int = 300
@@ -70,7 +65,7 @@ class PolicyTrainConfig:
     lr_schedule: str = "cosine"
     #: ``"last"``: keep the final epoch's weights (the cosine schedule ends at 2% of the rate); ``"best"``:
     #: the epoch with the lowest validation loss. The validation loss is measured with the measured image
-    #: features and did not predict closed-loop success (docs/policy.md).
+    #: features and did not predict closed-loop success.
     keep: str = "last"
     #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
     snapshot_every: int = 0
@@ -78,9 +73,8 @@ class PolicyTrainConfig:
     val_share: float = 0.1
     blend_joints: float = 0.0
     blend_features: float = 1.0
-    #: Training only: noise (std, normalised units) on the fed-back joint inputs. **(design choice,
-    #: docs/policy.md)** 0.02: it teaches the network to steer back from states off the demonstrations
-    #: (trained-position success 88 / 92 / 88% on seeds 0-2 without it, 96 / 100 / 92% with it).
+    #: Training only: noise (std, normalised units) on the fed-back joint inputs, so the network learns
+    #: to steer back from states off the demonstrations.
     input_noise: float = 0.02
     #: Weight of the joint error at each unit's arrival (``AttractorLSTMConfig.arrival_weight``); 0 = off.
     arrival_weight: float = 0.0
@@ -94,7 +88,7 @@ class PolicyTrainConfig:
     feature_noise: float = 0.0
     #: Training only: one Gaussian offset (std, normalised units) per sequence and feature added to the
     #: image-feature inputs throughout the sequence (targets clean): a scene change that moves the points
-    #: a little and steadily, as the distractor's table colour does (docs/policy.md, v15). 0 = off.
+    #: a little and steadily, as the distractor's table colour does. Not adopted; 0 = off.
     feature_shift: float = 0.0
     #: Training only: the share of training sequences (drawn per epoch) whose image features — inputs and
     #: targets alike — are the encoder's features of a changed copy of the demo's images (one still
@@ -176,7 +170,7 @@ def hold_spans(rng: np.random.Generator, shape: tuple[int, int], rate: float, st
     """Sample-and-hold indices ``[B, T]``: step t reads the features of step ``idx[b, t] <= t``.
 
     Each step starts a hold with probability ``rate``; a hold of ``L ~ U{steps}`` steps repeats the
-    features the network saw at the step before it. Why (**design choice**, docs/policy.md "causal confusion"): with the
+    features the network saw at the step before it. Why (causal confusion, docs/experiments/policy-history.md): with the
     joints closed loop and the features open loop, the block's measured motion during a push tells the
     network the demonstrator's timing, which its own closed-loop joints cannot; trained on that, the
     network *follows* the block instead of moving it, and in closed loop — where the block moves only
@@ -326,9 +320,8 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
 
     The expert ends every unit with 2-4 steps of holding the attractor posture. Kept in training, those
     steps teach "near the attractor with the arm at rest, stay", and closed loop the network's state
-    settles into the attractor as a fixed point and the next unit never starts (docs/policy.md, v4).
-    Without them every training step moves, and a unit flows straight into the next.
-    **(design choice; docs/policy.md gives the figures.)**
+    settles into the attractor as a fixed point and the next unit never starts. Without them every
+    training step moves, and a unit flows straight into the next.
     """
     from visuomotor.envs.task_graph import UnitSegment
 

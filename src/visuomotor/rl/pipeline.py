@@ -38,9 +38,8 @@ JSON_KEYS = ("final_distance_cm", "trials_per_condition", "cost_per_iteration")
 #: in Pusher's 64x64 view the object and the arm are a few pixels, their softmax maps spread, and at 0.5
 #: no point that follows them was kept (one static point instead). Moving and smooth are still required.
 RL_MIN_PRESENCE = 0.1
-#: Feature points of the pipeline's spatial encoder (the encoder issue's default is 16) **(design choice,
-#: docs/rl.md v15)**: with 16 no point followed Pusher's object (best R^2 0.19-0.41 over two cameras);
-#: with 32 one did (R^2 0.84 for the object, 0.22 for the tip).
+#: Feature points of the pipeline's spatial encoder: with 16 no point followed Pusher's object, with 32
+#: one did (docs/experiments/rl-history.md).
 RL_POINTS = 32
 
 
@@ -194,7 +193,7 @@ def mapped_target(features: np.ndarray, object_map: tuple[np.ndarray, np.ndarray
 
     In Pusher's goal image the palm stands against the object where a push ends, and a point that
     follows the object in the rollouts is drawn towards the palm: read through the map, the image's
-    target put the object 7-10 cm short of the goal (docs/rl.md, v18)."""
+    target put the object 7-10 cm short of the goal (docs/experiments/rl-history.md)."""
     A, a = object_map
     return features + np.linalg.pinv(A) @ (np.asarray(goal, dtype=np.float64) - (A @ features + a))
 
@@ -457,7 +456,7 @@ def candidate_score(keypoints: dict[str, Any]) -> float:
     alone (no object position): the largest ``presence x position std`` over its kept points. A point
     locked on the object is both concentrated (presence near 1) and spread over the rollouts (std
     0.15-0.2 of the half image); points on the arm are diffuse and points on the table or the goal
-    static **(design choice, docs/rl.md v23)**. 0 when no point is kept."""
+    static (docs/experiments/rl-history.md). 0 when no point is kept."""
     rows = [r for r in keypoints["points"] if r["kept"]]
     return max((r["presence_mean"] * r["position_std"] for r in rows), default=0.0)
 

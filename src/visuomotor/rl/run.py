@@ -96,9 +96,7 @@ class RLConfig:
     gps_step: str = "reset"
     #: What the GPS stage starts from besides the controllers: ``"none"``, or ``"previous"``, the previous
     #: stage's last rollouts per condition (``samples.safetensors``: its dynamics priors' trajectories) for
-    #: its own priors and its first S-step (more states to imitate on, no extra trial). ``previous``
-    #: **(v22, docs/gps.md)**: Reacher 1.01 / 2.48 cm (conditions / held out, seeds 0-2) against 1.46 /
-    #: 2.75 with ``none``; Pusher 5.79 / 5.16 against 6.54 / 5.64.
+    #: its own priors and its first S-step (more states to imitate on, no extra trial; docs/gps.md).
     gps_samples: str = "previous"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     #: Which controller a stage returns per condition: ``"last"`` (the final update, never sampled) or
@@ -172,22 +170,12 @@ class RLConfig:
 
 #: Per-environment defaults of the initial controller (``RLConfig.for_env``): PD gains on the joints
 #: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]);
-#: Reacher also takes a larger KL step and quadratic distance weight (docs/rl.md has the seeds that set them).
-#: Pusher **(design choice, docs/rl.md v14)**: exploration variance 0.1, tip-to-object weight 0.1 (the palm
-#: pushes with the object's centre 1.5-3 cm ahead of its own) and the blind/vision target terms at the last
-#: step only (at every step they drew the tip straight to the push end, past the object); **(v15)** each
-#: stage keeps the sampled controller of lowest rollout cost (``keep="best"``): its last updates often undo
-#: the pushes (the fitted linear models of the soft contact predict gains the rollouts do not show).
-#: Stage 4 seeds its dynamics prior with the stage-2 image rollouts (``vision_prior="images"``) **(v18)**:
-#: vision 5.68 / 7.11 / 7.10 cm over seeds 0-2 against 6.88 / 8.82 / 8.73 without. Stage 4 starts from
-#: stage 1's KL step multiplier (``vision_step="inherit"``) **(v21)**: over seeds 0-4 it halves the first
-#: update's damage and lowers the vision mean (docs/rl.md v21), though not on every seed; and it takes 8
-#: rollouts per iteration for 11 iterations instead of 5 for 15 (149 trials per condition in all) **(v21)**.
-#: Stage 3 picks its encoder from three seeds by the sharpest moving kept point (``encoder_candidates``)
-#: **(v23)**: over seeds 0-8 a kept point then follows the object (R^2 >= 0.99) on eight seeds of nine
-#: and vision beats blind on all nine, 5.48 against 7.31 cm (docs/rl.md v23; v21: 0.33 +- 0.65 cm apart).
-#: Reacher keeps its best sampled controller too **(v16)**: on v16's machine the last one left one
-#: condition at 9.5 cm (mean 2.74 cm, the CI bound is 2), the best 2.2 cm (mean 1.13).
+#: Reacher also takes a larger KL step and quadratic distance weight. Pusher: tip-to-object weight 0.1
+#: (the palm pushes with the object's centre ahead of its own) and the target terms at the last step only
+#: (at every step they drew the tip past the object). Each stage keeps its lowest-cost sampled controller,
+#: since the last updates of this soft contact often undo the pushes. Stage 4 seeds its dynamics prior with
+#: the stage-2 rollouts, inherits stage 1's KL step and takes 8 rollouts x 11 iterations; stage 3 picks its
+#: encoder from three seeds. The figures behind each: docs/experiments/rl-history.md.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Reacher-v5": {
         "kp": 2.0,

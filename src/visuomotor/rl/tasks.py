@@ -28,8 +28,7 @@ STATES = ("oracle", "vision", "blind")
 #: Top-down cameras that frame arm, object and goal (the defaults are too far: the object is ~2 px).
 CAMERAS: dict[str, dict[str, Any]] = {
     # Over the workspace (the conditions, the goal and the push): the object ~11 px across at 64x64, the
-    # gripper and forearm in view, the shoulder not (docs/rl.md v15: at 1.15 m it was ~6 px and no feature
-    # point followed it).
+    # gripper and forearm in view, the shoulder not (farther, no feature point followed the object).
     "Pusher-v5": {
         "trackbodyid": -1,
         "distance": 0.7,
@@ -214,7 +213,7 @@ class GymTask:
         gripper, where the palm pushes — is turned towards it and its local z axis to the vertical, so
         the palm lies flat and the two fingers straddle the object at its height (with the x axis alone
         the palm could stand upright, its lower end on the table, and the tip not come down to the
-        object: docs/rl.md v14).
+        object).
         """
         n = self.spec.arm_joints
         data = mujoco.MjData(self.model)
