@@ -44,9 +44,9 @@ KEPT = 8  # the most points the selection keeps (docs/encoders.md); the quick de
 
 
 def _control_setup(
-    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, kept: int = KEPT, readout: int = 0
+    hidden: int, joints: int, kernels: tuple[int, ...] | None = None, kept: int = KEPT
 ) -> tuple[torch.nn.Module, AttractorLSTM]:
-    enc_cfg = EncoderTrainConfig(data="", out="", readout_window=readout).model_config()
+    enc_cfg = EncoderTrainConfig(data="", out="").model_config()
     if kernels is not None:  # a lighter encoder candidate (same channels, smaller kernels)
         enc_cfg["kernels"] = kernels
     encoder = build_encoder("spatial", enc_cfg).eval()
@@ -58,12 +58,12 @@ def _control_setup(
 
 
 def control_steps(
-    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str, int, int]],
+    variants: dict[str, tuple[int, int, tuple[int, ...] | None, str, int]],
     rounds: int = ROUNDS,
     steps: int = 200,
 ) -> dict[str, dict[str, float]]:
     """Median and p95 of encode + one LSTM step for each variant ``name: (hidden, joints, kernels, path,
-    kept points, readout window)``, the variants interleaved round by round so that drift of this shared machine hits
+    kept points)``, the variants interleaved round by round so that drift of this shared machine hits
     all of them.
 
     ``path``: ``"encode"`` is the control loop's (folded batch norm and temperature, NNPACK for the
@@ -72,12 +72,12 @@ def control_steps(
     ``"modules"`` runs everything as trained, through the modules (separate batch norm, oneDNN,
     ``nn.LSTMCell`` and ``nn.Linear`` called as modules): the baseline.
     """
-    setups = {name: _control_setup(h, j, k, n, w) for name, (h, j, k, _, n, w) in variants.items()}
+    setups = {name: _control_setup(h, j, k, n) for name, (h, j, k, _, n) in variants.items()}
     image = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
     lat: dict[str, list[float]] = {name: [] for name in variants}
     with torch.no_grad():
         for r in range(rounds + 1):
-            for name, (_, joints, _, path, _, _) in variants.items():
+            for name, (_, joints, _, path, _) in variants.items():
                 encoder, model = setups[name]
                 j = torch.zeros(1, joints)
                 hc = model.initial_state(torch.tensor([0]))
@@ -199,7 +199,7 @@ def training(hidden: int, joints: int, t: int, batch: int, n: int, tmp: Path, na
 
 def control_only(path: str) -> None:
     """The control step at the default shapes against the modules as trained, written to ``path``."""
-    control = control_steps({"default": (64, 5, None, "encode", KEPT, 0), "modules": (64, 5, None, "modules", KEPT, 0)})
+    control = control_steps({"default": (64, 5, None, "encode", KEPT), "modules": (64, 5, None, "modules", KEPT)})
     control["ratio"] = control["default"]["median_ms"] / control["modules"]["median_ms"]
     control["threads"] = torch.get_num_threads()
     control["capability"] = torch.backends.cpu.get_cpu_capability()
@@ -219,18 +219,16 @@ def main() -> None:
         control_only(args.json)
         return
     # The control loop's path at both shapes, beside the folded all-points path, the modules as trained
-    # (the baseline), the readout around each map's peak and a lighter candidate (3x3 kernels; its
+    # (the baseline) and a lighter candidate (3x3 kernels; its
     # encoder quality is not measured).
     control = control_steps(
         {
-            "default": (64, 5, None, "encode", KEPT, 0),
-            "peer": (50, 8, None, "encode", KEPT, 0),
-            "default_all_points_folded": (64, 5, None, "folded", KEPT, 0),
-            "default_modules_as_trained": (64, 5, None, "modules", KEPT, 0),
-            "default_2_points": (64, 5, None, "encode", 2, 0),
-            "default_2_points_peak_readout": (64, 5, None, "encode", 2, 8),
-            "default_peak_readout": (64, 5, None, "encode", KEPT, 8),
-            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode", KEPT, 0),
+            "default": (64, 5, None, "encode", KEPT),
+            "peer": (50, 8, None, "encode", KEPT),
+            "default_all_points_folded": (64, 5, None, "folded", KEPT),
+            "default_modules_as_trained": (64, 5, None, "modules", KEPT),
+            "default_2_points": (64, 5, None, "encode", 2),
+            "kernels_7_3_3": (64, 5, (7, 3, 3), "encode", KEPT),
         }
     )
     rows = []

@@ -92,4 +92,5 @@ def test_train_policy_flags_default_to_the_config_and_override_it():
     )
     cfg = policy_config(args)
     assert not cfg.chain and cfg.feature_hold == 0 and cfg.batch_size == 32 and cfg.constraint == "single"
-    assert policy_config(build_parser().parse_args([*base, "--chain-units", "2"])).chain
+    with pytest.raises(SystemExit):  # an option removed with its experiment is refused, not ignored
+        build_parser().parse_args([*base, "--chain-units", "2"])

@@ -41,48 +41,6 @@ def test_lower_temperature_is_closer_to_the_argmax():
     assert errs[-1] < 0.02 < errs[0]
 
 
-def test_peak_readout_ignores_a_second_spot_that_pulls_the_whole_map_expectation():
-    h = w = 16
-    fmap = torch.full((1, 1, h, w), -1e4)
-    fmap[0, 0, 4, 4], fmap[0, 0, 4, 5] = 0.0, -0.5  # the main response, two cells
-    fmap[0, 0, 12, 13] = -1.0  # a weaker distractor far away
-    sm = SpatialSoftmax(h, w, temperature=1.0)
-    step = 2 / (w - 1)
-    whole, peak = sm(fmap)[0, 0], sm(fmap, window=2)[0, 0]
-    e = math.exp(-0.5)
-    expected_x = -1 + (4 + 5 * e) / (1 + e) * step  # the two main cells, renormalised
-    assert peak[0].item() == pytest.approx(expected_x, abs=1e-5)
-    assert peak[1].item() == pytest.approx(-1 + 4 * step, abs=1e-5)
-    assert (whole - peak).norm().item() > 0.25  # the whole map's expectation is pulled towards the distractor
-    torch.manual_seed(0)
-    smooth = torch.randn(2, 3, h, w)
-    assert torch.allclose(sm(smooth, window=h), sm(smooth), atol=1e-6)  # a window over the whole map
-
-
-def test_spatial_encode_uses_the_configured_readout_on_both_paths():
-    torch.manual_seed(0)
-    enc = SpatialAutoencoder(
-        SpatialAEConfig(
-            image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=8, readout_window=1
-        )
-    ).eval()
-    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
-    with torch.no_grad():
-        enc.kept[[0]] = 0.0
-        x = enc.preprocess(imgs)
-        _, dist = enc.points_and_distribution(x)
-        reference = enc.softmax.peak_expectation(dist, 1).flatten(1)
-        assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
-        assert torch.allclose(enc.normalised_features(imgs), enc.normalise(reference), atol=1e-5)
-    with pytest.raises(ValueError, match="readout_window"):
-        SpatialAEConfig(readout_window=-1)
-    from visuomotor.encoders.train import EncoderTrainConfig
-
-    assert EncoderTrainConfig(data="", out="", readout_window=4).model_config()["readout_window"] == 4
-    with pytest.raises(ValueError, match="spatial encoder only"):
-        EncoderTrainConfig(data="", out="", model="cae", readout_window=4)
-
-
 def test_presence_is_high_for_a_spot_and_low_for_two():
     fmap = torch.full((1, 2, 16, 16), -1e4)
     fmap[0, 0, 8, 8] = 0.0
@@ -373,82 +331,6 @@ def test_colour_jitter_shifts_each_window_by_one_seeded_offset():
     assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, jitter=0.1)[0]["images"], images[:6])  # val
 
 
-def test_background_jitter_shifts_the_table_only_by_one_seeded_offset_per_window():
-    from visuomotor.data.frames import FrameSet
-    from visuomotor.encoders.train import WindowBatches
-
-    n = 6
-    images = torch.full((n, 3, 8, 8), 100, dtype=torch.uint8)  # the table
-    images[:, :, 2:4, 2:4] = torch.tensor([200, 30, 30], dtype=torch.uint8)[:, None, None]  # a red block on it
-    frames = FrameSet(images, np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, int), np.arange(n), "x")
-    a = WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]["images"]
-    assert torch.equal(a, WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]["images"])  # seeded
-    shift = (a.to(torch.int16) - images.to(torch.int16)).view(2, 3, 3, 8, 8)
-    block = torch.zeros(8, 8, dtype=torch.bool)
-    block[2:4, 2:4] = True
-    assert torch.equal(shift[..., block], torch.zeros_like(shift[..., block]))  # the block keeps its colour
-    for w in range(2):  # the table: one offset per window and channel, within +-0.1 * 255, not all zero
-        for c in range(3):
-            values = shift[w, :, c][:, ~block].unique()
-            assert len(values) == 1 and abs(int(values[0])) <= 26
-    assert shift.abs().sum() > 0
-    assert torch.equal(WindowBatches(frames, 2, seed=None, epoch=0, background=0.1)[0]["images"], images)  # val
-    paired = WindowBatches(frames, 2, seed=0, epoch=0, jitter=0.1, background=0.1, pair=True)[0]
-    assert torch.equal(paired["images"], WindowBatches(frames, 2, seed=0, epoch=0, jitter=0.1)[0]["images"])
-    assert not torch.equal(paired["shifted"], paired["images"])
-    assert "shifted" not in WindowBatches(frames, 2, seed=0, epoch=0, background=0.1)[0]
-
-
-def test_consistency_term_adds_the_points_move_under_the_shift_and_its_gradient_reduces_it():
-    torch.manual_seed(0)
-    cfg = dict(image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=16, consistency=2.0)
-    enc = SpatialAutoencoder(SpatialAEConfig(**cfg)).train()
-    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
-    shifted = (imgs.to(torch.int16) + 40).clamp(0, 255).to(torch.uint8)
-    plain, _ = enc.loss({"images": imgs, "window": 3})
-    paired, metrics = enc.loss({"images": imgs, "window": 3, "shifted": shifted})
-    assert metrics["consistency"] > 0
-    assert torch.isclose(paired - plain, torch.tensor(2.0 * metrics["consistency"]), rtol=1e-4)
-    _, same = enc.loss({"images": imgs, "window": 3, "shifted": imgs})
-    assert same["consistency"] < 1e-10
-    opt = torch.optim.Adam(enc.parameters(), lr=1e-2)
-    for _ in range(30):
-        opt.zero_grad()
-        loss, m = enc.loss({"images": imgs, "window": 3, "shifted": shifted})
-        loss.backward()
-        opt.step()
-    assert m["consistency"] < 0.5 * metrics["consistency"]
-    from visuomotor.encoders.train import EncoderTrainConfig
-
-    with pytest.raises(ValueError, match="background_jitter"):
-        EncoderTrainConfig(data="", out="", consistency=1.0)
-    paired = EncoderTrainConfig(data="", out="", consistency=1.0, background_jitter=0.1)
-    assert paired.model_config()["consistency"] == 1
-
-
-def test_readout_sharpness_lowers_a_distant_spots_pull_and_serves_both_paths():
-    from visuomotor.encoders.spatial import SpatialSoftmax
-
-    softmax = SpatialSoftmax(9, 9, temperature=1.0, learnable=False)
-    logits = torch.zeros(1, 1, 9, 9)
-    logits[0, 0, 4, 4] = 6.0  # the object, at the centre
-    logits[0, 0, 0, 8] = 4.0  # a weaker distant spot, top right
-    pull = [softmax(logits, sharpness=k)[0, 0].abs().max().item() for k in (1.0, 2.0, 4.0)]
-    assert pull[0] > pull[1] > pull[2] > 0 and pull[2] < 0.05 * pull[0]
-    torch.manual_seed(0)
-    cfg = dict(image_size=32, channels=(8, 4), kernels=(5, 3), strides=(2, 1), decoded_size=8, readout_sharpness=3.0)
-    enc = SpatialAutoencoder(SpatialAEConfig(**cfg)).eval()
-    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
-    with torch.no_grad():
-        x = enc.preprocess(imgs)
-        reference = enc.softmax(enc.conv(x), sharpness=3.0).flatten(1)
-        assert torch.allclose(enc.raw_features(x), reference, atol=1e-5)
-        assert torch.allclose(enc.normalised_features(imgs), enc.normalise(reference), atol=1e-5)
-        assert not torch.allclose(reference, enc.softmax(enc.conv(x)).flatten(1), atol=1e-3)
-    with pytest.raises(ValueError, match="readout_sharpness"):
-        SpatialAEConfig(readout_sharpness=0.5)
-
-
 def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
     torch.manual_seed(0)
     enc = ENCODERS[1]()
@@ -488,40 +370,13 @@ def test_spatial_encode_runs_the_kept_channels_only_and_equals_the_full_path():
     assert not torch.allclose(after, before, atol=1e-3)
 
 
-def test_painted_shapes_sit_still_in_each_window_and_the_target_stays_clean():
-    from visuomotor.data.frames import FrameSet
-    from visuomotor.encoders.train import WindowBatches, paint_shapes
-
-    images = torch.full((9, 3, 32, 32), 90, dtype=torch.uint8)
-    painted = paint_shapes(images, 1.0, np.random.default_rng(0))
-    assert torch.equal(images, torch.full_like(images, 90))  # a copy: the frames are not touched
-    changed = (painted != images).any(1)  # [9, 32, 32]
-    for w in range(3):
-        window = changed[3 * w : 3 * w + 3]
-        assert window[0].sum() >= 4 and torch.equal(window[0], window[1]) and torch.equal(window[0], window[2])
-    assert torch.equal(paint_shapes(images, 0.0, np.random.default_rng(0)), images)
-    share = paint_shapes(torch.zeros(300, 3, 16, 16, dtype=torch.uint8), 0.3, np.random.default_rng(1))
-    assert 15 <= int((share != 0).flatten(1).any(1).view(100, 3)[:, 0].sum()) <= 45
-
-    n = 12
-    frames = FrameSet(
-        images[:1].repeat(n, 1, 1, 1), np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, int), np.arange(n), "x"
-    )
-    batch = WindowBatches(frames, 2, seed=0, epoch=1, shapes=1.0)[0]
-    assert torch.equal(batch["targets"], frames.images[:6]) and not torch.equal(batch["images"], batch["targets"])
-    assert torch.equal(batch["images"], WindowBatches(frames, 2, seed=0, epoch=1, shapes=1.0)[0]["images"])
-    assert "targets" not in WindowBatches(frames, 2, seed=None, epoch=0, shapes=1.0)[0]  # validation: clean
-
-    torch.manual_seed(0)
-    enc = ENCODERS[1]()
-    clean, noisy = batch["targets"], batch["images"]
-    denoise, _ = enc.loss({"images": noisy, "targets": clean, "window": 3})
-    plain, _ = enc.loss({"images": noisy, "window": 3})
-    points, _ = enc.points_and_distribution(enc.preprocess(noisy))
-    expected = torch.mean((enc.decode(points) - enc.target(enc.preprocess(clean))) ** 2)
-    assert torch.allclose(
-        denoise - plain, expected - torch.mean((enc.decode(points) - enc.target(enc.preprocess(noisy))) ** 2), atol=1e-6
-    )
+def _changed_scenes(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The frames with every colour channel shifted by up to 30% of the range and a still square of a
+    random colour painted in: scenes the encoder never saw."""
+    out = np.clip(frames.astype(np.float32) + rng.uniform(-0.3, 0.3, 3) * 255.0, 0, 255).astype(np.uint8)
+    y, x = rng.integers(0, frames.shape[1] - 8, size=2)
+    out[:, y : y + 8, x : x + 8] = rng.integers(0, 256, size=3, dtype=np.uint8)
+    return out
 
 
 def test_encode_stays_in_range_on_real_and_unseen_images(small_dataset, small_encoder):
@@ -531,7 +386,6 @@ def test_encode_stays_in_range_on_real_and_unseen_images(small_dataset, small_en
     from visuomotor.data.episodes import EpisodeDataset
     from visuomotor.encoders import load_encoder
     from visuomotor.encoders.base import hwc_to_chw
-    from visuomotor.encoders.train import distract_episode
 
     enc = load_encoder(small_encoder)
     with EpisodeDataset(small_dataset) as ds:
@@ -539,7 +393,7 @@ def test_encode_stays_in_range_on_real_and_unseen_images(small_dataset, small_en
     rng = np.random.default_rng(0)
     batches = {
         "training frames": frames,
-        "changed scenes": distract_episode(frames, rng, shift=0.3),
+        "changed scenes": _changed_scenes(frames, rng),
         "random": rng.integers(0, 256, size=(64, *frames.shape[1:]), dtype=np.uint8),
     }
     outside = 0.0
@@ -551,3 +405,25 @@ def test_encode_stays_in_range_on_real_and_unseen_images(small_dataset, small_en
         assert one.min() >= -1.0 and one.max() <= 1.0, name
         outside = max(outside, float(enc.normalised_features(chw[:256]).abs().max()))
     assert outside > 1.0  # the unclamped features do leave the range on some of these images
+
+
+def test_encoder_folders_from_before_an_option_was_removed(small_encoder, tmp_path):
+    """A spatial encoder folder that stores a removed readout option at its off value loads as it did;
+    one trained with it on is refused by name, not silently read another way."""
+    import json
+    import shutil
+
+    from visuomotor.encoders import load_encoder
+
+    folder = tmp_path / "enc"
+    shutil.copytree(small_encoder, folder)
+    doc = json.loads((folder / "config.json").read_text())
+    images = torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8)
+    for value, loads in ((0, True), (4, False)):
+        doc["config"]["readout_window"] = value
+        (folder / "config.json").write_text(json.dumps(doc))
+        if loads:
+            assert torch.equal(load_encoder(folder).encode(images), load_encoder(small_encoder).encode(images))
+        else:
+            with pytest.raises(CheckpointError, match=r"readout_window.*lab-v23"):
+                load_encoder(folder)

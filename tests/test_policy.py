@@ -76,23 +76,6 @@ def _unit_sequences(n: int, t: int):
     return Sequences(x, torch.full((n,), t), zeros, zeros.clone(), ["u"] * n, np.zeros(n, int))
 
 
-def test_feature_shift_is_one_seeded_offset_per_sequence_on_the_feature_inputs_only():
-    from visuomotor.policies.train import SequenceBatches
-
-    seqs = _unit_sequences(40, 6)
-    plain = SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2)[0]
-    a = SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2, feature_shift=0.05)[0]
-    assert torch.equal(a["x"], SequenceBatches(seqs, 40, seed=0, epoch=2, feature_dim=2, feature_shift=0.05)[0]["x"])
-    shift = a["x"][..., :2] - plain["x"][..., :2]
-    assert torch.allclose(shift, shift[:, :1].expand_as(shift), atol=1e-6)  # constant along each sequence
-    assert 0.03 < float(shift[:, 0].std()) < 0.07  # about the std asked for, different per sequence
-    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:]) and torch.equal(a["y"], plain["y"])  # joints, targets
-    assert torch.equal(
-        SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2, feature_shift=0.05)[0]["x"],
-        SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2)[0]["x"],
-    )  # validation: none
-
-
 def test_joint_input_noise_is_seeded_and_reaches_only_the_joints():
     from visuomotor.policies.train import SequenceBatches
 
@@ -131,11 +114,6 @@ def test_feature_hold_freezes_only_feature_inputs_over_seeded_spans():
     assert not torch.equal(a["x"][..., :2], plain["x"][..., :2])
     diffs = (a["x"][:, 1:, :2] - a["x"][:, :-1, :2]).abs().sum(-1)
     assert (diffs == 0).float().mean() > 0.3  # frozen steps repeat the previous features exactly
-    noisy = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_dim=2, feature_noise=0.05)[0]
-    again = SequenceBatches(seqs, 2, seed=0, epoch=1, feature_dim=2, feature_noise=0.05)[0]
-    assert torch.equal(noisy["x"], again["x"]) and torch.equal(noisy["y"], plain["y"])
-    assert torch.equal(noisy["x"][..., 2:], plain["x"][..., 2:])
-    assert 0.03 < (noisy["x"][..., :2] - plain["x"][..., :2]).std() < 0.07
     assert torch.equal(SequenceBatches(seqs, 4, seed=None, epoch=0, **hold)[0]["x"], seqs.x[:, :-1])
 
 
@@ -323,47 +301,24 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     run = json.loads(out.read_text())
     ep = run["per_episode"][0]
     assert "states" in ep and "control_latency_ms" in run and ep["steps"] >= 1
-    ensemble_json = tmp_path / "ensemble.json"
-    spec = f"{folder},{tmp_path / 'resumed'}"
-    assert main(["run", "--policy", spec, "--episodes", "1", "--json", str(ensemble_json), "--quiet"]) == 0
-    assert json.loads(ensemble_json.read_text())["per_episode"][0]["states"]  # the first member's decoding
+    # A folder written before an option was removed stores it at its off value and still loads; one
+    # trained with it on is refused by name.
+    from visuomotor.training.checkpoint import CheckpointError
+
+    old = json.loads((tmp_path / "resumed" / "config.json").read_text())
+    for value, loads in ((0.0, True), (2.0, False)):
+        old["config"]["arrival_weight"] = value
+        (tmp_path / "resumed" / "config.json").write_text(json.dumps(old))
+        if loads:
+            load_policy_folder(tmp_path / "resumed", 0.15)
+        else:
+            with pytest.raises(CheckpointError, match=r"arrival_weight.*lab-v23"):
+                load_policy_folder(tmp_path / "resumed", 0.15)
     assert main(["analyze", "--policy", str(folder), "--data", str(small_dataset), "--out", str(tmp_path / "an")]) == 0
     an = json.loads((tmp_path / "an" / "analysis.json").read_text())
     assert an["distances"]["in_E"] >= 0 and (tmp_path / "an" / "pca_2d.png").is_file()
     assert (tmp_path / "an" / "pca_3d.png").is_file()
     assert all(v["demo_rad"] > 0 and v["ratio"] >= 0 for v in an["feature_freeze"].values())
-
-
-def test_ensemble_sends_the_mean_of_its_members_commands(small_dataset, small_encoder, tmp_path, env):
-    from visuomotor.policies.runner import EnsemblePolicy, load_policy_folder
-    from visuomotor.policies.train import PolicyTrainConfig, train_policy
-
-    cfg = PolicyTrainConfig(
-        data=str(small_dataset), encoder=str(small_encoder), out=str(tmp_path / "p"), epochs=1, hidden=8
-    )
-    train_policy(cfg, progress=False)
-
-    def member(shift):
-        policy = load_policy_folder(tmp_path / "p", 0.15)
-        with torch.no_grad():
-            policy.model.head.bias.add_(shift)  # a second, different member
-        return policy
-
-    obs, _ = env.reset(seed=0)
-    alone = []
-    for shift in (0.0, 0.2):
-        policy = member(shift)
-        policy.reset(0)
-        alone.append([policy.act(obs) for _ in range(3)])
-    ensemble = EnsemblePolicy([member(0.0), member(0.2)])
-    ensemble.reset(0)
-    together = [ensemble.act(obs) for _ in range(3)]
-    for t in range(3):
-        assert np.allclose(together[t], (alone[0][t] + alone[1][t]) / 2, atol=1e-6)
-    assert not np.allclose(alone[0][0], alone[1][0])
-    assert ensemble.states == ensemble.members[0].states and len(ensemble.states) == 3
-    with pytest.raises(ValueError, match="at least two"):
-        EnsemblePolicy([member(0.0)])
 
 
 def test_feature_freeze_probe_sees_whether_features_drive_the_motion():
@@ -406,46 +361,6 @@ def test_whole_episode_and_single_baselines_train(small_dataset, small_encoder, 
         assert policy.model.config.constraint == ("none" if name == "whole" else "single")
 
 
-def test_image_augment_swaps_whole_rows_of_features_for_the_changed_images_features():
-    from visuomotor.policies.train import SequenceBatches
-
-    seqs = _unit_sequences(40, 10)
-    seqs.features_aug = torch.full((40, 11, 2), 5.0)
-    plain = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2)[0]
-    a = SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]
-    assert torch.equal(a["x"], SequenceBatches(seqs, 40, seed=0, epoch=1, feature_dim=2, image_augment=0.5)[0]["x"])
-    assert "features_aug" not in a
-    assert torch.equal(a["x"][..., 2:], plain["x"][..., 2:]) and torch.equal(a["y"][..., 2:], plain["y"][..., 2:])
-    swapped = (a["x"][..., :2] == 5.0).all(-1).all(-1)
-    kept = (a["x"][..., :2] == plain["x"][..., :2]).all(-1).all(-1)
-    assert torch.all(swapped | kept) and 10 <= int(swapped.sum()) <= 30  # whole rows, about half of them
-    # a changed row's feature targets are the changed images' too; the others stay as recorded
-    assert torch.all(a["y"][swapped][..., :2] == 5.0) and torch.equal(a["y"][~swapped], plain["y"][~swapped])
-    val = SequenceBatches(seqs, 40, seed=None, epoch=0, feature_dim=2, image_augment=0.5)[0]
-    assert torch.equal(val["x"], seqs.x[:, :-1])  # validation: as recorded
-    seqs.features_aug = None
-    with pytest.raises(ValueError, match="augmented features"):
-        SequenceBatches(seqs, 4, seed=0, epoch=1, feature_dim=2, image_augment=0.5)
-
-
-def test_distracted_episode_keeps_what_stands_on_the_table_and_moves_nothing():
-    from visuomotor.encoders.train import distract_episode
-
-    frames = np.full((4, 32, 32, 3), 150, dtype=np.uint8)  # a table
-    frames[:, 10:14, 10:14] = (200, 20, 20)  # a block
-    frames[2, 20:24, 5:9] = (30, 30, 30)  # an arm passing in one frame
-    out = distract_episode(frames, np.random.default_rng(3))
-    assert out.shape == frames.shape and out.dtype == np.uint8 and not np.array_equal(out, frames)
-    assert np.array_equal(out[:, 10:14, 10:14], frames[:, 10:14, 10:14])  # the block is untouched
-    assert np.array_equal(out[2, 20:24, 5:9], frames[2, 20:24, 5:9])  # so is the arm
-    table = np.ones((32, 32), bool)
-    table[10:14, 10:14] = False
-    changed = (out != frames).any(-1)
-    assert np.array_equal(changed[0], changed[1]) and np.array_equal(changed[0], changed[3])  # still
-    assert changed[0][table].mean() > 0.9  # the table's colour changed (the shape lies on it)
-    assert np.array_equal(distract_episode(frames, np.random.default_rng(3)), out)  # seeded
-
-
 def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     from visuomotor.envs.task_graph import UnitSegment
     from visuomotor.policies.train import drop_holds, rest_at_end, start_posture
@@ -474,39 +389,3 @@ def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     assert torch.equal(at["features"], out["features"]) and torch.equal(at["joints"][:-3], out["joints"][:-3])
     with pytest.raises(ValueError, match="no demo starts in 'HOME'"):
         start_posture([other], "HOME")
-
-
-def test_arrival_term_is_the_joint_error_at_unit_ends_only():
-    model = _model(arrival_weight=2.0)
-    batch = _batch(model)
-    with torch.no_grad():
-        p, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
-    # Targets equal to the predictions except +0.5 on every joint at the arrivals: error 3 x 0.25.
-    y = p.clone()
-    last = batch["lengths"] - 1
-    y_unit = y.clone()
-    y_unit[torch.arange(3), last, 2:] += 0.5
-    y_unit[0, 0] += 9.0  # a step that is not an arrival does not count
-    assert model.arrival_error(p, {**batch, "y": y_unit}).item() == pytest.approx(0.75)
-    bounds = torch.tensor([[1, 4], [2, -1], [0, 3]])
-    y_chain = y.clone()
-    for row, step in ((0, 1), (0, 4), (1, 2), (2, 0), (2, 3)):
-        y_chain[row, step, 2:] += 0.5
-    chained = {**batch, "y": y_chain, "bounds": bounds, "bound_state": torch.zeros_like(bounds)}
-    assert model.arrival_error(p, chained).item() == pytest.approx(0.75)
-    # In the loss it adds weight x error, and its gradient reaches the network.
-    plain = _model()  # the same weights, no arrival term
-    loss_with, metrics = model.loss({**batch, "y": y_unit})
-    loss_without, _ = plain.loss({**batch, "y": y_unit})
-    assert metrics["arrival"] == pytest.approx(0.75)
-    assert loss_with.item() - loss_without.item() == pytest.approx(2.0 * 0.75, rel=1e-4)
-    model.zero_grad()
-    (model.config.arrival_weight * model.arrival_error(*_pred_and(model, batch, y_unit))).backward()
-    assert model.head.weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="arrival_weight"):
-        _model(arrival_weight=-1.0)
-
-
-def _pred_and(model, batch, y):
-    p, _, _ = model.rollout(batch["x"], batch["start"], batch["lengths"])
-    return p, {**batch, "y": y}

@@ -578,6 +578,7 @@ def test_mapped_feature_target_reads_as_the_goal_with_the_least_change():
         config_for_env("Pusher-v5", feature_target="goal")
 
 
+@pytest.mark.slow  # 5-7 minutes; make test keeps the smaller real vision pipeline and GPS stage tests
 def test_rl_demo_quick_end_to_end(tmp_path):
     """``demo --pipeline spatial-rl --quick``: every state kind on Pusher, the results in the documented
     form, every rollout counted, the report's table and the vision video."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,18 +33,12 @@ def cmd_collect(args: argparse.Namespace) -> int:
         recover_share=args.recover_share,
         distractor_share=args.distractor_share,
         max_pushes=args.max_pushes,
-        from_policy=args.from_policy,
-        handover_steps=tuple(args.handover_steps),
-        policy_feature_shift=args.policy_feature_shift,
         image_size=args.image_size,
         seed=args.seed,
         overwrite=args.overwrite,
     )
     result = collect(config, progress=not args.quiet, workers=args.workers)
     print(f"wrote {result['demos']} demos ({result['steps']} steps) to {result['out']} in {result['seconds']:.1f} s")
-    if "handover" in result:
-        counts = Counter(result["handover"].values())
-        print("expert took over in: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     if result["failed"]:
         print(f"warning: the expert failed on seeds {result['failed']}; those episodes were not kept", file=sys.stderr)
     return 0
@@ -105,12 +98,7 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         features=args.features,
         points=args.points,
         colour_jitter=args.colour_jitter,
-        paste_shapes=args.paste_shapes,
-        background_jitter=args.background_jitter,
-        consistency=args.consistency,
         max_demos=args.max_demos,
-        readout_window=args.readout_window,
-        readout_sharpness=args.readout_sharpness,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -135,14 +123,9 @@ def policy_config(args: argparse.Namespace) -> Any:
     """The :class:`PolicyTrainConfig` of ``train-policy``'s flags; a flag left out keeps the config's default."""
     from visuomotor.policies.train import PolicyTrainConfig
 
-    knobs = ("constraint", "chain", "chain_units", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("blend_joints", "input_noise", "feature_hold", "feature_noise", "image_augment", "rest_steps")
-    knobs += ("snapshot_every", "feature_shift", "arrival_weight", "rest_posture")
+    knobs = ("constraint", "chain", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
+    knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
-    if args.extra_data:
-        given["extra_data"] = tuple(args.extra_data)
-    if given.get("chain_units"):
-        given["chain"] = True
     return PolicyTrainConfig(
         data=args.data, encoder=args.encoder, out=args.out, whole_episodes=args.whole_episodes, **given
     )
@@ -247,25 +230,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--distractor-share", type=float, default=0.0, help="share of the file that is episodes with a distractor"
     )
     c.add_argument("--max-pushes", type=int, default=None, help="keep start positions needing at most N pushes")
-    c.add_argument(
-        "--from-policy",
-        metavar="DIR",
-        help="a policy drives first; the expert takes over at its next attractor rest (only its part is kept)",
-    )
-    c.add_argument(
-        "--handover-steps",
-        type=int,
-        nargs=2,
-        metavar=("LO", "HI"),
-        default=(20, 200),
-        help="with --from-policy: the policy drives a uniform random number of steps in [LO, HI] first",
-    )
-    c.add_argument(
-        "--policy-feature-shift",
-        type=float,
-        default=0.0,
-        help="with --from-policy: std of a steady offset per episode on the policy's image features",
-    )
     c.add_argument("--image-size", type=int, default=64)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -330,37 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.1,
         help="augment: a random offset per colour channel and window, up to this share of the range (0: off)",
     )
-    te.add_argument(
-        "--background-jitter",
-        type=float,
-        default=0.0,
-        help="augment: one more offset per colour channel and window on the background pixels only (0: off)",
-    )
-    te.add_argument(
-        "--consistency",
-        type=float,
-        default=0.0,
-        help="spatial: weight of the points' consistency under --background-jitter's shift (0: off)",
-    )
-    te.add_argument(
-        "--paste-shapes",
-        type=float,
-        default=0.0,
-        help="augment: the share of windows with one random shape painted in, the target left clean (0: off)",
-    )
     te.add_argument("--max-demos", type=int, default=0, help="train on the file's first N demos only (0: all)")
-    te.add_argument(
-        "--readout-window",
-        type=int,
-        default=0,
-        help="spatial: read each point around its softmax peak, over (2R+1)^2 map cells (0: the whole map)",
-    )
-    te.add_argument(
-        "--readout-sharpness",
-        type=float,
-        default=1.0,
-        help="spatial: read each point from its map with the softmax temperature divided by K (1: as trained)",
-    )
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
     te.add_argument("--quiet", action="store_true", help="no progress bar")
     te.set_defaults(func=cmd_train_encoder)
@@ -375,12 +309,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     tp = sub.add_parser("train-policy", help="train the multiple-attractor LSTM on unit-labelled demos")
     tp.add_argument("--data", required=True, help="episode file with unit labels")
-    tp.add_argument(
-        "--extra-data",
-        nargs="+",
-        metavar="FILE",
-        help="more unit-labelled episode files (e.g. collect --from-policy), split for validation on their own",
-    )
     tp.add_argument("--encoder", required=True, help="encoder checkpoint folder (copied into the policy)")
     tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
     # Training knobs default to None here: PolicyTrainConfig holds the defaults (one place).
@@ -392,30 +320,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="whole demos with the state carried across units and the constraint at each boundary (the "
         "default); --no-chain: each unit its own sequence, started from its initial state",
     )
-    tp.add_argument(
-        "--chain-units",
-        type=int,
-        help="windows of this many consecutive units instead of whole demos (implies --chain)",
-    )
     tp.add_argument("--batch-size", type=int)
     tp.add_argument("--lambda", dest="lam", type=float, help="weight of the attractor constraint")
     tp.add_argument("--hidden", type=int)
     tp.add_argument("--epochs", type=int)
     tp.add_argument("--lr", type=float)
     tp.add_argument("--seed", type=int)
-    tp.add_argument(
-        "--blend-joints",
-        type=float,
-        help="training input blend for joints: 0 = closed loop (own predictions, the default), 1 = measured",
-    )
     tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
     tp.add_argument(
         "--rest-posture",
         choices=("last", "start"),
         help="where the rows of rest hold the arm: the demo's last posture or the start posture (HOME)",
-    )
-    tp.add_argument(
-        "--arrival-weight", type=float, help="training: weight of the joint error at each unit's arrival (0 = off)"
     )
     tp.add_argument(
         "--rest-steps",
@@ -428,23 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="also save the weights every N epochs as OUT/train_state/epoch_NNNN.safetensors (0 = none)",
     )
     tp.add_argument(
-        "--image-augment",
-        type=float,
-        help="training: share of sequences whose image features (inputs and targets) come from changed images "
-        "(a painted shape, a shifted background colour); 0 = off",
-    )
-    tp.add_argument(
         "--feature-hold",
         type=float,
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
-    )
-    tp.add_argument(
-        "--feature-noise", type=float, help="training: noise (std) on the image-feature inputs, normalised units"
-    )
-    tp.add_argument(
-        "--feature-shift",
-        type=float,
-        help="training: one offset (std) per sequence and feature on the image-feature inputs, normalised units",
     )
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")

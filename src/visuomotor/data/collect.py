@@ -10,14 +10,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 from visuomotor.data.episodes import Episode, EpisodeWriter
-from visuomotor.data.handover import HandoverAgent, trim_to_handover
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
-from visuomotor.envs.expert import ExpertPlanningError, ScriptedExpert
-from visuomotor.envs.kinematics import IKError
+from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.evaluation.rollout import rollout
 
 POSITION_SETS = ("grid", "heldout")
@@ -38,14 +35,6 @@ class CollectConfig:
     recover_share: float = 0.2
     distractor_share: float = 0.0
     max_pushes: int | None = None
-    #: A policy folder: the policy drives each planned episode for a random number of steps (uniform in
-    #: ``handover_steps``), then at its next attractor rest the expert takes over, and only the expert's
-    #: part is kept (:mod:`visuomotor.data.handover`, DAgger-style). ``None``: the expert drives throughout.
-    from_policy: str | None = None
-    handover_steps: tuple[int, int] = (20, 200)
-    #: With ``from_policy``: the policy reads its image features with a steady Gaussian offset per
-    #: episode and feature (std, normalised units; :class:`~visuomotor.data.handover.HandoverAgent`).
-    policy_feature_shift: float = 0.0
     image_size: int = 64
     seed: int = 0
     overwrite: bool = False
@@ -65,15 +54,6 @@ class CollectConfig:
             raise ValueError(
                 "CollectConfig.distractor_share must lie in [0, 1) and leave room beside recover_share, got "
                 f"{self.distractor_share} (recover_share {self.recover_share})"
-            )
-        self.handover_steps = (int(self.handover_steps[0]), int(self.handover_steps[1]))
-        lo, hi = self.handover_steps
-        if lo < 1 or hi < lo:
-            raise ValueError(f"CollectConfig.handover_steps must be (lo >= 1, hi >= lo), got {(lo, hi)}")
-        if self.policy_feature_shift < 0 or (self.policy_feature_shift > 0 and self.from_policy is None):
-            raise ValueError(
-                "CollectConfig.policy_feature_shift must be >= 0 and needs from_policy, got "
-                f"{self.policy_feature_shift}"
             )
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
@@ -96,25 +76,6 @@ class CollectConfig:
             {"seed": self.seed + i, "options": {"condition": c, "position": [float(p[0]), float(p[1])]}}
             for i, (c, p) in enumerate(plan)
         ]
-
-
-def _handover_demo(
-    env: Any, policy: Any, expert: ScriptedExpert, item: dict[str, Any], config: CollectConfig
-) -> tuple[Episode | None, str]:
-    """One planned episode driven by ``policy`` until the expert takes over: the expert's part (or
-    ``None``) and the outcome: the state it took over in, ``"policy_done"`` or ``"expert_failed"``."""
-    lo, hi = config.handover_steps
-    after = int(np.random.default_rng([item["seed"], 31]).integers(lo, hi + 1))
-    agent = HandoverAgent(env.unwrapped, policy, expert, after, config.policy_feature_shift)
-    try:
-        result = rollout(env, agent, item["seed"], item["options"], record=True)
-    except (ExpertPlanningError, IKError):  # the expert cannot go on from where the policy left
-        return None, "expert_failed"
-    if agent.handover_step is None:
-        return None, "policy_done"
-    if not result.success or result.episode is None:
-        return None, "expert_failed"
-    return trim_to_handover(result.episode, agent.handover_step), str(agent.handover_state)
 
 
 #: Planned episodes per job of a worker process (``collect(workers > 1)``): each job makes its own
@@ -153,11 +114,9 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
     """Record the planned episodes with the scripted expert; keep the successful ones.
 
     Returns ``{"out", "demos", "failed", "steps", "seconds"}``. Each finished demo is on disk as soon
-    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`); with ``workers > 1`` (the
-    expert alone, not ``from_policy``) the episodes are recorded in that many processes and written in
-    plan order as they arrive: the same file. With ``from_policy`` also
-    ``"handover"``: per episode seed, the state the expert took over in, ``"policy_done"`` (the policy
-    ended the episode before a handover, successfully or not) or ``"expert_failed"``.
+    as it is done (see :class:`~visuomotor.data.episodes.EpisodeWriter`); with ``workers > 1`` the
+    episodes are recorded in that many processes and written in plan order as they arrive: the same
+    file.
     """
     if workers < 1:
         raise ValueError(f"collect: workers must be >= 1, got {workers}")
@@ -165,15 +124,9 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
     env = make_task_env(config.task, image_size=config.image_size)
     base = env.unwrapped
     expert = ScriptedExpert(base)
-    policy = None
-    if config.from_policy is not None:
-        from visuomotor.policies.runner import load_policy_folder
-
-        policy = load_policy_folder(config.from_policy, base.max_joint_step)
-    parallel = workers > 1 and policy is None
+    parallel = workers > 1
     if parallel:  # the workers render; this process only writes
         env.close()
-    handovers: dict[int, str] = {}
     start = time.perf_counter()
     failed: list[int] = []
     writer = EpisodeWriter(
@@ -190,16 +143,13 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
         bar = tqdm(total=len(plan), desc="collect", unit="demo", disable=not progress)
         for item in plan:
             if recorded is not None:
-                episode, outcome = next(recorded), "expert"
-            elif policy is None:
-                result = rollout(env, expert, item["seed"], item["options"], record=True)
-                episode, outcome = (result.episode if result.success else None), "expert"
+                episode = next(recorded)
             else:
-                episode, outcome = _handover_demo(env, policy, expert, item, config)
-                handovers[item["seed"]] = outcome
+                result = rollout(env, expert, item["seed"], item["options"], record=True)
+                episode = result.episode if result.success else None
             if episode is not None:
                 writer.append(episode)
-            elif outcome != "policy_done":  # the policy finishing by itself is no failure
+            else:
                 failed.append(item["seed"])
             bar.update()
             bar.set_postfix(demos=writer.count, failed=len(failed))
@@ -209,13 +159,10 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
             recorded.close()
         writer.close()
         env.close()
-    doc: dict[str, Any] = {
+    return {
         "out": str(Path(config.out)),
         "demos": writer.count,
         "failed": failed,
         "steps": writer.total,
         "seconds": time.perf_counter() - start,
     }
-    if policy is not None:
-        doc["handover"] = handovers
-    return doc

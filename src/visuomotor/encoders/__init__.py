@@ -10,13 +10,22 @@ from typing import Any
 from visuomotor.encoders.base import ImageEncoder, ImageShapeError, hwc_to_chw
 from visuomotor.encoders.cae import CAEConfig, ConvAutoencoder
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder, SpatialSoftmax
-from visuomotor.training.checkpoint import CheckpointError, load_state_into, load_tensors, read_checkpoint_config
+from visuomotor.training.checkpoint import (
+    CheckpointError,
+    load_state_into,
+    load_tensors,
+    read_checkpoint_config,
+    retire_fields,
+)
 
 #: Model kinds of ``train-encoder --model``: their config class and module class.
 ENCODERS: dict[str, tuple[type, type[ImageEncoder]]] = {
     "cae": (CAEConfig, ConvAutoencoder),
     "spatial": (SpatialAEConfig, SpatialAutoencoder),
 }
+
+#: Spatial-encoder options removed after lab-v23, with the value a folder written before stores for them.
+RETIRED_SPATIAL_FIELDS = {"readout_window": 0, "readout_sharpness": 1.0, "consistency": 0.0}
 
 
 def build_encoder(kind: str, config: dict[str, Any] | Any) -> ImageEncoder:
@@ -34,8 +43,11 @@ def load_encoder(folder: str | Path) -> ImageEncoder:
     kind = doc.get("model")
     if kind not in ENCODERS:
         raise CheckpointError(f"{folder}: unknown encoder model {kind!r}; available: {sorted(ENCODERS)}")
+    config = doc["config"]
+    if kind == "spatial":
+        config = retire_fields(config, RETIRED_SPATIAL_FIELDS, str(folder / "config.json"))
     try:
-        encoder = build_encoder(kind, doc["config"])
+        encoder = build_encoder(kind, config)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder}/config.json: bad {kind} configuration ({exc})") from exc
     load_state_into(encoder, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))

@@ -65,11 +65,10 @@ class ConvAutoencoder(ImageEncoder):
         return self.decoder(h)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Mean squared reconstruction error over pixels (against ``batch["targets"]`` where given)."""
+        """Mean squared reconstruction error over pixels."""
         x = self.preprocess(batch["images"])
         x_hat = self.decode(self.raw_features(x))
-        target = self.preprocess(batch["targets"]) if "targets" in batch else x  # augmented input: denoising
-        mse = torch.mean((x_hat - target) ** 2)
+        mse = torch.mean((x_hat - x) ** 2)
         return mse, {"recon": mse.item()}
 
     @torch.no_grad()

@@ -44,49 +44,25 @@ class SpatialSoftmax(nn.Module):
         self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
         # Both coordinates side by side, for the expectation as one product (``[.., hw] x [hw, 2]``).
         self.register_buffer("grid", torch.stack([self.pos_x, self.pos_y], dim=-1), persistent=False)
-        iy, ix = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-        self.register_buffer("cell_x", ix.reshape(-1), persistent=False)
-        self.register_buffer("cell_y", iy.reshape(-1), persistent=False)
         self.height, self.width = height, width
 
     @property
     def temperature(self) -> torch.Tensor:
         return self.log_temperature.exp()
 
-    def distribution(self, features: torch.Tensor, sharpness: float = 1.0) -> torch.Tensor:
-        """Softmax maps ``[B, C, h, w]``; ``sharpness`` k > 1 (readout only) divides the temperature by k."""
+    def distribution(self, features: torch.Tensor) -> torch.Tensor:
+        """Softmax maps ``[B, C, h, w]`` of the features divided by the temperature."""
         b, c, h, w = features.shape
-        # Divided, not multiplied by k / T: at k = 1 training rounds exactly as it did before the option.
-        return F.softmax(features.reshape(b, c, h * w) / (self.temperature / sharpness), dim=-1).reshape(b, c, h, w)
+        return F.softmax(features.reshape(b, c, h * w) / self.temperature, dim=-1).reshape(b, c, h, w)
 
     def expectation(self, dist: torch.Tensor) -> torch.Tensor:
         b, c, h, w = dist.shape
         p = dist.reshape(b, c, h * w)
         return torch.stack([p @ self.pos_x, p @ self.pos_y], dim=-1)
 
-    def peak_expectation(self, dist: torch.Tensor, window: int) -> torch.Tensor:
-        """Expected (x, y) over the ``(2 window + 1)^2`` cells around each map's peak, renormalised.
-
-        The paper's point is the expectation over the whole map, which a second bright spot anywhere in
-        the image (a distractor) pulls towards itself through the softmax's tails; around the peak the
-        point follows the strongest response only. Not the default (docs/encoders.md).
-        """
-        b, c, h, w = dist.shape
-        p = dist.reshape(b, c, h * w)
-        peak = p.argmax(dim=-1, keepdim=True)
-        p = p * (((self.cell_x - peak % w).abs() <= window) & ((self.cell_y - peak // w).abs() <= window))
-        return self.expectation((p / p.sum(dim=-1, keepdim=True)).view(b, c, h, w))
-
-    def forward(self, features: torch.Tensor, window: int = 0, sharpness: float = 1.0) -> torch.Tensor:
-        """Points ``[B, C, 2]``: the whole-map expectation, or around the peak for ``window > 0``; the maps
-        sharpened by ``sharpness`` (the softmax's temperature divided by it; 1 = the trained maps).
-
-        A sharper map gives a distant bright spot exponentially less mass (``(p / p_peak)^k``) while the
-        point stays a smooth function of the image, unlike the peak window's hard cut. **(design
-        choice, not in the paper; docs/encoders.md)**
-        """
-        dist = self.distribution(features, sharpness)
-        return self.peak_expectation(dist, window) if window > 0 else self.expectation(dist)
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Points ``[B, C, 2]``: the expectation of each channel's softmax map over the grid."""
+        return self.expectation(self.distribution(features))
 
     def output_shape(self, input_shape: tuple[int, int, int, int]) -> tuple[int, int, int]:
         return (input_shape[0], input_shape[1], 2)
@@ -116,10 +92,7 @@ def smoothness_penalty(points: torch.Tensor) -> torch.Tensor:
 @dataclass
 class SpatialAEConfig:
     """Convolutions (``channels``, ``kernels``, ``strides``; the last channel count = number of points),
-    the decoded grayscale size, the smoothness weight (0 switches it off: ``--no-smoothness``) and the
-    readout of the points outside training: ``readout_window = 0`` the whole-map expectation (the
-    paper's), ``r > 0`` the expectation over the ``(2 r + 1)^2`` cells around each map's peak
-    (:meth:`SpatialSoftmax.peak_expectation`; training always uses the whole map).
+    the decoded grayscale size and the smoothness weight (0 switches it off: ``--no-smoothness``).
 
     **(design choices, measured on the default dataset; docs/encoders.md)** ``batch_norm`` after each
     convolution (not in the paper) and an initial temperature of 0.1: with unit-scale activations and
@@ -137,13 +110,6 @@ class SpatialAEConfig:
     temperature: float = 0.1
     presence_radius: float = 0.15
     batch_norm: bool = True
-    readout_window: int = 0
-    #: Readout only: the softmax's temperature divided by this (>= 1; 1 = the trained maps).
-    readout_sharpness: float = 1.0
-    #: Weight of the consistency term in training: the mean squared distance between every point of a
-    #: frame and of the same frame with its background colour shifted (``batch["shifted"]``). **(design
-    #: choice, not in the paper; docs/encoders.md)** 0 switches it off.
-    consistency: float = 0.0
 
     def __post_init__(self) -> None:
         self.channels = tuple(int(c) for c in self.channels)
@@ -153,12 +119,6 @@ class SpatialAEConfig:
             raise ValueError("SpatialAEConfig.channels, kernels and strides must have the same length")
         if self.smoothness < 0:
             raise ValueError(f"SpatialAEConfig.smoothness must be >= 0, got {self.smoothness}")
-        if self.readout_sharpness < 1.0:
-            raise ValueError(f"SpatialAEConfig.readout_sharpness must be >= 1, got {self.readout_sharpness}")
-        if self.consistency < 0:
-            raise ValueError(f"SpatialAEConfig.consistency must be >= 0, got {self.consistency}")
-        if self.readout_window < 0:
-            raise ValueError(f"SpatialAEConfig.readout_window must be >= 0, got {self.readout_window}")
         if not 4 <= self.decoded_size <= self.image_size:
             raise ValueError(f"SpatialAEConfig.decoded_size must lie in [4, image_size], got {self.decoded_size}")
 
@@ -275,13 +235,9 @@ class SpatialAutoencoder(ImageEncoder):
     def _inference_points(self, h: torch.Tensor) -> torch.Tensor:
         """Points ``[B, 2C]`` of the last layer's maps ``h [B, C, h, w]`` through the folded layers (the
         temperature already divided out): the softmax, and its expectation over the grid as one matrix
-        product (``[B, C, hw] x [hw, 2]``; Finn et al. 2016, the feature point ``f_c``), or around the
-        peak (``readout_window``)."""
+        product (``[B, C, hw] x [hw, 2]``; Finn et al. 2016, the feature point ``f_c``)."""
         b, c, height, width = h.shape
         dist = F.softmax(h.reshape(b, c, height * width), dim=-1)
-        window = self.config.readout_window
-        if window > 0:
-            return self.softmax.peak_expectation(dist.view(b, c, height, width), window).flatten(1)
         return torch.matmul(dist, self.softmax.grid).flatten(1)
 
     def _kept_head(
@@ -301,8 +257,8 @@ class SpatialAutoencoder(ImageEncoder):
     def _inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, int, int]]:
         """The convolutions with batch norm folded in (``w' = w g / sqrt(v + eps)``,
         ``b' = (b - m) g / sqrt(v + eps) + beta``) and, in the last, the softmax's division by its
-        temperature ``t / k`` (``k`` the readout sharpness: ``relu(z) k / t = relu(z k / t)`` as
-        ``k / t > 0``); rebuilt whenever a weight, statistic or the temperature changes."""
+        temperature ``t`` (``relu(z) / t = relu(z / t)`` as ``t > 0``); rebuilt whenever a weight,
+        statistic or the temperature changes."""
         # Read straight from the modules' tensor dicts (Module attribute lookup would cost ~10x more in
         # the control loop); the tensor's identity and storage catch a replaced weight, its version an
         # in-place change.
@@ -310,7 +266,6 @@ class SpatialAutoencoder(ImageEncoder):
             self._fold_sources = [(d, n) for m in self.conv for d in (m._parameters, m._buffers) for n in d]
             self._fold_sources.append((self.softmax._parameters or self.softmax._buffers, "log_temperature"))
         version = tuple((id(t), t._version, t.data_ptr()) for d, n in self._fold_sources if (t := d[n]) is not None)
-        version += (self.config.readout_sharpness,)
         if getattr(self, "_folded_version", None) != version:
             convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
             norms = [m for m in self.conv if isinstance(m, nn.BatchNorm2d)] or [None] * len(convs)
@@ -321,7 +276,7 @@ class SpatialAutoencoder(ImageEncoder):
                     scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
                     w, b = w * scale[:, None, None, None], (b - bn.running_mean) * scale + bn.bias.detach()
                 if i == len(convs) - 1:
-                    k = self.config.readout_sharpness / self.softmax.temperature.detach()
+                    k = 1.0 / self.softmax.temperature.detach()
                     w, b = w * k, b * k
                 layers.append((_layout(w, conv.stride), b, conv.stride, conv.padding))
             self._folded, self._folded_version = layers, version
@@ -357,13 +312,10 @@ class SpatialAutoencoder(ImageEncoder):
         return self.decoder(points.flatten(1)).view(-1, s, s)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames (+
-        ``consistency`` times the points' mean squared move to ``batch["shifted"]``, where given); the
-        target is ``batch["targets"]`` where given (augmented inputs, clean targets), else the input."""
+        """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames."""
         x = self.preprocess(batch["images"])
         points, _ = self.points_and_distribution(x)
-        clean = self.preprocess(batch["targets"]) if "targets" in batch else x  # painted shapes: denoising
-        recon = torch.mean((self.decode(points) - self.target(clean)) ** 2)
+        recon = torch.mean((self.decode(points) - self.target(x)) ** 2)
         window = int(batch.get("window", 1))
         metrics = {"recon": recon.item(), "temperature": self.softmax.temperature.item()}
         total = recon
@@ -371,11 +323,6 @@ class SpatialAutoencoder(ImageEncoder):
             slow = smoothness_penalty(points.view(-1, window, *points.shape[1:]))
             metrics["slow"] = slow.item()
             total = total + self.config.smoothness * slow
-        if self.config.consistency > 0 and "shifted" in batch:
-            moved, _ = self.points_and_distribution(self.preprocess(batch["shifted"]))
-            consistency = (moved - points).pow(2).sum(-1).mean()
-            metrics["consistency"] = consistency.item()
-            total = total + self.config.consistency * consistency
         return total, metrics
 
     @torch.no_grad()

@@ -54,30 +54,8 @@ class EncoderTrainConfig:
     #: locates it 10x better on held-out positions and as well with the distractor condition's changed
     #: table colour and extra object.
     colour_jitter: float = 0.1
-    #: Shape augmentation of the training batches: the share of windows into whose frames one shape
-    #: (a disc or a square, 2-6 px in radius at 64x64, a random colour, the same place in the window's
-    #: three frames) is painted, the reconstruction target staying the clean image (a denoising target):
-    #: the points learn to ignore objects that are not part of the task. 0 switches it off.
-    paste_shapes: float = 0.0
-    #: Background colour augmentation of the training batches: each window's background pixels (within
-    #: 40 of each frame's median colour: the table in a top view, :func:`background_mask`) get one more
-    #: random offset per colour channel, uniform in +-``background_jitter`` of the range, on top of
-    #: ``colour_jitter``. Unlike a global offset it changes the contrast between the table and what lies
-    #: on it, which a changed table colour does (docs/encoders.md). 0 switches it off.
-    background_jitter: float = 0.0
-    #: Spatial encoder: weight of the points' consistency under the background shift
-    #: (``SpatialAEConfig.consistency``; needs ``background_jitter > 0``, whose shifted frames then serve
-    #: as the pair instead of the training input). 0 switches it off.
-    consistency: float = 0.0
     #: Train on the file's first ``max_demos`` demos only (0 = all of them).
     max_demos: int = 0
-    #: Spatial encoder: read each kept point as the expectation over the ``(2 r + 1)^2`` map cells
-    #: around the softmax's peak instead of the whole map (``SpatialAEConfig.readout_window``; 0 = the
-    #: whole map, the paper's). Training is unchanged; the features (and their range) use the readout.
-    readout_window: int = 0
-    #: Spatial encoder: read each kept point from its softmax map with the temperature divided by this
-    #: (``SpatialAEConfig.readout_sharpness``; 1 = the trained maps). Training is unchanged.
-    readout_sharpness: float = 1.0
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -90,17 +68,9 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
-        if (self.readout_window or self.readout_sharpness != 1.0) and self.model != "spatial":
-            raise ValueError("EncoderTrainConfig.readout_window and readout_sharpness: spatial encoder only")
-        if not 0.0 <= self.background_jitter < 1.0:
-            raise ValueError(f"EncoderTrainConfig.background_jitter must lie in [0, 1), got {self.background_jitter}")
-        if self.consistency and (self.model != "spatial" or self.background_jitter <= 0):
-            raise ValueError("EncoderTrainConfig.consistency needs the spatial encoder and background_jitter > 0")
-        if not 0.0 <= self.paste_shapes <= 1.0:
-            raise ValueError(f"EncoderTrainConfig.paste_shapes must lie in [0, 1], got {self.paste_shapes}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
         if self.model == "spatial":
-            SpatialAEConfig(**self.model_config())  # and the spatial model's (readout_window among them)
+            SpatialAEConfig(**self.model_config())  # and the spatial model's
 
     def model_config(self) -> dict[str, Any]:
         if self.model == "cae":
@@ -110,9 +80,6 @@ class EncoderTrainConfig:
             "image_size": self.image_size,
             "channels": (32, 32, self.points),
             "smoothness": weight,
-            "readout_window": self.readout_window,
-            "readout_sharpness": self.readout_sharpness,
-            "consistency": self.consistency,
         }
 
 
@@ -122,12 +89,6 @@ class WindowBatches:
     ``jitter > 0`` (training batches only): every window's frames are shifted by one random offset per
     colour channel, uniform in ``+-jitter * 255`` and clipped, drawn from ``(seed, epoch, batch)`` so a
     resumed run sees the same batches. A changed table colour or light then moves no feature point.
-    ``shapes > 0`` (training batches only): that share of the windows gets one painted shape (see
-    ``EncoderTrainConfig.paste_shapes``), and the batch carries the unpainted frames as ``"targets"``.
-    ``background > 0`` (training batches only): each window's background pixels get one more offset
-    per colour channel, uniform in ``+-background * 255`` (``EncoderTrainConfig.background_jitter``),
-    after the global jitter; with ``pair`` the batch keeps ``"images"`` without it and carries the
-    shifted frames as ``"shifted"`` (for the spatial encoder's consistency term).
     """
 
     def __init__(
@@ -137,18 +98,12 @@ class WindowBatches:
         seed: int | None,
         epoch: int,
         jitter: float = 0.0,
-        shapes: float = 0.0,
-        background: float = 0.0,
-        pair: bool = False,
     ) -> None:
         windows = frames.windows(WINDOW, offset=epoch % WINDOW if seed is not None else 0)
         if seed is not None:
             windows = windows[np.random.default_rng([seed, epoch]).permutation(len(windows))]
         self.frames, self.windows, self.bw = frames, windows, batch_windows
         self.seed, self.epoch, self.jitter = seed, epoch, jitter if seed is not None else 0.0
-        self.shapes = shapes if seed is not None else 0.0
-        self.background = background if seed is not None else 0.0
-        self.pair = pair
 
     def __len__(self) -> int:
         return math.ceil(len(self.windows) / self.bw)
@@ -159,79 +114,17 @@ class WindowBatches:
         idx = self.windows[i * self.bw : (i + 1) * self.bw].reshape(-1)
         images = self.frames.images[torch.from_numpy(idx)]
         if self.jitter > 0:
-            images = self._offset_windows(images, i, self.jitter, stream=7, background_only=False)
-        extra = {}
-        if self.background > 0:
-            shifted = self._offset_windows(images, i, self.background, stream=13, background_only=True)
-            if self.pair:
-                extra["shifted"] = shifted
-            else:
-                images = shifted
-        if self.shapes > 0:
-            clean = images
-            images = paint_shapes(images, self.shapes, np.random.default_rng([self.seed, self.epoch, i, 11]))
-            return {"images": images, "targets": clean, "window": WINDOW, **extra}
-        return {"images": images, "window": WINDOW, **extra}
+            images = self._offset_windows(images, i, self.jitter, stream=7)
+        return {"images": images, "window": WINDOW}
 
-    def _offset_windows(
-        self, images: torch.Tensor, batch: int, amount: float, stream: int, background_only: bool
-    ) -> torch.Tensor:
+    def _offset_windows(self, images: torch.Tensor, batch: int, amount: float, stream: int) -> torch.Tensor:
         """``images`` with one random offset per window and colour channel, uniform in ``+-amount * 255``
-        (drawn from ``(seed, epoch, batch, stream)``), added everywhere or on the background pixels
-        only (:func:`background_mask`), then rounded and clipped to uint8."""
+        (drawn from ``(seed, epoch, batch, stream)``), then rounded and clipped to uint8."""
         rng = np.random.default_rng([self.seed, self.epoch, batch, stream])
         offset = rng.uniform(-amount, amount, (len(images) // WINDOW, 1, 3, 1, 1)) * 255.0
         x = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32)
         moved = x + torch.from_numpy(offset).float()
-        if background_only:
-            mask = background_mask(x.flatten(0, 1).permute(0, 2, 3, 1)).permute(0, 3, 1, 2).view_as(x[..., :1, :, :])
-            moved = torch.where(mask, moved, x)
         return moved.round_().clamp_(0, 255).to(torch.uint8).view_as(images)
-
-
-def background_mask(frames: torch.Tensor, tolerance: float = 40.0) -> torch.Tensor:
-    """Bool mask ``[T, H, W, 1]`` of the pixels of frames ``[T, H, W, 3]`` (0-255) within ``tolerance``
-    (per channel) of each frame's median colour: the background, the table in a top view."""
-    median = frames.reshape(len(frames), -1, 3).median(dim=1).values[:, None, None, :]
-    return (frames - median).abs().amax(dim=-1, keepdim=True) <= tolerance
-
-
-def shape_mask(h: int, w: int, rng: np.random.Generator) -> torch.Tensor:
-    """A random disc or square of radius 2-6 px (at 64x64; scaled with the image) as a bool mask [H, W]."""
-    draw = rng.uniform(size=4)
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
-    r = (2.0 + 4.0 * draw[0]) * w / 64.0
-    cy, cx = draw[1] * (h - 1), draw[2] * (w - 1)
-    if draw[3] < 0.5:
-        return (ys - cy) ** 2 + (xs - cx) ** 2 <= r * r
-    return ((ys - cy).abs() <= r) & ((xs - cx).abs() <= r)
-
-
-def paint_shapes(images: torch.Tensor, share: float, rng: np.random.Generator) -> torch.Tensor:
-    """A copy of ``images [B*3, 3, H, W]`` (uint8, windows of 3 frames) in which ``share`` of the windows
-    carry one shape (:func:`shape_mask`) of a random colour, the same place in all three frames."""
-    out = images.clone()
-    n, _, h, w = images.shape
-    for k in range(n // WINDOW):
-        painted, colour, mask = rng.uniform() < share, rng.integers(0, 256, size=3), shape_mask(h, w, rng)
-        if painted:
-            out[k * WINDOW : (k + 1) * WINDOW].permute(0, 2, 3, 1)[:, mask] = torch.from_numpy(colour).to(torch.uint8)
-    return out
-
-
-def distract_episode(images: np.ndarray, rng: np.random.Generator, shift: float = 0.1) -> np.ndarray:
-    """A copy of one episode's frames ``[T, H, W, 3]`` (uint8) with what a changed scene would show: the
-    background (the pixels within 40 of each frame's median colour: the table in a top view) shifted by
-    one random offset per colour channel, uniform in ``+-shift`` of the range, and one still shape of a
-    random colour (:func:`shape_mask`) lying on it, behind whatever else is in view."""
-    _, h, w, _ = images.shape
-    colour, mask = rng.integers(0, 256, size=3).astype(np.uint8), shape_mask(h, w, rng).numpy()
-    offset = rng.uniform(-shift, shift, 3) * 255.0
-    x = images.astype(np.float32)
-    background = background_mask(torch.from_numpy(x)).numpy()
-    out = np.clip(np.where(background, x + offset, x).round(), 0, 255).astype(np.uint8)
-    out[mask[None] & background[..., 0]] = colour  # on the table: whatever stands on it stays in front
-    return out
 
 
 def split_demos(n: int, val_share: float, seed: int) -> tuple[list[int], list[int]]:
@@ -285,9 +178,6 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
             config.seed,
             epoch,
             config.colour_jitter,
-            config.paste_shapes,
-            config.background_jitter,
-            config.consistency > 0,
         ),
         val_batches=lambda: WindowBatches(val if val is not None else train, config.batch_windows, None, 0),
         config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),

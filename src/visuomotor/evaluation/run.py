@@ -79,18 +79,14 @@ class RunConfig:
 
 
 def load_policy(spec: str, env: Any) -> Policy:
-    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder, or
-    several joined by commas: an ensemble whose command is the mean of theirs (``EnsemblePolicy``)."""
+    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
     if spec == "expert":
         return ScriptedExpert(env.unwrapped)
-    from visuomotor.policies.runner import EnsemblePolicy, load_policy_folder
+    from visuomotor.policies.runner import load_policy_folder
 
-    paths = [Path(p) for p in spec.split(",")]
-    for path in paths:
-        if not path.is_dir():
-            raise FileNotFoundError(f"--policy {str(path)!r}: no such policy folder (or pass --policy expert)")
-    members = [load_policy_folder(path, env.unwrapped.max_joint_step) for path in paths]
-    return members[0] if len(members) == 1 else EnsemblePolicy(members)
+    if not Path(spec).is_dir():
+        raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
+    return load_policy_folder(spec, env.unwrapped.max_joint_step)
 
 
 def run_episodes(config: RunConfig, video: str | None = None, progress: bool = True) -> dict[str, Any]:

@@ -47,10 +47,6 @@ class AttractorLSTMConfig:
     #: so the network learns to steer back from states near, but off, the demonstrations. The batches
     #: carry the noise (``joint_noise``), drawn from the run's seed, so a resumed run sees the same.
     input_noise: float = 0.0
-    #: Weight of an extra term on the joint error of each unit's *arrival* (the predicted posture at the
-    #: step a unit ends, closed loop as in training), ``arrival_weight * mean ||j_pred - j_demo||^2``.
-    #: Tried against a return that stalls short of HOME and not adopted (docs/experiments/policy-history.md); 0 = off.
-    arrival_weight: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -64,8 +60,6 @@ class AttractorLSTMConfig:
         for name in ("blend_joints", "blend_features"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"AttractorLSTMConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
-        if self.arrival_weight < 0:
-            raise ValueError(f"AttractorLSTMConfig.arrival_weight must be >= 0, got {self.arrival_weight}")
         if self.hidden < 1 or self.feature_dim < 0 or self.joint_dim < 1:
             raise ValueError("AttractorLSTMConfig: hidden and joint_dim must be >= 1, feature_dim >= 0")
 
@@ -355,16 +349,6 @@ class AttractorLSTM(nn.Module):
         pred_f = x[..., :f] + out_f if self.config.residual else out_f
         return torch.cat([pred_f, joints], dim=-1), torch.cat([hh, cc], dim=-1)
 
-    def arrival_error(self, p: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Mean squared joint error of the predicted posture at each unit's end: at every boundary of a
-        chained sequence (``bounds``), else at each sequence's last valid step."""
-        diff = (p - batch["y"])[..., self.config.feature_dim :]
-        if "bounds" in batch:
-            at, _ = boundary_states(diff, batch["bounds"], batch["bound_state"])
-        else:
-            at = last_steps(diff, batch["lengths"])
-        return (at**2).sum(-1).mean()
-
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """``L_predict + lambda * L_constraint`` (Kase et al. 2019, eqs. for L_predict and L_constraint).
 
@@ -382,10 +366,6 @@ class AttractorLSTM(nn.Module):
         l_pred = masked.sum(-1).sum() / steps
         l_joint = masked[..., self.config.feature_dim :].sum() / steps
         metrics = {"predict": l_pred.item(), "joint_mse": l_joint.item() / self.config.joint_dim}
-        if self.config.arrival_weight > 0:
-            l_arrive = self.arrival_error(p, batch)
-            metrics["arrival"] = l_arrive.item()
-            l_pred = l_pred + self.config.arrival_weight * l_arrive
         if self.config.constraint == "none" or self.config.lam == 0:
             return l_pred, metrics
         if "bounds" in batch:  # chained units: the constraint at every boundary of the carried state

@@ -20,7 +20,10 @@ from visuomotor.encoders.base import ImageEncoder
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
 from visuomotor.robot import UnsafeCommandError
-from visuomotor.training.checkpoint import load_state_into, load_tensors, read_checkpoint_config
+from visuomotor.training.checkpoint import load_state_into, load_tensors, read_checkpoint_config, retire_fields
+
+#: Model options removed after lab-v23, with the value a policy folder written before stores for them.
+RETIRED_MODEL_FIELDS = {"arrival_weight": 0.0}
 
 UNDEFINED = "undefined"
 
@@ -129,40 +132,12 @@ class AttractorPolicy:
         return collapse_states(self.states)
 
 
-class EnsemblePolicy:
-    """Several attractor policies driving one robot: each member encodes the image and steps its own
-    LSTM on the measured joints, and the robot is sent the mean of their commands. The decoded state
-    sequence is the first member's. Not the default: the members, reading one encoder, fail mostly in
-    the same episodes (docs/experiments/policy-history.md)."""
-
-    def __init__(self, members: list[AttractorPolicy]) -> None:
-        if len(members) < 2:
-            raise ValueError(f"an ensemble needs at least two policies, got {len(members)}")
-        self.members = members
-
-    def reset(self, seed: int) -> None:
-        for member in self.members:
-            member.reset(seed)
-
-    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        return np.mean([member.act(observation) for member in self.members], axis=0).astype(np.float32)
-
-    @property
-    def states(self) -> list[str]:
-        return self.members[0].states
-
-    def units(self, total_steps: int) -> list[UnitSegment]:
-        return self.members[0].units(total_steps)
-
-    def state_sequence(self) -> list[str]:
-        return self.members[0].state_sequence()
-
-
 def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
     """Load a policy folder (``config.json``, ``model.safetensors``, ``encoder/``) without unpickling."""
     folder = Path(folder)
     doc = read_checkpoint_config(folder, "policy")
-    model = AttractorLSTM(AttractorLSTMConfig(**doc["config"]))
+    config = retire_fields(doc["config"], RETIRED_MODEL_FIELDS, str(folder / "config.json"))
+    model = AttractorLSTM(AttractorLSTMConfig(**config))
     load_state_into(model, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))
     encoder = load_encoder(folder / "encoder")
     graph = TaskGraph.from_dict(doc["task_graph"])

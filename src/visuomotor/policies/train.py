@@ -22,7 +22,7 @@ import torch
 from visuomotor.data.episodes import DatasetError, EpisodeDataset
 from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
-from visuomotor.encoders.train import distract_episode, split_demos
+from visuomotor.encoders.train import split_demos
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
 from visuomotor.training.checkpoint import save_checkpoint
@@ -38,14 +38,9 @@ class PolicyTrainConfig:
     data: str
     encoder: str
     out: str
-    #: More episode files of the same task (e.g. ``collect --from-policy``: the expert taking over from
-    #: a policy's states). Each file's demos are split for validation on their own, so ``data``'s split
-    #: is the same with or without them.
-    extra_data: tuple[str, ...] = ()
     constraint: str = "multi"
     whole_episodes: bool = False
     chain: bool = True
-    chain_units: int = 0
     drop_holds: bool = True
     #: Rows of rest appended to every demo's last unit: copies of its final row, the arm at rest where the
     #: demo ended (HOME, the block in the goal). Without them the network never sees the arm *stay* at
@@ -71,41 +66,17 @@ class PolicyTrainConfig:
     snapshot_every: int = 0
     seed: int = 0
     val_share: float = 0.1
-    blend_joints: float = 0.0
-    blend_features: float = 1.0
     #: Training only: noise (std, normalised units) on the fed-back joint inputs, so the network learns
     #: to steer back from states off the demonstrations.
     input_noise: float = 0.02
-    #: Weight of the joint error at each unit's arrival (``AttractorLSTMConfig.arrival_weight``); 0 = off.
-    arrival_weight: float = 0.0
     #: Training only: the chance per step that the image features entering the network freeze at their
     #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
     #: :func:`hold_spans`; 0 = off.
     feature_hold: float = 0.1
     feature_hold_steps: tuple[int, int] = (5, 20)
-    #: Training only: Gaussian noise (std, normalised units) on the image-feature inputs of every step
-    #: (the targets stay clean), drawn from the run's seed; 0 = off.
-    feature_noise: float = 0.0
-    #: Training only: one Gaussian offset (std, normalised units) per sequence and feature added to the
-    #: image-feature inputs throughout the sequence (targets clean): a scene change that moves the points
-    #: a little and steadily, as the distractor's table colour does. Not adopted; 0 = off.
-    feature_shift: float = 0.0
-    #: Training only: the share of training sequences (drawn per epoch) whose image features — inputs and
-    #: targets alike — are the encoder's features of a changed copy of the demo's images (one still
-    #: shape of a random colour, the background's colour shifted:
-    #: :func:`~visuomotor.encoders.train.distract_episode`, one copy per demo from the run's seed); the
-    #: joint targets stay as recorded. 0 = off.
-    image_augment: float = 0.0
 
     def __post_init__(self) -> None:
-        self.extra_data = tuple(str(p) for p in self.extra_data)
         self.feature_hold_steps = (int(self.feature_hold_steps[0]), int(self.feature_hold_steps[1]))
-        if self.feature_noise < 0:
-            raise ValueError(f"PolicyTrainConfig.feature_noise must be >= 0, got {self.feature_noise}")
-        if self.feature_shift < 0:
-            raise ValueError(f"PolicyTrainConfig.feature_shift must be >= 0, got {self.feature_shift}")
-        if not 0.0 <= self.image_augment <= 1.0:
-            raise ValueError(f"PolicyTrainConfig.image_augment must lie in [0, 1], got {self.image_augment}")
         if not 0.0 <= self.feature_hold < 1.0:
             raise ValueError(f"PolicyTrainConfig.feature_hold must lie in [0, 1), got {self.feature_hold}")
         lo, hi = self.feature_hold_steps
@@ -119,8 +90,6 @@ class PolicyTrainConfig:
             raise ValueError(f"PolicyTrainConfig.rest_steps must be >= 0, got {self.rest_steps}")
         if self.rest_posture not in ("last", "start"):
             raise ValueError(f"PolicyTrainConfig.rest_posture must be 'last' or 'start', got {self.rest_posture!r}")
-        if self.chain_units < 0:
-            raise ValueError(f"PolicyTrainConfig.chain_units must be >= 0 (0 = whole demos), got {self.chain_units}")
         if self.batch_size < 1:
             raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep, snapshot_every=self.snapshot_every)
@@ -142,8 +111,6 @@ class Sequences:
     demo: np.ndarray
     bounds: torch.Tensor | None = None
     bound_state: torch.Tensor | None = None
-    #: Image features of the changed copies of the images ``[N, T+1, Df]`` (``image_augment``), or None.
-    features_aug: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -162,7 +129,6 @@ class Sequences:
             "start": self.start[i],
             "end": self.end[i],
             **({"bounds": self.bounds[i], "bound_state": self.bound_state[i]} if self.bounds is not None else {}),
-            **({"features_aug": self.features_aug[i, : t + 1]} if self.features_aug is not None else {}),
         }
 
 
@@ -197,12 +163,8 @@ class SequenceBatches:
     """One epoch's batches; with a seed (training) shuffled, and each unit's start state perturbed by
     ``noise`` (standard deviation per dimension of ``[h, c]``, width ``state_dim``), all from
     ``(seed, epoch)`` so that a resumed run sees the same batches. The first ``feature_dim`` input
-    columns are image features: ``image_augment`` replaces them, for that share of the rows, by the
-    features of the changed images (``seqs.features_aug``; those rows' feature targets too), then
-    ``feature_hold`` freezes them over random spans (:func:`hold_spans`, span lengths
-    ``feature_hold_steps``), ``feature_shift`` adds one Gaussian offset per row and feature, and
-    ``feature_noise`` adds Gaussian noise to them per step (the targets stay
-    clean of both)."""
+    columns are image features: ``feature_hold`` freezes them over random spans (:func:`hold_spans`,
+    span lengths ``feature_hold_steps``; the targets stay measured)."""
 
     def __init__(
         self,
@@ -217,15 +179,8 @@ class SequenceBatches:
         feature_dim: int = 0,
         feature_hold: float = 0.0,
         feature_hold_steps: tuple[int, int] = (5, 20),
-        feature_noise: float = 0.0,
-        image_augment: float = 0.0,
-        feature_shift: float = 0.0,
     ) -> None:
         self.feature_dim, self.feature_hold, self.feature_hold_steps = feature_dim, feature_hold, feature_hold_steps
-        self.feature_noise, self.image_augment = feature_noise, image_augment
-        self.feature_shift = feature_shift
-        if image_augment > 0 and seqs.features_aug is None:
-            raise ValueError("image_augment > 0 needs sequences built with augmented features (features_aug)")
         order = np.arange(len(seqs))
         self.noise = None
         self.joint_noise, self.joint_dim, self.seed, self.epoch = joint_noise, joint_dim, seed, epoch
@@ -250,26 +205,11 @@ class SequenceBatches:
             shape = (len(idx), batch["x"].shape[1], self.joint_dim)
             batch["joint_noise"] = self._normal(i, 1, self.joint_noise, shape)
         f = self.feature_dim
-        aug = batch.pop("features_aug", None)
-        changes = self.feature_hold > 0 or self.feature_noise > 0 or self.image_augment or self.feature_shift > 0
-        if self.seed is not None and f > 0 and changes:
+        if self.seed is not None and f > 0 and self.feature_hold > 0:
             x = batch["x"]
-            feats = x[..., :f]
-            if self.image_augment > 0 and aug is not None:
-                # A changed row sees the changed images throughout: inputs and feature targets alike.
-                rng = np.random.default_rng([self.seed, self.epoch, i, 4])
-                rows = torch.from_numpy(rng.uniform(size=len(idx)) < self.image_augment)[:, None, None]
-                feats = torch.where(rows, aug[:, :-1], feats)
-                y = batch["y"]
-                batch["y"] = torch.cat([torch.where(rows, aug[:, 1:], y[..., :f]), y[..., f:]], dim=-1)
-            if self.feature_hold > 0:
-                rng = np.random.default_rng([self.seed, self.epoch, i, 2])
-                idx = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
-                feats = torch.gather(feats, 1, torch.from_numpy(idx)[..., None].expand(-1, -1, f))
-            if self.feature_shift > 0:  # one offset per row, the whole sequence through
-                feats = feats + self._normal(i, 5, self.feature_shift, (feats.shape[0], 1, f))
-            if self.feature_noise > 0:
-                feats = feats + self._normal(i, 3, self.feature_noise, tuple(feats.shape))
+            rng = np.random.default_rng([self.seed, self.epoch, i, 2])
+            held = hold_spans(rng, (x.shape[0], x.shape[1]), self.feature_hold, self.feature_hold_steps)
+            feats = torch.gather(x[..., :f], 1, torch.from_numpy(held)[..., None].expand(-1, -1, f))
             batch["x"] = torch.cat([feats, x[..., f:]], dim=-1)
         return batch
 
@@ -286,11 +226,8 @@ def demo_features(encoder: ImageEncoder, images: np.ndarray, batch: int = 256) -
     return torch.cat([encoder.encode(chw[i : i + batch]) for i in range(0, len(chw), batch)])
 
 
-def load_demos(
-    path: str, encoder: ImageEncoder, augment_seed: int | None = None
-) -> tuple[list[dict[str, Any]], TaskGraph]:
-    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels; with ``augment_seed`` also
-    ``features_aug``, the features of a changed copy of the images (:func:`distract_episode`)."""
+def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], TaskGraph]:
+    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels."""
     demos = []
     with EpisodeDataset(path) as ds:
         if ds.task_graph is None:
@@ -308,9 +245,6 @@ def load_demos(
                 "actions": ep.actions,
                 "index": i,
             }
-            if augment_seed is not None:
-                changed = distract_episode(ep.images, np.random.default_rng([augment_seed, i, 13]))
-                demo["features_aug"] = demo_features(encoder, changed)
             demos.append(demo)
         return demos, ds.task_graph
 
@@ -335,10 +269,8 @@ def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
 
     units = [UnitSegment(u.name, u.from_state, u.to_state, remap(u.t_start), remap(u.t_end)) for u in demo["units"]]
     rows = torch.from_numpy(np.nonzero(keep)[0])
-    aug = {"features_aug": demo["features_aug"][rows]} if "features_aug" in demo else {}
     return {
         **demo,
-        **aug,
         "features": demo["features"][rows],
         "joints": demo["joints"][rows],
         "actions": actions[keep],
@@ -355,7 +287,7 @@ def rest_at_end(
     row's."""
     if steps == 0:
         return demo
-    rows = {key: final[key][-1:] for key in ("features", "joints", "features_aug") if key in demo}
+    rows = {key: final[key][-1:] for key in ("features", "joints")}
     rest_action = final["actions"][-1:]
     if posture is not None:
         rows["joints"] = posture[None].to(demo["joints"].dtype)
@@ -377,36 +309,22 @@ def start_posture(demos: list[dict[str, Any]], start_state: str) -> torch.Tensor
     return torch.stack(rows).median(0).values
 
 
-def build_sequences(
-    demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False, chain_units: int = 0
-) -> Sequences:
-    """Unit sequences (default), whole demos (``whole``), or chained units (``chain``: the state is carried
-    across units and the constraint applies at each boundary). With ``chain_units = K > 0`` a chained
-    sequence is a window of K consecutive units starting at every unit (starting from ``H0`` of the first
-    unit's start state); with 0 it is the whole demo."""
+def build_sequences(demos: list[dict[str, Any]], model: AttractorLSTM, whole: bool, chain: bool = False) -> Sequences:
+    """Unit sequences (default), whole demos (``whole``), or chained units (``chain``: the whole demo, the
+    state carried across units and the constraint applied at each boundary)."""
     rows, lengths, start, end, names, demo_ids = [], [], [], [], [], []
     bounds: list[list[tuple[int, int]]] = []
-    with_aug = all("features_aug" in d for d in demos)
-    aug_rows = []
     for d in demos:
         x = torch.cat([d["features"], model.normalise_joints(d["joints"])], dim=1)
         n = len(x)
         units = d["units"]
-        if chain:
-            k = chain_units or len(units)
-            windows = [units[i : i + k] for i in (range(len(units) - k + 1) if k < len(units) else [0])]
-        elif whole:
-            windows = [units]
-        else:
-            windows = [[u] for u in units]
+        windows = [units] if chain or whole else [[u] for u in units]
         for w in windows:
             a, b = w[0].t_start, min(w[-1].t_end, n - 1)
             if b - a < 1:
                 continue
             name = w[0].name if len(w) == 1 and not whole else "episode" if len(w) == len(units) else "chain"
             rows.append(x[a : b + 1])
-            if with_aug:
-                aug_rows.append(d["features_aug"][a : b + 1])
             lengths.append(b - a)
             start.append(model.state_index(w[0].from_state))
             end.append(model.state_index(w[-1].to_state))
@@ -418,8 +336,6 @@ def build_sequences(
     t = max(lengths)
     x = _pad(rows, t + 1)
     seqs = Sequences(x, torch.tensor(lengths), torch.tensor(start), torch.tensor(end), names, np.array(demo_ids))
-    if with_aug:
-        seqs.features_aug = _pad(aug_rows, t + 1)
     if chain:
         k = max(len(b) for b in bounds)
         seqs.bounds = torch.full((len(bounds), k), -1, dtype=torch.long)
@@ -471,24 +387,15 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     """Train the LSTM and write the policy folder (holding its encoder as ``encoder/``).
 
     The training runs on one PyTorch thread: a step of this small recurrent model is a sequence of tiny
-    kernels, so a second thread only slows it (docs/policy.md), and the result then does not depend on
+    kernels, so a second thread only slows it, and the result then does not depend on
     the machine's core count. The image features are computed before, on the caller's threads (the
     encoder's inference gives the same bits on one thread or two, tested).
     """
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
-    augment_seed = config.seed if config.image_augment > 0 else None
-    demos, graph = load_demos(config.data, encoder, augment_seed)
+    demos, graph = load_demos(config.data, encoder)
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
-    for path in config.extra_data:
-        more, more_graph = load_demos(path, encoder, augment_seed)
-        if more_graph.to_dict() != graph.to_dict():
-            raise DatasetError(path, f"its task graph differs from {config.data}'s; train on demos of one task")
-        t_ids, v_ids = split_demos(len(more), config.val_share, config.seed)
-        train_ids += [len(demos) + i for i in t_ids]
-        val_ids += [len(demos) + i for i in v_ids]
-        demos += [{**d, "index": len(demos) + d["index"]} for d in more]
     posture = start_posture(demos, graph.start_state) if config.rest_posture == "start" else None
     demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps, posture) for d in demos]
     torch.manual_seed(config.seed)
@@ -499,16 +406,13 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         hidden=config.hidden,
         constraint=config.effective_constraint,
         lam=config.lam,
-        blend_joints=config.blend_joints,
-        blend_features=config.blend_features,
         input_noise=config.input_noise,
-        arrival_weight=config.arrival_weight,
     )
     model = AttractorLSTM(mcfg)
     joints = torch.cat([demos[i]["joints"] for i in train_ids])
     model.joint_min.copy_(joints.min(0).values)
     model.joint_max.copy_(joints.max(0).values)
-    seq_args = (model, config.whole_episodes, config.chain and not config.whole_episodes, config.chain_units)
+    seq_args = (model, config.whole_episodes, config.chain and not config.whole_episodes)
     train = build_sequences([demos[i] for i in train_ids], *seq_args)
     val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
@@ -528,7 +432,6 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         "decoding": decoding,
         "data": {
             "path": config.data,
-            "extra": list(config.extra_data),
             "train_demos": train_ids,
             "val_demos": val_ids,
             "train_sequences": len(train),
@@ -575,9 +478,6 @@ def _fit_policy(
             mcfg.feature_dim,
             config.feature_hold,
             config.feature_hold_steps,
-            config.feature_noise,
-            config.image_augment,
-            config.feature_shift,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
         TrainConfig(

@@ -93,6 +93,19 @@ def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, An
     return doc
 
 
+def retire_fields(config: dict[str, Any], retired: dict[str, Any], where: str) -> dict[str, Any]:
+    """``config`` without the fields of options that were removed (``retired``: name -> its off value).
+
+    A checkpoint written before the removal stores them at their off value and loads as before; one
+    trained with such an option on is refused, since this version cannot reproduce it."""
+    on = {k: config[k] for k in retired if k in config and config[k] != retired[k]}
+    if on:
+        raise CheckpointError(
+            f"{where}: trained with {on}, options this visuomotor no longer has; the release tagged lab-v23 reads it"
+        )
+    return {k: v for k, v in config.items() if k not in retired}
+
+
 def load_state_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], where: str) -> None:
     """Load ``tensors`` into ``module`` strictly, naming missing, unexpected and mis-shaped tensors."""
     own = module.state_dict()
