@@ -76,9 +76,9 @@ def test_kl_bound_is_met_when_active(bound):
 
 
 def test_step_adaptation_compares_predicted_and_actual_improvement():
-    """``adapt_step``: predicted = c_prev(p_prev) - c_prev(p); the actual improvement is measured by the
-    model-based estimate under the new fit (``"laplace"``) or by the samples' mean cost (``"samples"``);
-    ``mult = predicted / (2 max(1e-4, predicted - actual))`` in [0.1, 5] scales the step."""
+    """``adapt_step``: predicted = c_prev(p_prev) - c_prev(p); the actual improvement is the change of
+    the samples' mean cost; ``mult = predicted / (2 max(1e-4, predicted - actual))`` in [0.1, 5] scales
+    the step."""
     from visuomotor.rl.learner import ConditionState, LearnerConfig, adapt_step
 
     def state() -> ConditionState:
@@ -86,22 +86,23 @@ def test_step_adaptation_compares_predicted_and_actual_improvement():
         st.last_cost, st.predicted_old, st.predicted_new = 120.0, 100.0, 60.0  # predicted improvement 40
         return st
 
-    lap, samp = LearnerConfig(step_rule="laplace"), LearnerConfig(step_rule="samples")
+    config = LearnerConfig()
     st = state()
-    adapt_step(st, 70.0, lap)  # actual 100 - 70 = 30: mult = 40 / (2 * 10) = 2
+    adapt_step(st, 100.0, config)  # actual 120 - 100 = 20: mult = 40 / (2 * 20) = 1
+    assert st.step_mult == pytest.approx(1.0)
+    st = state()
+    adapt_step(st, 90.0, config)  # actual 30: mult = 40 / (2 * 10) = 2
     assert st.step_mult == pytest.approx(2.0)
     st = state()
-    adapt_step(st, 70.0, samp)  # actual 120 - 70 = 50 > predicted: mult = 40 / (2e-4), capped at 5
+    adapt_step(st, 70.0, config)  # actual 50 > predicted: mult = 40 / (2e-4), capped at 5
     assert st.step_mult == pytest.approx(5.0)
     st = state()
-    adapt_step(st, 130.0, lap)  # worse than before: actual -30, mult = 40 / (2 * 70)
-    assert st.step_mult == pytest.approx(40 / 140)
+    adapt_step(st, 130.0, config)  # worse than before: actual -10, mult = 40 / (2 * 50)
+    assert st.step_mult == pytest.approx(40 / 100)
     st = state()
     st.step_mult = 0.02
-    adapt_step(st, 200.0, lap)  # 40 / 280 = 0.14 -> 0.0029, held at min_step_mult
-    assert st.step_mult == pytest.approx(lap.min_step_mult)
-    with pytest.raises(ValueError, match="step_rule"):
-        LearnerConfig(step_rule="mc")
+    adapt_step(st, 300.0, config)  # 40 / 440 = 0.09 -> 0.1 (floor), 0.002, held at min_step_mult
+    assert st.step_mult == pytest.approx(config.min_step_mult)
 
 
 def test_non_positive_definite_quu_gives_positive_definite_update():
@@ -295,16 +296,9 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
         shutil.copyfile(out / "images.h5", folder / "images.h5")
         return folder
 
-    # Stage 4 alone again, started from the object feedback mapped onto the points (no fold rollout).
-    mapped = stages_1_to_3(tmp_path / "m")
-    args[args.index(str(out))] = str(mapped)
-    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_start=map", "--quiet"]) == 0
-    fit = json.loads((mapped / "object_map.json").read_text())
-    assert np.isfinite(fit["r2"]) and np.array(fit["A"]).shape == (2, (doc["state_dim"] - 8) // 2)
-    assert json.loads((mapped / "results.json").read_text())["trials_per_condition"] == 23
     # Stage 4 with its dynamics prior seeded by the stage-2 rollouts: the same trials, the prior seeded.
     seeded = stages_1_to_3(tmp_path / "p")
-    args[args.index(str(mapped))] = str(seeded)
+    args[args.index(str(out))] = str(seeded)
     assert main([*args, "--set", "test_rollouts=2", "--set", "vision_prior=images", "--quiet"]) == 0
     res = json.loads((seeded / "vision" / "results.json").read_text())
     assert (
@@ -391,7 +385,7 @@ def test_pusher_initial_controller_pushes_with_a_level_palm():
 
 def test_cost_time_profiles_and_the_pusher_target_ramp():
     """``time_weights``' profiles; Pusher's blind and vision target terms count only at the last step
-    (a constant one drew the tip straight to the push end, past the object: docs/rl.md)."""
+    (a constant one drew the tip straight to the push end, past the object)."""
     from visuomotor.rl.costs import time_weights
     from visuomotor.rl.run import CostWeights, config_for_env, make_cost
     from visuomotor.rl.state import StateBuilder
@@ -402,6 +396,8 @@ def test_cost_time_profiles_and_the_pusher_target_ramp():
     np.testing.assert_array_equal(time_weights(4, 5.0, "final"), [0, 0, 0, 5])
     with pytest.raises(ValueError, match="target_ramp"):
         CostWeights(target_ramp="linear")
+    with pytest.raises(TypeError):  # a removed option is refused, not ignored
+        CostWeights(feature_ramp="final")  # type: ignore[call-arg]
 
     config = config_for_env("Pusher-v5", state="blind")
     assert config.costs.target_ramp == "final"
@@ -431,34 +427,13 @@ def test_rl_set_overrides_fields_with_their_types_and_refuses_unknown_ones(capsy
         apply_overrides(base, ["costs.nope=1"])
     with pytest.raises(ValueError, match="not of type int"):
         apply_overrides(base, ["samples=many"])
+    assert apply_overrides(base, ["gps=yes"]).gps and not apply_overrides(base, ["gps=Off"]).gps
+    with pytest.raises(ValueError, match="not of type bool"):  # never silently False
+        apply_overrides(base, ["gps=maybe"])
     with pytest.raises(ValueError, match="target_ramp"):  # validated like a new config
         apply_overrides(base, ["costs.target_ramp=linear"])
     assert main(["rl", "--env", "Reacher-v5", "--out", "unused", "--set", "learner=1"]) == 2
     assert "unknown setting" in capsys.readouterr().err
-
-
-def test_point_weights_favour_points_the_tip_does_not_explain():
-    from visuomotor.rl.pipeline import point_weights
-    from visuomotor.rl.run import CostWeights
-
-    probe = {
-        "points": [
-            {"index": 0, "kept": True, "r2_object": 0.1, "r2_tip": 0.9},
-            {"index": 1, "kept": False, "r2_object": 0.9, "r2_tip": 0.0},
-            {"index": 2, "kept": True, "r2_object": 0.6, "r2_tip": 0.3},
-            {"index": 3, "kept": True, "r2_object": 0.0, "r2_tip": 1.2},  # R^2 > 1 cannot go negative
-        ]
-    }
-    w = point_weights(probe)
-    # Kept points only, x and y each; (1 - R^2_tip) clipped at 0 and normalised to mean 1.
-    np.testing.assert_allclose(w, np.repeat([0.1, 0.7, 0.0], 2) / (0.8 / 3))
-    # "object": max(0, R^2_object - R^2_tip) -> 0, 0.3, 0 -> normalised to mean 1.
-    np.testing.assert_allclose(point_weights(probe, "object"), np.repeat([0.0, 3.0, 0.0], 2))
-    assert point_weights({"points": [], "note": "not a spatial encoder"}) is None
-    with pytest.raises(ValueError, match="feature_points"):
-        CostWeights(feature_points="objects")
-    with pytest.raises(ValueError, match="feature_ramp"):
-        CostWeights(feature_ramp="linear")
 
 
 def test_candidate_score_is_the_sharpest_moving_kept_point():
@@ -515,67 +490,6 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
     assert not (tmp_path / "cae" / "encoder_candidates").exists()
     with pytest.raises(ValueError, match="encoder_candidates"):
         RLConfig(encoder_candidates=0)
-
-
-def test_vision_start_map_gives_the_oracle_action_when_the_features_locate_the_object():
-    """``vision_init`` with an object map: on a state whose features place the object exactly where the
-    oracle state has it, the stage-4 start acts as the stage-1 controller does; ``fit_object_map``
-    recovers a known affine map."""
-    from types import SimpleNamespace
-
-    from visuomotor.rl.controller import LinearGaussianController
-    from visuomotor.rl.pipeline import fit_object_map, vision_init
-
-    rng = np.random.default_rng(0)
-    T, du, D = 4, 3, 6
-
-    def layout(parts):
-        out, i = {}, 0
-        for name, width in parts:
-            out[name], i = slice(i, i + width), i + width
-        return out, i
-
-    base = [("joints", 2), ("joint_velocities", 2), ("tip", 3), ("tip_velocity", 3)]
-    o_lay, o_dim = layout([*base, ("object", 2), ("object_velocity", 2)])
-    v_lay, v_dim = layout([*base, ("features", D), ("feature_velocities", D)])
-    oracle = LinearGaussianController(
-        rng.normal(size=(T, du, o_dim)), rng.normal(size=(T, du)), np.eye(du)[None].repeat(T, 0)
-    )
-    A, a = rng.normal(size=(2, D)), rng.normal(size=2)
-    feats = rng.normal(size=(200, D))
-    A_fit, a_fit = fit_object_map(feats, feats @ A.T + a, ridge=0.0)
-    np.testing.assert_allclose(A_fit, A, atol=1e-9)
-    np.testing.assert_allclose(a_fit, a, atol=1e-9)
-    start = vision_init(oracle, o_lay, SimpleNamespace(dim=v_dim, layout=v_lay), object_map=(A, a))
-    for t in range(T):
-        xv = rng.normal(size=v_dim)
-        xo = np.zeros(o_dim)
-        for name, _ in base:
-            xo[o_lay[name]] = xv[v_lay[name]]
-        xo[o_lay["object"]] = A @ xv[v_lay["features"]] + a
-        xo[o_lay["object_velocity"]] = A @ xv[v_lay["feature_velocities"]]
-        np.testing.assert_allclose(start.K[t] @ xv + start.k[t], oracle.K[t] @ xo + oracle.k[t], atol=1e-9)
-    with pytest.raises(ValueError, match="vision_start"):
-        from visuomotor.rl.run import config_for_env
-
-        config_for_env("Pusher-v5", vision_start="both")
-
-
-def test_mapped_feature_target_reads_as_the_goal_with_the_least_change():
-    """``mapped_target``: the object map reads the moved target as the goal, and the move lies in the
-    map's row space (no change the map cannot see)."""
-    from visuomotor.rl.pipeline import mapped_target
-    from visuomotor.rl.run import config_for_env
-
-    rng = np.random.default_rng(1)
-    A, a, f, goal = rng.normal(size=(2, 6)), rng.normal(size=2), rng.normal(size=6), np.array([0.45, -0.05])
-    g = mapped_target(f, (A, a), goal)
-    np.testing.assert_allclose(A @ g + a, goal, atol=1e-9)
-    null = scipy.linalg.null_space(A)  # [6, 4]: directions the map does not read
-    np.testing.assert_allclose(null.T @ (g - f), 0.0, atol=1e-9)
-    assert config_for_env("Pusher-v5").feature_target == "image"
-    with pytest.raises(ValueError, match="feature_target"):
-        config_for_env("Pusher-v5", feature_target="goal")
 
 
 @pytest.mark.slow  # 5-7 minutes; make test keeps the smaller real vision pipeline and GPS stage tests

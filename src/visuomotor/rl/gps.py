@@ -262,7 +262,6 @@ def train_gps_stage(
     builder: StateBuilder,
     controllers: list[LinearGaussianController] | None = None,
     feature_targets: list[np.ndarray] | None = None,
-    feature_weights: np.ndarray | None = None,
     prior_data: list[tuple[np.ndarray, np.ndarray]] | None = None,
     step_mults: list[float] | None = None,
     progress: bool = True,
@@ -291,9 +290,7 @@ def train_gps_stage(
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([config.seed, 1])
     torch.manual_seed(config.seed)
-    conds, states, costs = stage_setup(
-        config, task, builder, controllers, feature_targets, feature_weights, prior_data, step_mults
-    )
+    conds, states, costs = stage_setup(config, task, builder, controllers, feature_targets, prior_data, step_mults)
     T = task.spec.horizon
     policy = NeuralPolicy(builder.dim, task.du, T, config.policy)
     pol_priors = [PolicyPrior(max_samples=config.learner.prior_max_samples) for _ in conds]

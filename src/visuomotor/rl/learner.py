@@ -56,17 +56,10 @@ class LearnerConfig:
     prior_max_samples: int = 20
     gmm_clusters: int = 20
     gmm_min_points: int = 40
-    #: How :func:`adapt_step` measures the *actual* improvement: ``"laplace"`` (the guided-policy-search
-    #: code's rule), the expected cost of the sampled controller under the dynamics and cost expansion
-    #: fitted to its own new samples, or ``"samples"``, the mean cost of those samples. Both compare it
-    #: with the previous iteration's model-based estimate of the controller it sampled.
-    step_rule: str = "samples"
 
     def __post_init__(self) -> None:
         if not self.kl_step > 0:
             raise ValueError(f"LearnerConfig.kl_step must be positive, got {self.kl_step}")
-        if self.step_rule not in ("laplace", "samples"):
-            raise ValueError(f"LearnerConfig.step_rule must be 'laplace' or 'samples', got {self.step_rule!r}")
 
 
 @dataclass
@@ -84,23 +77,20 @@ class ConditionState:
 
 
 def adapt_step(state: ConditionState, actual_cost: float, config: LearnerConfig) -> None:
-    """KL step from predicted vs actual improvement (the GPS code's rule)::
+    """KL step from predicted vs actual improvement (the GPS code's rule, the actual improvement measured
+    on the samples)::
 
-        predicted = c_prev(p_prev) - c_prev(p),  actual = c_prev(p_prev) - c_now(p)
+        predicted = c_prev(p_prev) - c_prev(p),  actual = cost(p_prev's samples) - cost(p's samples)
         mult = predicted / (2 * max(1e-4, predicted - actual)),  clipped to [0.1, 5]
 
     ``c_prev`` is the previous iteration's model-based (Laplace) estimate, ``p`` the controller just
-    sampled and ``p_prev`` the one before it, ``c_now`` the estimate under the dynamics and cost
-    expansion fitted to ``p``'s own samples: ``actual_cost`` is ``c_now(p)`` (``step_rule =
-    "laplace"``). With ``"samples"`` the actual improvement is the change of the samples' mean cost
-    between the two iterations (``actual_cost`` that mean). Accurate predictions (actual ~ predicted)
-    double the step; a worse actual cost shrinks it.
+    sampled and ``p_prev`` the one before it; ``actual_cost`` is the mean cost of ``p``'s samples.
+    Accurate predictions (actual ~ predicted) double the step; a worse actual cost shrinks it.
     """
     if state.last_cost is None or state.predicted_new is None or state.predicted_old is None:
         return
     predicted = state.predicted_old - state.predicted_new
-    before = state.predicted_old if config.step_rule == "laplace" else state.last_cost
-    actual = before - actual_cost
+    actual = state.last_cost - actual_cost
     mult = predicted / (2.0 * max(1e-4, predicted - actual))
     mult = float(np.clip(mult, 0.1, 5.0))
     state.step_mult = float(np.clip(mult * state.step_mult, config.min_step_mult, config.max_step_mult))
@@ -121,7 +111,7 @@ def update_condition(
     quad = quadratic_approximation(cost, X, U)
     mu, sigma = trajectory_distribution(state.controller, dyn)
     predicted_old = quad.expected(mu, sigma)
-    adapt_step(state, predicted_old if config.step_rule == "laplace" else actual, config)
+    adapt_step(state, actual, config)
     T = X.shape[1]
     bound = config.kl_step * state.step_mult * T
     result = kl_constrained_update(quad, dyn, state.controller, bound, eta=state.eta)

@@ -154,48 +154,18 @@ def vision_init(
     oracle: LinearGaussianController,
     oracle_layout: dict[str, slice],
     vision: StateBuilder,
-    object_mean: np.ndarray | None = None,
-    object_map: tuple[np.ndarray, np.ndarray] | None = None,
+    object_mean: np.ndarray,
 ) -> LinearGaussianController:
     """Start stage 4 from the stage-1 controller: the same gains on joints and tip, and its object
-    feedback either folded into the bias at the object's mean trajectory ``object_mean [T, 2]`` (no
-    gain on the feature points; ``RLConfig.vision_start = "fold"``) or, given ``object_map = (A, a)``
-    with ``object ~ A f + a`` (:func:`fit_object_map`), re-expressed on the feature points:
-    ``K_f = K_object A``, ``K_f' = K_object' A``, ``k += K_object a`` (``"map"``)."""
+    feedback folded into the bias at the object's mean trajectory ``object_mean [T, 2]`` (no gain on
+    the feature points)."""
     T, du, _ = oracle.K.shape
     K = np.zeros((T, du, vision.dim))
     for name in ("joints", "joint_velocities", "tip", "tip_velocity"):
         K[:, :, vision.layout[name]] = oracle.K[:, :, oracle_layout[name]]
     k_obj = oracle.K[:, :, oracle_layout["object"]]
-    if object_map is not None:
-        A, a = object_map
-        K[:, :, vision.layout["features"]] = k_obj @ A
-        K[:, :, vision.layout["feature_velocities"]] = oracle.K[:, :, oracle_layout["object_velocity"]] @ A
-        return LinearGaussianController(K, oracle.k + k_obj @ a, oracle.cov)
-    if object_mean is None:
-        raise ValueError("vision_init needs the object's mean trajectory or an object map")
     k = oracle.k + np.einsum("tuk,tk->tu", k_obj, object_mean)
     return LinearGaussianController(K, k, oracle.cov)
-
-
-def fit_object_map(features: np.ndarray, objects: np.ndarray, ridge: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares ``objects [N, 2] ~ A features [N, D] + a`` (ridge ``ridge`` on ``A``; the encoder
-    evaluation's :class:`LinearProbe`): ``(A [2, D], a [2])``."""
-    from visuomotor.evaluation.encoder_eval import LinearProbe
-
-    w = LinearProbe(ridge / len(features)).fit(features, objects).w  # the probe scales its ridge by N
-    return w[:-1].T, w[-1]
-
-
-def mapped_target(features: np.ndarray, object_map: tuple[np.ndarray, np.ndarray], goal: np.ndarray) -> np.ndarray:
-    """The least change of ``features`` (a goal image's) after which ``object_map = (A, a)`` reads the
-    object at ``goal``: ``f + A^+ (goal - (A f + a))`` (``RLConfig.feature_target = "mapped"``).
-
-    In Pusher's goal image the palm stands against the object where a push ends, and a point that
-    follows the object in the rollouts is drawn towards the palm: read through the map, the image's
-    target put the object 7-10 cm short of the goal (docs/experiments/rl-history.md)."""
-    A, a = object_map
-    return features + np.linalg.pinv(A) @ (np.asarray(goal, dtype=np.float64) - (A @ features + a))
 
 
 def _stage2_frames(images: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -246,22 +216,6 @@ def stage2_trajectories(
 
 def _r2(y: np.ndarray, pred: np.ndarray) -> float:
     return float(1.0 - (y - pred).var(0).sum() / max(y.var(0).sum(), 1e-12))
-
-
-def stage2_object_map(encoder: Any, images: str | Path) -> tuple[tuple[np.ndarray, np.ndarray], float]:
-    """:func:`fit_object_map` over the stage-2 rollouts: the encoder's (normalised, kept) features of every
-    frame against the object position recorded with it; returns the map and its R^2."""
-    import torch
-
-    from visuomotor.policies.train import demo_features
-
-    frames, states = _stage2_frames(images)
-    torch.set_flush_denormal(True)
-    with torch.no_grad():
-        f = demo_features(encoder, np.ascontiguousarray(frames)).numpy().astype(np.float64)
-    o = states[:, :2].astype(np.float64)
-    A, a = fit_object_map(f, o)
-    return (A, a), _r2(o, f @ A.T + a)
 
 
 def run_rl(
@@ -340,30 +294,11 @@ def _run_rl(
             builder = StateBuilder(task, "vision", load_encoder(enc_dir))
             targets = [goal_features(task, builder, c) for c in range(task.n_conditions)]
             rng = np.random.default_rng([config.seed, 4])
-            inits, start_rollouts = [], 0
-            object_map = None
-            if config.vision_start == "map" or config.feature_target == "mapped":
-                object_map, map_r2 = stage2_object_map(builder.encoder, images)
-                atomic_write_json(
-                    out / "object_map.json", {"r2": map_r2, "A": object_map[0].tolist(), "a": object_map[1].tolist()}
-                )
-            if config.feature_target == "mapped":
-                assert object_map is not None
-                targets = [mapped_target(t, object_map, task.goal_xy(c, np.zeros(2))) for c, t in enumerate(targets)]
-            if config.vision_start == "map":
-                inits = [
-                    vision_init(ctrl, oracle_builder.layout, builder, object_map=object_map) for ctrl in oracle_ctrl
-                ]
-            else:  # one noise-free rollout per condition gives the object's mean path for the fold
-                start_rollouts = 1
-                for c, ctrl in enumerate(oracle_ctrl):
-                    r = rollout(task, oracle_builder, ctrl, c, rng, config.perturbation, noise=False)
-                    inits.append(
-                        vision_init(ctrl, oracle_builder.layout, builder, r.X[:, oracle_builder.layout["object"]])
-                    )
-            weights = None
-            if config.costs.feature_points != "equal":
-                weights = point_weights(json.loads(probe_path.read_text()), config.costs.feature_points)
+            # One noise-free rollout per condition gives the object's mean path for the fold.
+            inits, start_rollouts = [], 1
+            for c, ctrl in enumerate(oracle_ctrl):
+                r = rollout(task, oracle_builder, ctrl, c, rng, config.perturbation, noise=False)
+                inits.append(vision_init(ctrl, oracle_builder.layout, builder, r.X[:, oracle_builder.layout["object"]]))
             prior_data = None
             if config.vision_prior == "images":
                 prior_data = stage2_trajectories(builder, images, min(config.initial_conditions, task.n_conditions))
@@ -377,7 +312,6 @@ def _run_rl(
                 "vision",
                 controllers=inits,
                 feature_targets=targets,
-                feature_weights=weights,
                 prior_data=prior_data,
                 step_mults=step_mults,
                 progress=progress,
@@ -408,7 +342,6 @@ def _run_rl(
                     out / "vision",
                     controllers,
                     feature_targets=targets,
-                    feature_weights=weights,
                     progress=progress,
                 )
             atomic_write_json(out / "results.json", doc)
@@ -523,25 +456,6 @@ def train_stage3_encoder(
     shutil.rmtree(enc_dir, ignore_errors=True)
     tmp.rename(enc_dir)
     return doc
-
-
-def point_weights(probe: dict[str, Any], kind: str = "not_arm") -> np.ndarray | None:
-    """Per-coordinate weights of the kept points (``CostWeights.feature_points``): ``"not_arm"``, each
-    point's ``max(0, 1 - R^2_tip)`` (how little the tip's own position explains its image motion; no
-    object information used); ``"object"``, ``max(0, R^2_object - R^2_tip)`` (the object positions of
-    the stage-2 rollouts, which stage 1's state recorded). Normalised to mean 1, repeated for each
-    point's x and y; ``None`` (equal weights) for an encoder without points (the CAE)."""
-    if kind not in ("not_arm", "object"):
-        raise ValueError(f"point_weights: kind must be 'not_arm' or 'object', got {kind!r}")
-    kept = [r for r in probe["points"] if r["kept"]]
-    if not kept:
-        return None
-    if kind == "object":
-        w = np.array([max(0.0, r["r2_object"] - r["r2_tip"]) for r in kept], dtype=np.float64)
-    else:
-        w = np.array([max(0.0, 1.0 - r["r2_tip"]) for r in kept], dtype=np.float64)
-    w = w / w.mean() if w.sum() > 0 else np.ones(len(kept))
-    return np.repeat(w, 2)
 
 
 def object_probe(encoder_dir: str | Path, images: str | Path) -> dict[str, Any]:

@@ -35,9 +35,6 @@ def _check_choices(config: Any, **choices: tuple[str, ...]) -> None:
             raise ValueError(f"{type(config).__name__}.{name} must be one of {list(allowed)}, got {value!r}")
 
 
-FEATURE_WEIGHTS = ("equal", "not_arm", "object")
-
-
 @dataclass
 class CostWeights:
     """Weights of the cost terms (``0.5 l2 d^2 + 0.5 l1 log(alpha + d^2)`` each, distances in metres;
@@ -55,19 +52,9 @@ class CostWeights:
     #: Time profile of the vision and blind costs' target terms (tip to the push end, feature points to
     #: the goal image's): ``constant``, ``quadratic`` or ``final`` (:func:`costs.time_weights`).
     target_ramp: str = "constant"
-    #: Time profile of the vision cost's feature term alone; ``"same"`` follows ``target_ramp``.
-    feature_ramp: str = "same"
-    #: Per-point weights of the vision cost's feature term: ``equal``; ``not_arm`` — each kept point
-    #: weighted by how little of its image motion the tip's own position explains (``1 - R^2`` of an
-    #: affine fit on the stage-2 rollouts, from the robot's kinematics alone; mean 1), so points that
-    #: only follow the arm count less; or ``object`` — each kept point weighted by how much more of its
-    #: image motion the object's position explains than the tip's (``max(0, R^2_object - R^2_tip)`` on
-    #: the stage-2 rollouts, whose object positions are stage 1's state; mean 1), so the term measures
-    #: the object's way to the goal and not the arm's (:func:`pipeline.point_weights`).
-    feature_points: str = "equal"
 
     def __post_init__(self) -> None:
-        _check_choices(self, target_ramp=RAMPS, feature_points=FEATURE_WEIGHTS, feature_ramp=("same", *RAMPS))
+        _check_choices(self, target_ramp=RAMPS)
 
 
 @dataclass
@@ -103,17 +90,6 @@ class RLConfig:
     #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
     #: cost; the learner's own measurement, like a best checkpoint by validation loss).
     keep: str = "last"
-    #: How the vision pipeline's stage 4 starts from the stage-1 controllers (:func:`pipeline.vision_init`):
-    #: ``"fold"``, their object feedback folded into the bias along one noise-free rollout (no gain on the
-    #: feature points), or ``"map"``, that feedback re-expressed on the feature points through a linear map
-    #: from the features to the object's position fitted on the stage-2 rollouts (the object positions
-    #: recorded there: the stage-1 state, not the images).
-    vision_start: str = "fold"
-    #: The vision cost's feature-point targets: ``"image"``, the encoder's features of an image of the
-    #: goal configuration (:func:`pipeline.goal_features`, the paper's); ``"mapped"``, those features
-    #: moved by the least change that makes the stage-2 object map (:func:`pipeline.stage2_object_map`)
-    #: read them as the object at the goal (:func:`pipeline.mapped_target`).
-    feature_target: str = "image"
     #: Stage 4's dynamics prior before its first iteration: ``"none"`` (its own samples only) or
     #: ``"images"``, seeded with the stage-2 image rollouts replayed as vision states
     #: (:func:`pipeline.stage2_trajectories`; no extra trial).
@@ -141,8 +117,6 @@ class RLConfig:
         _check_choices(
             self,
             keep=("last", "best"),
-            vision_start=("fold", "map"),
-            feature_target=("image", "mapped"),
             vision_prior=("none", "images"),
             vision_step=("reset", "inherit"),
             gps_step=("reset", "inherit"),
@@ -235,10 +209,18 @@ def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
             raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
         current = target[name]
         try:
-            target[name] = type(current)(raw) if not isinstance(current, bool) else raw.lower() in ("1", "true")
+            target[name] = _parse_bool(raw) if isinstance(current, bool) else type(current)(raw)
         except ValueError as err:
             raise ValueError(f"--set {key}: {raw!r} is not of type {type(current).__name__}") from err
     return RLConfig(**top)
+
+
+def _parse_bool(raw: str) -> bool:
+    """``true/false``, ``yes/no``, ``on/off``, ``1/0`` (any case); anything else is an error, never False."""
+    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
+    if raw.lower() not in value:
+        raise ValueError(f"{raw!r} is not a boolean")
+    return value[raw.lower()]
 
 
 def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
@@ -313,7 +295,6 @@ def make_cost(
     weights: CostWeights,
     T: int,
     feature_target: np.ndarray | None,
-    feature_weights: np.ndarray | None = None,
 ) -> SumCost:
     """The cost of one condition and state kind (sec. V of the paper; METHODS B2):
 
@@ -355,8 +336,7 @@ def make_cost(
                 feature_target,
                 weight=w.features,
                 name="features",
-                per_dim=feature_weights,
-                ramp=ramp if w.feature_ramp == "same" else w.feature_ramp,
+                ramp=ramp,
                 **dist,
             )
         )
@@ -455,7 +435,6 @@ def train_stage(
     builder: StateBuilder,
     controllers: list[LinearGaussianController] | None = None,
     feature_targets: list[np.ndarray] | None = None,
-    feature_weights: np.ndarray | None = None,
     prior_data: list[tuple[np.ndarray, np.ndarray]] | None = None,
     step_mults: list[float] | None = None,
     progress: bool = True,
@@ -468,9 +447,7 @@ def train_stage(
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([config.seed, 1])
-    conds, states, costs = stage_setup(
-        config, task, builder, controllers, feature_targets, feature_weights, prior_data, step_mults
-    )
+    conds, states, costs = stage_setup(config, task, builder, controllers, feature_targets, prior_data, step_mults)
     trials = dict.fromkeys(conds, 0)
     cost_curve: list[float] = []
     distance_curve: list[float] = []
@@ -529,7 +506,6 @@ def stage_setup(
     builder: StateBuilder,
     controllers: list[LinearGaussianController] | None,
     feature_targets: list[np.ndarray] | None,
-    feature_weights: np.ndarray | None,
     prior_data: list[tuple[np.ndarray, np.ndarray]] | None,
     step_mults: list[float] | None,
 ) -> tuple[list[int], list[ConditionState], list[SumCost]]:
@@ -545,9 +521,7 @@ def stage_setup(
         for c in conds
     ]
     costs = [
-        make_cost(
-            task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c], feature_weights
-        )
+        make_cost(task, builder, c, config.costs, T, None if feature_targets is None else feature_targets[c])
         for c in conds
     ]
     if step_mults is not None:
