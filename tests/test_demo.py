@@ -41,8 +41,7 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
 
     # The evaluation ran in two worker processes; in this process, one condition after the other, the
     # same episodes come out the same (each runs on one PyTorch thread either way).
-    serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1)
-    serial.episodes = 2
+    serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1, evaluate={"episodes": 2})
     (tmp_path / "serial").mkdir()
     docs = evaluate_conditions(serial, str(out / "policy"), progress=False)
     for c, doc in docs.items():

@@ -49,8 +49,50 @@ def test_the_demo_records_more_disturbed_demos_after_the_default_ones_and_trains
 
     demo = DemoConfig()
     plan = demo.collect_config("x").plan()
-    default = CollectConfig(out="x", demos_per_position=demo.demos_per_position, seed=demo.seed).plan()
+    default = CollectConfig(out="x", seed=demo.seed).plan()
     assert demo.encoder_demos == len(default) == 94 and len(plan) == 115 and plan[:94] == default
     assert all(item["options"]["condition"] == "disturbed" for item in plan[94:])
     quick = DemoConfig(quick=True)  # collect's default share: the encoder trains on all of its 31 demos
     assert quick.encoder_demos == len(quick.collect_config("x").plan()) == 31
+
+
+def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with(tmp_path):
+    """``configs/attractor/default.json`` and ``quick.json`` give every stage exactly the settings the
+    documented figures came from, ``train-policy``'s own defaults are the full demo's policy, and a bad
+    preset is refused before anything runs."""
+    import json
+
+    from visuomotor.demo import DemoConfig
+    from visuomotor.policies.train import PolicyTrainConfig
+
+    full, quick = DemoConfig(), DemoConfig(quick=True)
+    expected = [
+        (full, (3, 0.35, None), ("spatial", 8, 94), (300, 8, 10, "start", 0.1), 100),
+        (quick, (5, 0.2, 1), ("spatial", 4, 31), (600, 32, 20, "start", 0.03), 5),
+    ]
+    for demo, collect, encoder, policy, episodes in expected:
+        c = demo.collect_config("d.h5")
+        assert (c.demos_per_position, c.recover_share, c.max_pushes) == collect and c.seed == 0
+        e = demo.encoder_config("d.h5", "e")
+        assert (e.model, e.epochs, e.max_demos) == encoder and e.colour_jitter == 0.1
+        p = demo.policy_config("d.h5", "e", "p")
+        assert (p.epochs, p.batch_size, p.rest_steps, p.rest_posture, p.lam) == policy and p.input_noise == 0.02
+        r = demo.run_config("p", "trained")
+        assert (r.episodes, r.max_pushes) == (episodes, collect[2])
+    assert full.policy_config("d", "e", "p") == PolicyTrainConfig(data="d", encoder="e", out="p")
+    assert DemoConfig(preset="quick").policy_config("d", "e", "p") == quick.policy_config("d", "e", "p")
+    resolved = full.resolved(tmp_path)
+    assert resolved["policy"]["lam"] == 0.1 and resolved["evaluate"]["episodes"] == 100
+    json.dumps(resolved)  # the run folder's config.json
+    own = tmp_path / "mine.json"
+    own.write_text(json.dumps({"policy": {"epochs": 7}, "evaluate": {"episodes": 3}}))
+    mine = DemoConfig(preset=str(own))
+    assert mine.policy_config("d", "e", "p").epochs == 7 and mine.episodes == 3 and mine.encoder_demos == 94
+    with pytest.raises(ValueError, match="no attractor preset 'fast'"):
+        DemoConfig(preset="fast")
+    own.write_text(json.dumps({"polcy": {}}))
+    with pytest.raises(ValueError, match="unknown sections"):
+        DemoConfig(preset=str(own))
+    own.write_text(json.dumps({"policy": {"lamda": 0.1}}))
+    with pytest.raises(TypeError, match="lamda"):
+        DemoConfig(preset=str(own))

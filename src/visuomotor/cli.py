@@ -159,6 +159,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.pipeline == "spatial-rl":
         from visuomotor.rl.demo import RLDemoConfig, run_rl_demo, table
 
+        if args.preset != "default":
+            raise ValueError("demo --preset applies to the attractor pipeline; spatial-rl takes RLDemoConfig's")
         out = args.out if args.out is not None else "runs/demo_rl"
         results = run_rl_demo(RLDemoConfig(out=out, quick=args.quick, seed=args.seed))
         print(table(results))
@@ -169,7 +171,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.out is None:
         args.out = "runs/demo"
 
-    run_demo(DemoConfig(out=args.out, quick=args.quick, seed=args.seed, workers=args.workers))
+    run_demo(DemoConfig(out=args.out, quick=args.quick, preset=args.preset, seed=args.seed, workers=args.workers))
     results = json.loads((Path(args.out) / "results.json").read_text())
     print(success_table(results))
     print(f"report: {Path(args.out) / 'report.md'}")
@@ -398,7 +400,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
     d.add_argument("--out", default=None, help="run folder (default runs/demo, or runs/demo_rl for spatial-rl)")
     d.add_argument("--pipeline", choices=("attractor", "spatial-rl"), default="attractor")
-    d.add_argument("--quick", action="store_true", help="a small but real run (CI)")
+    d.add_argument("--quick", action="store_true", help="a small but real run (CI): the quick preset")
+    d.add_argument(
+        "--preset",
+        default="default",
+        help="attractor pipeline: a preset of the package (default, quick) or a .json file of one",
+    )
     d.add_argument("--seed", type=int, default=0)
     d.add_argument(
         "--workers",

@@ -7,17 +7,17 @@ evaluate it closed loop on every condition -> analyse its hidden states -> ``OUT
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from visuomotor.configs import load_preset
 from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
@@ -29,68 +29,61 @@ from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 from visuomotor.training.loop import one_torch_thread
 
+#: The sections of an attractor preset and the typed config each one fills.
+SECTIONS = ("collect", "encoder", "policy", "evaluate")
+
 
 @dataclass
 class DemoConfig:
-    """``quick``: 5 demos at each start position one stroke from the goal (the top row), short training,
-    5 episodes per condition on those positions (what CI runs)."""
+    """``visuomotor demo``: a preset (``configs/attractor/<name>.json`` or a JSON file) gives, per stage,
+    the settings in which the demo differs from that stage's command (``collect``, ``train-encoder``,
+    ``train-policy``, ``run``); the sections passed here override the preset's. ``default`` is the full
+    demo; ``quick`` (``--quick``) records 5 demos at each start position one stroke from the goal, trains
+    briefly and runs 5 episodes per condition (what CI runs). ``OUT/config.json`` holds every resolved
+    config."""
 
     out: str = "runs/demo"
     quick: bool = False
+    preset: str = "default"
     seed: int = 0
-    #: Encoder epochs (the quick run 4): 8 keep the points 10 do, in 80% of the time.
-    encoder_epochs: int = 8
-    policy_epochs: int = 300
-    #: Sequences per LSTM step; the quick run uses 32 (its whole split) for 600 epochs, since a step costs
-    #: the same at 8 or 32 sequences and 400 epochs left its success to the rounding.
-    policy_batch_size: int = 8
-    episodes: int = 100
-    #: Share of disturbed demos (40 of 115; ``collect``'s default 0.2): it lifts the disturbed condition.
-    #: The encoder trains on the demos ``collect``'s default share records (:attr:`encoder_demos`).
-    recover_share: float = 0.35
     #: Worker processes of the collection (the same file as one process writes) and of the evaluation
     #: (one PyTorch thread each; the conditions are shared among them).
     workers: int = 2
-    #: Rows of rest at the end of every demo (``PolicyTrainConfig.rest_steps``; the quick run 20), so the
-    #: policy learns to come to rest at HOME instead of short of it.
-    rest_steps: int = 10
-    #: Where those rows hold the arm: HOME itself, since the demos end at the edge of HOME's tolerance.
-    rest_posture: str = "start"
-    #: The constraint's weight (``PolicyTrainConfig.lam``): 0.1 with the rows of rest at HOME (the quick
-    #: run 0.03: a stronger pull left its short training's arm short of HOME). Figures:
-    #: docs/experiments/policy-history.md.
-    lam: float = 0.1
+    collect: dict[str, Any] = field(default_factory=dict)
+    encoder: dict[str, Any] = field(default_factory=dict)
+    policy: dict[str, Any] = field(default_factory=dict)
+    evaluate: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError(f"DemoConfig.workers must be >= 1, got {self.workers}")
-        if self.quick:  # the quick run keeps collect's default share: fewer demos, a shorter training
-            self.encoder_epochs, self.policy_epochs, self.episodes = 4, 600, 5
-            self.policy_batch_size = 32
-            self.recover_share = CollectConfig.recover_share
-            self.rest_steps = 20
-            self.lam = 0.03
+        if self.quick:
+            if self.preset not in ("default", "quick"):
+                raise ValueError(f"DemoConfig: quick is the 'quick' preset; got preset {self.preset!r} as well")
+            self.preset = "quick"
+        doc = load_preset("attractor", self.preset)
+        unknown = set(doc) - set(SECTIONS)
+        if unknown:
+            raise ValueError(f"attractor preset {self.preset!r}: unknown sections {sorted(unknown)}; use {SECTIONS}")
+        for name in SECTIONS:
+            setattr(self, name, {**doc.get(name, {}), **getattr(self, name)})
+        # Validated now, with the typed configs' own checks, rather than minutes into the run.
+        self.collect_config("x")
+        self.encoder_config("x", "x")
+        self.policy_config("x", "x", "x")
+        self.run_config("x", CONDITIONS[0])
 
     @property
-    def demos_per_position(self) -> int:
-        return 5 if self.quick else 3
+    def episodes(self) -> int:
+        return self.run_config("x", CONDITIONS[0]).episodes
 
     @property
     def max_pushes(self) -> int | None:
-        """The quick run records and evaluates only the start positions one stroke from the goal (the
-        grid's top row): short demos, so a few hundred training steps suffice."""
-        return 1 if self.quick else None
+        return self.collect_config("x").max_pushes
 
     def collect_config(self, out: str, recover_share: float | None = None) -> CollectConfig:
-        share = self.recover_share if recover_share is None else recover_share
-        return CollectConfig(
-            out=out,
-            demos_per_position=self.demos_per_position,
-            recover_share=share,
-            max_pushes=self.max_pushes,
-            seed=self.seed,
-            overwrite=True,
-        )
+        share = {} if recover_share is None else {"recover_share": recover_share}
+        return CollectConfig(out=out, seed=self.seed, overwrite=True, **{**self.collect, **share})
 
     @property
     def encoder_demos(self) -> int:
@@ -98,17 +91,38 @@ class DemoConfig:
         share of disturbed demos would record (the plan lists them first, in the same order)."""
         return len(self.collect_config("", CollectConfig.recover_share).plan())
 
+    def encoder_config(self, data: str, out: str) -> EncoderTrainConfig:
+        return EncoderTrainConfig(data=data, out=out, seed=self.seed, max_demos=self.encoder_demos, **self.encoder)
+
+    def policy_config(self, data: str, encoder: str, out: str) -> PolicyTrainConfig:
+        return PolicyTrainConfig(data=data, encoder=encoder, out=out, seed=self.seed, **self.policy)
+
     def run_config(self, policy: str, condition: str) -> RunConfig:
         return RunConfig(
-            policy=policy, condition=condition, episodes=self.episodes, seed=self.seed, max_pushes=self.max_pushes
+            policy=policy,
+            condition=condition,
+            seed=self.seed,
+            max_pushes=self.collect_config("x").max_pushes,
+            **self.evaluate,
         )
+
+    def resolved(self, out: Path) -> dict[str, Any]:
+        """Every config the run uses, in full (``OUT/config.json``)."""
+        data, enc, pol = str(out / "data.h5"), str(out / "encoder"), str(out / "policy")
+        return {
+            **{k: getattr(self, k) for k in ("out", "preset", "seed", "workers")},
+            "collect": asdict(self.collect_config(data)),
+            "encoder": asdict(self.encoder_config(data, enc)),
+            "policy": asdict(self.policy_config(data, enc, pol)),
+            "evaluate": {k: v for k, v in asdict(self.run_config(pol, CONDITIONS[0])).items() if k != "condition"},
+        }
 
 
 def run_demo(config: DemoConfig, progress: bool = True) -> str:
     """Run the pipeline into ``config.out``; return the report (also written as ``report.md``)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "config.json", asdict(config))
+    atomic_write_json(out / "config.json", config.resolved(out))
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     data = out / "data.h5"
@@ -119,36 +133,13 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     t = time.perf_counter()
     enc_dir = out / "encoder"
     _fresh(enc_dir)
-    train_encoder(
-        EncoderTrainConfig(
-            data=str(data),
-            out=str(enc_dir),
-            model="spatial",
-            epochs=config.encoder_epochs,
-            seed=config.seed,
-            max_demos=config.encoder_demos,
-        ),
-        progress=progress,
-    )
+    train_encoder(config.encoder_config(str(data), str(enc_dir)), progress=progress)
     times["encoder"] = time.perf_counter() - t
 
     t = time.perf_counter()
     pol_dir = out / "policy"
     _fresh(pol_dir)
-    train_policy(
-        PolicyTrainConfig(
-            data=str(data),
-            encoder=str(enc_dir),
-            out=str(pol_dir),
-            epochs=config.policy_epochs,
-            batch_size=config.policy_batch_size,
-            seed=config.seed,
-            rest_steps=config.rest_steps,
-            rest_posture=config.rest_posture,
-            lam=config.lam,
-        ),
-        progress=progress,
-    )
+    train_policy(config.policy_config(str(data), str(enc_dir), str(pol_dir)), progress=progress)
     times["policy"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -235,7 +226,7 @@ def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, a
     lines = [
         "# visuomotor demo report",
         "",
-        f"Configuration: `{json.dumps(asdict(config))}`",
+        f"Configuration: preset `{config.preset}`, seed {config.seed} (every resolved setting: `config.json`).",
         "",
         "## Closed-loop success of the multiple-attractor LSTM",
         "",

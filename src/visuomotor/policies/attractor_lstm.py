@@ -37,7 +37,9 @@ class AttractorLSTMConfig:
     states: tuple[str, ...] = ("HOME", "AT_BLOCK", "READY")
     hidden: int = 64
     constraint: str = "multi"
-    lam: float = 1.0
+    #: The constraint's weight: 0.1 with the rows of rest at HOME; with 1.0 the hidden state reached the
+    #: HOME attractor before the arm reached HOME (docs/experiments/policy-history.md).
+    lam: float = 0.1
     blend_joints: float = 0.0
     blend_features: float = 1.0
     init_scale: float = 0.5

@@ -45,14 +45,14 @@ class PolicyTrainConfig:
     #: Rows of rest appended to every demo's last unit: copies of its final row, the arm at rest where the
     #: demo ended (HOME, the block in the goal). Without them the network never sees the arm *stay* at
     #: HOME and stops short of it or goes on into ``approach``. 0 = off.
-    rest_steps: int = 0
+    rest_steps: int = 10
     #: Where the rows of rest hold the arm: ``"last"``, the demo's final recorded posture; ``"start"``,
     #: the posture the demos start from (the start state's, e.g. HOME: the median first row of the demos
     #: that begin there). A demo ends on the first step that counts as success, at the edge of HOME's
     #: tolerance, so ``"last"`` teaches the policy to stop at that edge.
-    rest_posture: str = "last"
-    #: The constraint's weight: with 1.0 the hidden state reached the HOME attractor before the arm did.
-    lam: float = 0.3
+    rest_posture: str = "start"
+    #: The constraint's weight (the model's own default, so there is one number).
+    lam: float = AttractorLSTMConfig.lam
     hidden: int = 64
     epochs: int = 300
     batch_size: int = 8
