@@ -10,7 +10,12 @@ from pathlib import Path
 from typing import Any
 
 from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS
-from visuomotor.training.checkpoint import atomic_write_json
+
+
+def _write_json(path: str, doc: Any) -> None:
+    from visuomotor.training.checkpoint import atomic_write_json  # imports torch: only when a command writes
+
+    atomic_write_json(path, doc)
 
 
 def _position(text: str) -> tuple[float, float]:
@@ -50,7 +55,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     summary = summarize(args.file)
     print(format_summary(summary))
     if args.json:
-        atomic_write_json(args.json, summary)
+        _write_json(args.json, summary)
     if args.video:
         print(f"video: {demo_video(args.file, args.demo, args.video)}")
     return 0
@@ -78,7 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"episodes (95% CI {lo * 100:.1f}-{hi * 100:.1f}%)"
     )
     if args.json:
-        atomic_write_json(args.json, doc)
+        _write_json(args.json, doc)
     return 0
 
 
@@ -115,7 +120,7 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
     doc = evaluate_encoder(args.encoder, args.data, fit_data=args.fit_data, video=args.video)
     print(format_encoder_eval(doc))
     if args.json:
-        atomic_write_json(args.json, doc)
+        _write_json(args.json, doc)
     return 0
 
 
@@ -212,7 +217,7 @@ def cmd_rl(args: argparse.Namespace) -> int:
         who = "the policy" if doc.get("gps") else "the nearest condition's controller"
         print(f"  held-out object positions ({who}): {u['mean_cm']:.2f} +- {u['std_cm']:.2f} cm")
     if args.json:
-        atomic_write_json(args.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
+        _write_json(args.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
     return 0
 
 
@@ -424,9 +429,9 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)  # before any torch import: --help answers at once
     from visuomotor.training.loop import NonFiniteLossError
 
-    args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileExistsError, FileNotFoundError, IndexError, NonFiniteLossError) as exc:
