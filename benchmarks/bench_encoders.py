@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.data.frames import load_frames
 from visuomotor.encoders import build_encoder
 from visuomotor.encoders.train import EncoderTrainConfig, WindowBatches
+from visuomotor.runtime.collect import CollectConfig, collect
 from visuomotor.training.loop import TrainConfig, fit
 
 RESULTS = Path(__file__).parent / "results"

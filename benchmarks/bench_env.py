@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.envs import CompoundPushEnv
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.envs.rendering import make_renderer
+from visuomotor.runtime.collect import CollectConfig, collect
 
 RESULTS = Path(__file__).parent / "results"
 

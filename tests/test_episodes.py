@@ -160,7 +160,7 @@ def test_killed_writer_leaves_every_finished_demo(tmp_path, delay):
 
 
 def test_collect_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch):
-    from visuomotor.data import collect as collect_mod
+    from visuomotor.runtime import collect as collect_mod
 
     monkeypatch.setattr(collect_mod, "CHUNK", 2)  # three jobs for two workers: order across workers
     config = dict(max_pushes=1, demos_per_position=1, recover_share=0.2, overwrite=True)

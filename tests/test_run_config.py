@@ -20,7 +20,7 @@ def test_min_pushes_keeps_the_positions_the_composition_test_needs():
 def test_collect_plan_shares():
     from collections import Counter
 
-    from visuomotor.data.collect import CollectConfig
+    from visuomotor.runtime.collect import CollectConfig
 
     plan = CollectConfig(out="x", distractor_share=0.2).plan()
     counts = Counter(item["options"]["condition"] for item in plan)
@@ -44,8 +44,8 @@ def test_distractor_parts_reach_the_reset_options():
 
 
 def test_the_demo_records_more_disturbed_demos_after_the_default_ones_and_trains_its_encoder_on_those():
-    from visuomotor.data.collect import CollectConfig
     from visuomotor.demo import DemoConfig
+    from visuomotor.runtime.collect import CollectConfig
 
     demo = DemoConfig()
     plan = demo.collect_config("x").plan()

@@ -27,7 +27,7 @@ def _position(text: str) -> tuple[float, float]:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from visuomotor.data.collect import CollectConfig, collect
+    from visuomotor.runtime.collect import CollectConfig, collect
 
     config = CollectConfig(
         out=args.out,

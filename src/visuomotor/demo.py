@@ -18,7 +18,6 @@ import numpy as np
 import torch
 
 from visuomotor.configs import load_preset
-from visuomotor.data.collect import CollectConfig, collect
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
@@ -26,6 +25,7 @@ from visuomotor.evaluation.analyze import analyze
 from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
 from visuomotor.evaluation.trajectory import trajectory_rmse
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
+from visuomotor.runtime.collect import CollectConfig, collect
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 from visuomotor.training.loop import one_torch_thread
 

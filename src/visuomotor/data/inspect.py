@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from visuomotor.data.episodes import EpisodeDataset
-from visuomotor.evaluation.video import annotate, write_video
+from visuomotor.data.video import annotate, write_video
 
 
 def _stats(values: list[int]) -> dict[str, float]:

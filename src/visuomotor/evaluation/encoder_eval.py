@@ -18,12 +18,12 @@ import numpy as np
 import torch
 
 from visuomotor.data.frames import FrameSet, load_frames
+from visuomotor.data.video import annotate, write_video
 from visuomotor.encoders import load_encoder, read_keypoints
 from visuomotor.encoders.spatial import SpatialAutoencoder
 from visuomotor.encoders.train import WindowBatches, encode_all
 from visuomotor.envs import DEFAULT_ARM, DEFAULT_TASK
 from visuomotor.envs.kinematics import inverse_kinematics
-from visuomotor.evaluation.video import annotate, write_video
 from visuomotor.training.loop import evaluate
 
 

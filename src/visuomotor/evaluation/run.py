@@ -12,11 +12,11 @@ from typing import Any
 
 from tqdm import tqdm
 
+from visuomotor.data.video import annotate, write_video
 from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS, condition_positions, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
-from visuomotor.evaluation.video import annotate, write_video
 from visuomotor.policies.base import Policy
 
 

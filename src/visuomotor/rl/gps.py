@@ -36,6 +36,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from visuomotor.rl.config import PolicyConfig
 from visuomotor.rl.controller import LinearGaussianController
 from visuomotor.rl.dynamics import GMM, niw_regression
 from visuomotor.rl.learner import update_condition
@@ -47,32 +48,6 @@ if TYPE_CHECKING:  # run.py imports this module for PolicyConfig
     from visuomotor.rl.tasks import GymTask
 
 POLICY_FORMAT = 1
-
-
-@dataclass
-class PolicyConfig:
-    """The global policy and its S-step (defaults: a state policy of the size the GPS code uses)."""
-
-    hidden: int = 64
-    layers: int = 2
-    #: Adam steps per S-step, minibatches of ``batch`` (state, target) pairs drawn from all conditions.
-    steps: int = 400
-    #: Adam steps of the first S-step, from the random network to the controllers the stage starts from.
-    first_steps: int = 2000
-    batch: int = 128
-    lr: float = 1e-3
-    #: The time ``t / T`` as an extra input (design choice, module docstring).
-    time_input: bool = True
-    #: Whose rollouts the iterations after the first sample: ``"policy"`` (on-policy MDGPS) or
-    #: ``"controllers"`` (off-policy: each condition's linear-Gaussian controller, which the KL bound
-    #: keeps near the policy).
-    sampling: str = "policy"
-
-    def __post_init__(self) -> None:
-        if min(self.hidden, self.layers, self.steps, self.first_steps, self.batch) < 1 or not self.lr > 0:
-            raise ValueError(f"PolicyConfig: hidden, layers, steps, batch and lr must be positive, got {self}")
-        if self.sampling not in ("policy", "controllers"):
-            raise ValueError(f"PolicyConfig.sampling must be 'policy' or 'controllers', got {self.sampling!r}")
 
 
 class NeuralPolicy(nn.Module):

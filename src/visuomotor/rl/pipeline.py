@@ -362,8 +362,8 @@ def write_rollout_video(
     """The final controller of every condition (noise-free), with the feature points drawn (vision)."""
     import torch
 
+    from visuomotor.data.video import write_video
     from visuomotor.encoders.spatial import SpatialAutoencoder
-    from visuomotor.evaluation.video import write_video
 
     rng = np.random.default_rng([config.seed, 5])
     encoder = getattr(builder, "encoder", None)

@@ -1,0 +1,2 @@
+"""The one training loop (:mod:`~visuomotor.training.loop`) and checkpoints without pickle
+(:mod:`~visuomotor.training.checkpoint`)."""
