@@ -94,3 +94,13 @@ def test_train_policy_flags_default_to_the_config_and_override_it():
     assert not cfg.chain and cfg.feature_hold == 0 and cfg.batch_size == 32 and cfg.constraint == "single"
     with pytest.raises(SystemExit):  # an option removed with its experiment is refused, not ignored
         build_parser().parse_args([*base, "--chain-units", "2"])
+
+
+def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):
+    from visuomotor.cli import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for flag in ("--json", "--video"):
+        assert main(["run", "--policy", "expert", "--episodes", "1", flag, str(blocker / "out"), "--quiet"]) == 2
+        assert f"{flag} {blocker / 'out'}: cannot write there" in capsys.readouterr().err

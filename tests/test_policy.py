@@ -266,8 +266,9 @@ def test_runner_stops_on_nan_and_on_an_overlong_step():
     assert policy.states and policy.state_sequence()
 
 
-def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_encoder, tmp_path):
+def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_encoder, tmp_path, capsys):
     import json
+    import shutil
 
     from visuomotor.cli import main
     from visuomotor.policies.runner import load_policy_folder
@@ -314,6 +315,22 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
         else:
             with pytest.raises(CheckpointError, match=r"arrival_weight.*lab-v23"):
                 load_policy_folder(tmp_path / "resumed", 0.15)
+    old["config"]["arrival_weight"] = 0.0
+    old["decoding"]["threshold"] = float("nan")  # every state would decode as undefined, silently
+    (tmp_path / "resumed" / "config.json").write_text(json.dumps(old))
+    with pytest.raises(CheckpointError, match="decoding threshold"):
+        load_policy_folder(tmp_path / "resumed", 0.15)
+    # NaN weights: the robot is stopped at the first step, and run says so and exits 3, not 0.
+    from visuomotor.training.checkpoint import load_tensors, save_tensors
+
+    broken = tmp_path / "broken"
+    shutil.copytree(folder, broken)
+    tensors = load_tensors(broken / "model.safetensors")
+    save_tensors(broken / "model.safetensors", {k: torch.full_like(v, float("nan")) for k, v in tensors.items()})
+    stopped_json = tmp_path / "stopped.json"
+    assert main(["run", "--policy", str(broken), "--episodes", "1", "--json", str(stopped_json), "--quiet"]) == 3
+    assert "robot was stopped in 1 of 1" in capsys.readouterr().err
+    assert json.loads(stopped_json.read_text())["per_episode"][0]["stopped"]
     assert main(["analyze", "--policy", str(folder), "--data", str(small_dataset), "--out", str(tmp_path / "an")]) == 0
     an = json.loads((tmp_path / "an" / "analysis.json").read_text())
     assert an["distances"]["in_E"] >= 0 and (tmp_path / "an" / "pca_2d.png").is_file()

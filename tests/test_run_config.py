@@ -96,3 +96,38 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
     own.write_text(json.dumps({"policy": {"lamda": 0.1}}))
     with pytest.raises(TypeError, match="lamda"):
         DemoConfig(preset=str(own))
+
+
+@pytest.mark.parametrize(
+    ("build", "field"),
+    [
+        ("PolicyTrainConfig(data='d', encoder='e', out='o', input_noise=float('nan'))", "input_noise"),
+        ("PolicyTrainConfig(data='d', encoder='e', out='o', lam=float('nan'))", "lam"),
+        ("PolicyTrainConfig(data='d', encoder='e', out='o', seed=-1)", "seed"),
+        ("CollectConfig(out='x', seed=-1)", "seed"),
+        ("RunConfig(seed=-1)", "seed"),
+        ("EncoderTrainConfig(data='d', out='o', points=0)", "points"),
+        ("EncoderTrainConfig(data='d', out='o', lr=float('nan'))", "lr"),
+        ("RLConfig(seed=-1)", "seed"),
+    ],
+)
+def test_settings_that_would_be_silently_wrong_are_refused_by_name(build, field):
+    """NaN passes every ``<`` check and a negative seed breaks the per-episode seeds only later: the typed
+    configs refuse both when they are built, naming the field."""
+    from visuomotor.encoders.train import EncoderTrainConfig
+    from visuomotor.evaluation.run import RunConfig
+    from visuomotor.policies.train import PolicyTrainConfig
+    from visuomotor.rl.run import RLConfig
+    from visuomotor.runtime.collect import CollectConfig
+
+    names = {c.__name__: c for c in (EncoderTrainConfig, RunConfig, PolicyTrainConfig, RLConfig, CollectConfig)}
+    with pytest.raises(ValueError, match=field):
+        eval(build, {**names, "float": float})
+
+
+def test_a_refused_collect_leaves_no_file_behind(tmp_path, capsys):
+    from visuomotor.cli import main
+
+    out = tmp_path / "d.h5"
+    assert main(["collect", "--out", str(out), "--seed", "-1", "--quiet"]) == 2
+    assert "seed" in capsys.readouterr().err and not out.exists()

@@ -18,6 +18,24 @@ def _write_json(path: str, doc: Any) -> None:
     atomic_write_json(path, doc)
 
 
+def _check_writable(flag: str, path: str | None) -> None:
+    """Refuse an output that cannot be written before the run, not after it (its results would be lost)."""
+    if path is None:
+        return
+    import tempfile
+
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=Path(path).parent, prefix=".write-check."):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from exc
+
+
+#: ``run``'s exit status when the robot was stopped (a NaN or an over-long command) in any episode.
+EXIT_STOPPED = 3
+
+
 def _position(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
@@ -76,6 +94,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_pushes=args.max_pushes,
         distractor_parts=args.distractor_parts,
     )
+    _check_writable("--json", args.json)
+    _check_writable("--video", args.video)
     doc = run_episodes(config, video=args.video, progress=not args.quiet)
     lo, hi = doc["success_ci95"]
     print(
@@ -84,6 +104,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     if args.json:
         _write_json(args.json, doc)
+    stopped = [e for e in doc["per_episode"] if e.get("stopped")]
+    if stopped:
+        print(
+            f"visuomotor run: the robot was stopped in {len(stopped)} of {doc['episodes']} episodes "
+            f"(first, seed {stopped[0]['seed']}: {stopped[0]['stopped']})",
+            file=sys.stderr,
+        )
+        return EXIT_STOPPED
     return 0
 
 

@@ -66,6 +66,8 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.batch_windows must be >= 1, got {self.batch_windows}")
         if not 0.0 <= self.colour_jitter < 1.0:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
+        if self.points < 1 or self.features < 1:
+            raise ValueError(f"EncoderTrainConfig.points and features must be >= 1, got {self.points}, {self.features}")
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields

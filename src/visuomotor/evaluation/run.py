@@ -52,6 +52,8 @@ class RunConfig:
             raise ValueError("RunConfig.distractor_parts applies to the distractor condition only")
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise ValueError(f"RunConfig.seed must be >= 0 (episode i uses seed + i), got {self.seed}")
         if (self.min_pushes is not None or self.max_pushes is not None) and not self.positions():
             raise ValueError(
                 f"RunConfig.min_pushes / max_pushes: no {self.condition} start position needs between "

@@ -20,7 +20,13 @@ from visuomotor.encoders.base import ImageEncoder
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
 from visuomotor.robot import UnsafeCommandError
-from visuomotor.training.checkpoint import load_state_into, load_tensors, read_checkpoint_config, retire_fields
+from visuomotor.training.checkpoint import (
+    CheckpointError,
+    load_state_into,
+    load_tensors,
+    read_checkpoint_config,
+    retire_fields,
+)
 
 #: Model options removed after lab-v23, with the value a policy folder written before stores for them.
 RETIRED_MODEL_FIELDS = {"arrival_weight": 0.0}
@@ -142,5 +148,8 @@ def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
     encoder = load_encoder(folder / "encoder")
     graph = TaskGraph.from_dict(doc["task_graph"])
     names = ("SHARED",) if model.config.constraint == "single" else model.config.states
-    decoder = AttractorDecoder(model.attractors().detach().numpy(), names, doc["decoding"]["threshold"])
+    threshold = float(doc["decoding"]["threshold"])
+    if not 0 < threshold < float("inf"):  # NaN would decode every state as undefined, silently
+        raise CheckpointError(f"{folder / 'config.json'}: decoding threshold {threshold} is not a positive number")
+    decoder = AttractorDecoder(model.attractors().detach().numpy(), names, threshold)
     return AttractorPolicy(encoder, model, graph, decoder, max_step)

@@ -92,6 +92,9 @@ class PolicyTrainConfig:
             raise ValueError(f"PolicyTrainConfig.rest_posture must be 'last' or 'start', got {self.rest_posture!r}")
         if self.batch_size < 1:
             raise ValueError(f"PolicyTrainConfig.batch_size must be >= 1, got {self.batch_size}")
+        for name in ("input_noise", "lam"):  # NaN fails every comparison: it would switch the term off
+            if not 0.0 <= getattr(self, name) < float("inf"):
+                raise ValueError(f"PolicyTrainConfig.{name} must be finite and >= 0, got {getattr(self, name)}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep, snapshot_every=self.snapshot_every)
 
     @property

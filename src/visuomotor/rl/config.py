@@ -137,6 +137,8 @@ class RLConfig:
         )
         if min(self.iterations, self.initial_conditions, self.test_rollouts, self.gps_iterations) < 1:
             raise ValueError("RLConfig: iterations, gps_iterations, initial_conditions and test_rollouts must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"RLConfig.seed must be >= 0, got {self.seed}")
         if self.samples < 2:
             raise ValueError(f"RLConfig.samples must be >= 2 (a dynamics fit needs spread), got {self.samples}")
         if self.encoder_candidates < 1 or self.encoder_candidate_epochs < 1:

@@ -55,6 +55,8 @@ class CollectConfig:
                 "CollectConfig.distractor_share must lie in [0, 1) and leave room beside recover_share, got "
                 f"{self.distractor_share} (recover_share {self.recover_share})"
             )
+        if self.seed < 0:
+            raise ValueError(f"CollectConfig.seed must be >= 0 (episode i uses seed + i), got {self.seed}")
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
 

@@ -67,12 +67,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.snapshot_every < 0:
             raise ValueError(f"TrainConfig.snapshot_every must be >= 0, got {self.snapshot_every}")
+        if self.seed < 0:
+            raise ValueError(f"TrainConfig.seed must be >= 0, got {self.seed}")
         if self.keep not in ("best", "last"):
             raise ValueError(f"TrainConfig.keep must be 'best' or 'last', got {self.keep!r}")
         if self.epochs < 1:
             raise ValueError(f"TrainConfig.epochs must be >= 1, got {self.epochs}")
-        if not self.lr > 0:
-            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr}")
+        if not 0 < self.lr < float("inf"):
+            raise ValueError(f"TrainConfig.lr must be positive and finite, got {self.lr}")
         if self.grad_clip <= 0:
             raise ValueError(f"TrainConfig.grad_clip must be positive, got {self.grad_clip}")
         if self.lr_schedule not in ("constant", "cosine"):
