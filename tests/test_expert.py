@@ -91,3 +91,41 @@ def test_expert_success_rate_over_100_episodes(condition):
 
     doc = run_episodes(RunConfig(condition=condition, episodes=100), progress=False)
     assert doc["success_rate"] >= 0.99
+
+
+def test_take_over_rejects_an_unknown_state(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown state 'NOWHERE'"):
+        ScriptedExpert(env).take_over("NOWHERE")
+
+
+def test_expert_takes_over_from_a_posture_not_its_own_without_a_jump(env):
+    """A policy's wrist and last joint need not follow the expert's convention: the expert's first unit
+    moves there in joint space (before the fix its first line could never meet the step limit)."""
+    env.reset(seed=0, options={"condition": "trained", "position": (0.0, 0.04)})
+    odd = env.home + np.array([0.0, 0.0, 0.0, 0.0, 0.3])  # last joint turned away from the first
+    for _ in range(5):
+        env.step(odd.astype(np.float32))
+    expert = ScriptedExpert(env, seed=1)
+    expert.take_over("HOME")
+    prev, info, done = env.joints(), {}, False
+    for _ in range(env.task.time_limit):
+        q = expert.act()
+        assert np.max(np.abs(q - prev)) <= expert.config.max_joint_rate + 1e-6
+        prev = q
+        _, _, term, trunc, info = env.step(q)
+        if term or trunc:
+            done = True
+            break
+    assert done and info["is_success"]
+    assert expert.units(10**6)[0].name == "approach"
+
+
+def test_an_expert_line_that_cannot_meet_the_step_limit_raises_instead_of_spinning(env):
+    from visuomotor.envs.expert import ExpertPlanningError
+
+    env.reset(seed=0)
+    expert = ScriptedExpert(env)
+    expert._q_cmd = env.home + np.array([0.0, 0.0, 0.0, 0.0, 0.5])  # FK ignores the last joint
+    with pytest.raises(ExpertPlanningError, match="keeps joint steps under"):
+        expert._line(expert._tip_cmd() + np.array([0.0, 0.01, 0.0]), "contact")
