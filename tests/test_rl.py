@@ -544,3 +544,38 @@ def test_one_thread_pins_blas_and_torch_and_restores_them():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_the_environment_presets_give_the_settings_the_figures_were_measured_with():
+    """``configs/rl/<env>.json``: the settings of docs/rl.md's tables, and nothing else changed."""
+    from dataclasses import asdict
+
+    from visuomotor.rl.run import RLConfig, config_for_env
+
+    base = asdict(RLConfig())
+    expected = {
+        "Pusher-v5": {
+            "kp": 10.0,
+            "kd": 1.0,
+            "init_variance": 0.1,
+            "keep": "best",
+            "vision_prior": "images",
+            "vision_step": "inherit",
+            "vision_samples": 8,
+            "encoder_candidates": 3,
+            "gps_step": "inherit",
+            "costs": {**base["costs"], "tip_object": 0.1, "target_ramp": "final"},
+            "policy": {**base["policy"], "hidden": 128},
+        },
+        "Reacher-v5": {
+            "kp": 2.0,
+            "kd": 0.5,
+            "init_variance": 1.0,
+            "keep": "best",
+            "learner": {**base["learner"], "kl_step": 2.0},
+            "costs": {**base["costs"], "l2": 10.0},
+        },
+    }
+    for env, changed in expected.items():
+        assert asdict(config_for_env(env)) == {**base, "env": env, **changed}, env
+    assert config_for_env("Pusher-v5", seed=3, samples=None).seed == 3  # overrides; None keeps the preset

@@ -26,45 +26,14 @@ from visuomotor.rl.state import StateBuilder
 from visuomotor.rl.tasks import GymTask, Rollout
 from visuomotor.training.checkpoint import atomic_write_json
 
-#: Per-environment defaults of the initial controller (``RLConfig.for_env``): PD gains on the joints
-#: and the exploration variance of the torques (Reacher's actions are in [-1, 1], Pusher's in [-2, 2]);
-#: Reacher also takes a larger KL step and quadratic distance weight. Pusher: tip-to-object weight 0.1
-#: (the palm pushes with the object's centre ahead of its own) and the target terms at the last step only
-#: (at every step they drew the tip past the object). Each stage keeps its lowest-cost sampled controller,
-#: since the last updates of this soft contact often undo the pushes. Stage 4 seeds its dynamics prior with
-#: the stage-2 rollouts, inherits stage 1's KL step and takes 8 rollouts x 11 iterations; stage 3 picks its
-#: encoder from three seeds. The figures behind each: docs/experiments/rl-history.md.
-ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "Reacher-v5": {
-        "kp": 2.0,
-        "kd": 0.5,
-        "init_variance": 1.0,
-        "learner": {"kl_step": 2.0},
-        "costs": {"l2": 10.0},
-        "keep": "best",
-    },
-    "Pusher-v5": {
-        "kp": 10.0,
-        "kd": 1.0,
-        "init_variance": 0.1,
-        "costs": {"tip_object": 0.1, "target_ramp": "final"},
-        "keep": "best",
-        "vision_prior": "images",
-        "vision_step": "inherit",
-        "vision_samples": 8,
-        "encoder_candidates": 3,
-        # GPS (docs/gps.md): a 64-unit policy imitated the initial controllers to 10.5-12.7 cm against
-        # their 6.6, a 128-unit one to 6.7; starting from the learner's KL step gave 5.12 / 7.20 / 7.29 cm
-        # over seeds 0-2 against 6.39 / 7.36 / 8.60 from a fresh one (Reacher: the fresh step is better).
-        "policy": {"hidden": 128},
-        "gps_step": "inherit",
-    },
-}
-
 
 def config_for_env(env: str, **overrides: Any) -> RLConfig:
-    """An :class:`RLConfig` with the environment's defaults, then ``overrides`` (``None`` values skipped)."""
-    kw = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
+    """An :class:`RLConfig` with the environment's preset (``configs/rl/<env>.json``), then ``overrides``
+    (``None`` values skipped)."""
+    from visuomotor.configs import load_preset, preset_names
+
+    preset = load_preset("rl", env) if env in preset_names("rl") else {}
+    kw = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
     return RLConfig(env=env, **kw)
 
 
