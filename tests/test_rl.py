@@ -579,3 +579,33 @@ def test_the_environment_presets_give_the_settings_the_figures_were_measured_wit
     for env, changed in expected.items():
         assert asdict(config_for_env(env)) == {**base, "env": env, **changed}, env
     assert config_for_env("Pusher-v5", seed=3, samples=None).seed == 3  # overrides; None keeps the preset
+
+
+def test_the_rl_demo_presets_give_the_documented_trial_counts():
+    from dataclasses import asdict
+
+    from visuomotor.rl.demo import RLDemoConfig, RLDemoSettings
+
+    full, quick = asdict(RLDemoConfig().settings()), asdict(RLDemoConfig(quick=True).settings())
+    assert full == {
+        "iterations": 20,
+        "vision_stage1": 10,
+        "vision_stage4": 11,
+        "initial_conditions": 4,
+        "test_rollouts": 10,
+        "image_rollouts": 10,
+        "epochs": 10,
+        "gps_iterations": 10,
+    }
+    assert quick == {
+        "iterations": 3,
+        "vision_stage1": 2,
+        "vision_stage4": 2,
+        "initial_conditions": 2,
+        "test_rollouts": 3,
+        "image_rollouts": 4,
+        "epochs": 2,
+        "gps_iterations": 2,
+    }
+    with pytest.raises(ValueError, match="integer >= 1"):
+        RLDemoSettings(epochs=0)

@@ -11,16 +11,39 @@ entry with its held-out positions' distance (``unseen_distance_cm``).
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from visuomotor.configs import load_preset
 from visuomotor.rl.pipeline import JSON_KEYS, run_rl
 from visuomotor.rl.run import config_for_env
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 
-#: The issue's five state kinds, then guided policy search from the oracle controllers.
+#: The five state kinds of the paper's comparison, then guided policy search from the oracle controllers.
 VARIANTS = ("oracle", "vision", "vision_no_smoothness", "vision_cae", "blind", "oracle_gps")
+
+
+@dataclass
+class RLDemoSettings:
+    """Iterations per run (oracle and blind), of the vision pipeline's stage 1 and stage 4 (5 rollouts
+    each; on Pusher stage 4 takes 8, ``RLConfig.vision_samples``), image rollouts per condition: the
+    vision pipeline's trials stay within 150 per condition (Pusher: 10 x 5 + 10 + 1 + 11 x 8 = 149). The
+    full demo's; ``configs/rl-demo/quick.json`` holds the quick run's."""
+
+    iterations: int = 20
+    vision_stage1: int = 10
+    vision_stage4: int = 11
+    initial_conditions: int = 4
+    test_rollouts: int = 10
+    image_rollouts: int = 10
+    epochs: int = 10
+    gps_iterations: int = 10
+
+    def __post_init__(self) -> None:
+        small = {k: v for k, v in asdict(self).items() if not (isinstance(v, int) and v >= 1)}
+        if small:
+            raise ValueError(f"RLDemoSettings: every count must be an integer >= 1, got {small}")
 
 
 @dataclass
@@ -30,31 +53,9 @@ class RLDemoConfig:
     quick: bool = False
     seed: int = 0
 
-    def settings(self) -> dict[str, Any]:
-        """Iterations per run (oracle and blind), of the vision pipeline's stage 1 and stage 4 (5 rollouts
-        each; on Pusher stage 4 takes 8, ``RLConfig.vision_samples``), image rollouts per condition: the
-        vision pipeline's trials stay within 150 per condition (Pusher: 10 x 5 + 10 + 1 + 11 x 8 = 149)."""
-        if self.quick:
-            return {
-                "iterations": 3,
-                "vision_stage1": 2,
-                "vision_stage4": 2,
-                "initial_conditions": 2,
-                "test_rollouts": 3,
-                "image_rollouts": 4,
-                "epochs": 2,
-                "gps_iterations": 2,
-            }
-        return {
-            "iterations": 20,
-            "vision_stage1": 10,
-            "vision_stage4": 11,
-            "initial_conditions": 4,
-            "test_rollouts": 10,
-            "image_rollouts": 10,
-            "epochs": 10,
-            "gps_iterations": 10,
-        }
+    def settings(self) -> RLDemoSettings:
+        """The run's counts: the ``quick`` or the ``default`` preset of ``configs/rl-demo/``."""
+        return RLDemoSettings(**load_preset("rl-demo", "quick" if self.quick else "default"))
 
 
 def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
@@ -77,29 +78,29 @@ def run_rl_demo(config: RLDemoConfig, progress: bool = True) -> dict[str, Any]:
             config.env,
             state=state,
             out=str(folder),
-            iterations=s["vision_stage4"] if state == "vision" else s["iterations"],
-            initial_conditions=s["initial_conditions"],
-            test_rollouts=s["test_rollouts"],
+            iterations=s.vision_stage4 if state == "vision" else s.iterations,
+            initial_conditions=s.initial_conditions,
+            test_rollouts=s.test_rollouts,
             seed=config.seed,
             gps=name.endswith("_gps") or None,
-            gps_iterations=s["gps_iterations"],
+            gps_iterations=s.gps_iterations,
         )
         doc = run_rl(
             rl_config,
             encoder_kind="cae" if name == "vision_cae" else "spatial",
             smoothness=name != "vision_no_smoothness",
-            image_rollouts=s["image_rollouts"],
-            encoder_epochs=s["epochs"],
+            image_rollouts=s.image_rollouts,
+            encoder_epochs=s.epochs,
             video=str(folder / "final.mp4") if name == "vision" else None,
             progress=progress,
-            oracle_iterations=s["vision_stage1"],
+            oracle_iterations=s.vision_stage1,
         )
         results[name] = {
             **{k: doc[k] for k in JSON_KEYS},
             "kept_iteration": doc["kept_iteration"],
             "unseen_distance_cm": {"mean": doc["unseen"]["mean_cm"], "std": doc["unseen"]["std_cm"]},
         }
-    atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": s})
+    atomic_write_json(out / "results.json", {"states": results, "env": config.env, "settings": asdict(s)})
     atomic_write_text(out / "report.md", report(results, config))
     return results
 
