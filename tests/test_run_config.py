@@ -79,7 +79,7 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
         assert (p.epochs, p.batch_size, p.rest_steps, p.rest_posture, p.lam) == policy and p.input_noise == 0.02
         r = demo.run_config("p", "trained")
         assert (r.episodes, r.max_pushes) == (episodes, collect[2])
-    assert full.policy_config("d", "e", "p") == PolicyTrainConfig(data="d", encoder="e", out="p")
+    assert full.policy_config("d", "e", "p") == PolicyTrainConfig(data="d", encoder="e", out="p", overwrite=True)
     assert DemoConfig(preset="quick").policy_config("d", "e", "p") == quick.policy_config("d", "e", "p")
     resolved = full.resolved(tmp_path)
     assert resolved["policy"]["lam"] == 0.1 and resolved["evaluate"]["episodes"] == 100

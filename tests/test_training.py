@@ -208,3 +208,21 @@ def test_bad_datasets_stop_with_a_clear_message(small_dataset, tmp_path):
             EncoderTrainConfig(data=str(small_dataset), out=str(tmp_path / "b"), image_size=32), progress=False
         )
     assert not (tmp_path / "b" / "model.safetensors").exists()
+
+
+def test_a_finished_checkpoint_is_replaced_only_with_overwrite(small_dataset, small_encoder, tmp_path, capsys):
+    """A folder holding a finished checkpoint and no training state (e.g. a policy's ``encoder/``) is not
+    silently trained over: exit 2 naming it, and ``--overwrite`` to replace it."""
+    import shutil
+
+    from visuomotor.cli import main
+
+    folder = tmp_path / "policy" / "encoder"
+    shutil.copytree(small_encoder, folder, ignore=shutil.ignore_patterns("train_state"))
+    before = (folder / "model.safetensors").read_bytes()
+    args = ["train-encoder", "--data", str(small_dataset), "--model", "spatial", "--out", str(folder)]
+    args += ["--epochs", "1", "--points", "8", "--quiet"]
+    assert main(args) == 2
+    assert "holds a finished checkpoint" in capsys.readouterr().err
+    assert (folder / "model.safetensors").read_bytes() == before
+    assert main([*args, "--overwrite"]) == 0

@@ -132,6 +132,7 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         points=args.points,
         colour_jitter=args.colour_jitter,
         max_demos=args.max_demos,
+        overwrite=args.overwrite,
     )
     result = train_encoder(config, resume=args.resume, progress=not args.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
@@ -160,7 +161,12 @@ def policy_config(args: argparse.Namespace) -> Any:
     knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     return PolicyTrainConfig(
-        data=args.data, encoder=args.encoder, out=args.out, whole_episodes=args.whole_episodes, **given
+        data=args.data,
+        encoder=args.encoder,
+        out=args.out,
+        whole_episodes=args.whole_episodes,
+        overwrite=args.overwrite,
+        **given,
     )
 
 
@@ -331,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     te.add_argument("--max-demos", type=int, default=0, help="train on the file's first N demos only (0: all)")
     te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
+    te.add_argument("--overwrite", action="store_true", help="replace a finished checkpoint in --out")
     te.add_argument("--quiet", action="store_true", help="no progress bar")
     te.set_defaults(func=cmd_train_encoder)
 
@@ -383,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
     )
     tp.add_argument("--resume", action="store_true")
+    tp.add_argument("--overwrite", action="store_true", help="replace a finished checkpoint in --out")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=cmd_train_policy)
 

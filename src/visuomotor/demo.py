@@ -92,10 +92,13 @@ class DemoConfig:
         return len(self.collect_config("", CollectConfig.recover_share).plan())
 
     def encoder_config(self, data: str, out: str) -> EncoderTrainConfig:
-        return EncoderTrainConfig(data=data, out=out, seed=self.seed, max_demos=self.encoder_demos, **self.encoder)
+        # A demo run retrains from scratch into its own folder.
+        kw = {"overwrite": True, **self.encoder}
+        return EncoderTrainConfig(data=data, out=out, seed=self.seed, max_demos=self.encoder_demos, **kw)
 
     def policy_config(self, data: str, encoder: str, out: str) -> PolicyTrainConfig:
-        return PolicyTrainConfig(data=data, encoder=encoder, out=out, seed=self.seed, **self.policy)
+        kw = {"overwrite": True, **self.policy}
+        return PolicyTrainConfig(data=data, encoder=encoder, out=out, seed=self.seed, **kw)
 
     def run_config(self, policy: str, condition: str) -> RunConfig:
         return RunConfig(

@@ -54,6 +54,8 @@ class EncoderTrainConfig:
     #: locates it 10x better on held-out positions and as well with the distractor condition's changed
     #: table colour and extra object.
     colour_jitter: float = 0.1
+    #: Replace a finished checkpoint already in ``out`` (otherwise refused, so nothing is lost by accident).
+    overwrite: bool = False
     #: Train on the file's first ``max_demos`` demos only (0 = all of them).
     max_demos: int = 0
 
@@ -185,6 +187,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
         config=TrainConfig(epochs=config.epochs, lr=config.lr, seed=config.seed),
         run_dir=out,
         resume=resume,
+        overwrite=config.overwrite,
         progress=progress,
         desc=f"train-encoder {config.model}",
         run_config=run_config,

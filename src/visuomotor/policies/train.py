@@ -62,6 +62,8 @@ class PolicyTrainConfig:
     #: the epoch with the lowest validation loss. The validation loss is measured with the measured image
     #: features and did not predict closed-loop success.
     keep: str = "last"
+    #: Replace a finished policy already in ``out`` (otherwise refused, so nothing is lost by accident).
+    overwrite: bool = False
     #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
     snapshot_every: int = 0
     seed: int = 0
@@ -493,6 +495,7 @@ def _fit_policy(
         ),
         out,
         resume=resume,
+        overwrite=config.overwrite,
         progress=progress,
         desc=f"train-policy {config.effective_constraint}",
         run_config=asdict(config),

@@ -120,13 +120,15 @@ def fit(
     progress: bool = True,
     desc: str = "train",
     run_config: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train ``model`` for ``config.epochs`` epochs; return ``{"history", "best_epoch", "best_val"}``.
 
     ``train_batches(epoch)`` gives that epoch's batches (deterministic in the epoch); ``val_batches()``
     the validation batches. On return the model holds the **best** weights by validation loss (or the
     last epoch's, ``config.keep``).
-    ``run_config`` (the full run configuration) must match on resume, except ``epochs``.
+    ``run_config`` (the full run configuration) must match on resume, except ``epochs``. A folder that
+    holds a finished checkpoint (``config.json``, no training state) is replaced only with ``overwrite``.
     """
     run_dir = Path(run_dir)
     state_dir = run_dir / "train_state"
@@ -140,6 +142,10 @@ def fit(
         "run_config": run_config,
         "train_config": asdict(config),
     }
+    if not last_path.exists() and (run_dir / "config.json").is_file() and not overwrite:
+        raise FileExistsError(
+            f"{run_dir} holds a finished checkpoint; choose another --out, or pass --overwrite to replace it"
+        )
     if last_path.exists():
         if not resume:
             raise FileExistsError(
