@@ -304,7 +304,7 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     assert "states" in ep and "control_latency_ms" in run and ep["steps"] >= 1
     # A folder written before an option was removed stores it at its off value and still loads; one
     # trained with it on is refused by name.
-    from visuomotor.training.checkpoint import CheckpointError
+    from visuomotor.training.checkpoint import CheckpointError, load_tensors, save_tensors
 
     old = json.loads((tmp_path / "resumed" / "config.json").read_text())
     for value, loads in ((0.0, True), (2.0, False)):
@@ -320,8 +320,16 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     (tmp_path / "resumed" / "config.json").write_text(json.dumps(old))
     with pytest.raises(CheckpointError, match="decoding threshold"):
         load_policy_folder(tmp_path / "resumed", 0.15)
+    # The policy records its encoder's fingerprint: an encoder/ replaced after training is refused.
+    swapped = tmp_path / "swapped"
+    shutil.copytree(folder, swapped)
+    enc_tensors = load_tensors(swapped / "encoder" / "model.safetensors")
+    name = next(k for k, v in enc_tensors.items() if v.is_floating_point() and v.numel() > 1)
+    enc_tensors[name] = enc_tensors[name] * 1.01
+    save_tensors(swapped / "encoder" / "model.safetensors", enc_tensors)
+    with pytest.raises(CheckpointError, match="not the encoder this policy was trained with"):
+        load_policy_folder(swapped, 0.15)
     # NaN weights: the robot is stopped at the first step, and run says so and exits 3, not 0.
-    from visuomotor.training.checkpoint import load_tensors, save_tensors
 
     broken = tmp_path / "broken"
     shutil.copytree(folder, broken)

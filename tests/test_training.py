@@ -226,3 +226,23 @@ def test_a_finished_checkpoint_is_replaced_only_with_overwrite(small_dataset, sm
     assert "holds a finished checkpoint" in capsys.readouterr().err
     assert (folder / "model.safetensors").read_bytes() == before
     assert main([*args, "--overwrite"]) == 0
+
+
+def test_resume_refuses_a_data_file_whose_content_changed(small_dataset, tmp_path):
+    """The run records its data file's content hash; resuming on a file replaced at the same path (here:
+    one attribute changed) is refused instead of training on other data."""
+    import shutil
+
+    import h5py
+
+    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
+
+    data = tmp_path / "data.h5"
+    shutil.copyfile(small_dataset, data)
+    cfg = EncoderTrainConfig(data=str(data), out=str(tmp_path / "enc"), epochs=1, points=8, val_share=0.25)
+    train_encoder(cfg, progress=False)
+    with h5py.File(data, "a") as f:
+        f.attrs["note"] = "edited"
+    more = EncoderTrainConfig(data=str(data), out=str(tmp_path / "enc"), epochs=2, points=8, val_share=0.25)
+    with pytest.raises(ValueError, match="content changed"):
+        train_encoder(more, resume=True, progress=False)

@@ -23,7 +23,7 @@ from visuomotor.encoders import ENCODERS, build_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.keypoints import SelectionConfig, select_points
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder
-from visuomotor.training.checkpoint import atomic_write_json, save_checkpoint
+from visuomotor.training.checkpoint import atomic_write_json, file_sha256, save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit
 
 WINDOW = 3
@@ -172,7 +172,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     encoder = build_encoder(config.model, config.model_config())
     if isinstance(encoder, SpatialAutoencoder):
         encoder.init_decoder_bias(train.images[:: max(1, len(train) // 512)])
-    run_config = asdict(config)
+    run_config = {**asdict(config), "data_sha256": file_sha256(config.data)}  # resume: the same data
     t0 = time.perf_counter()
     result = fit(
         encoder,

@@ -22,6 +22,7 @@ from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfi
 from visuomotor.robot import UnsafeCommandError
 from visuomotor.training.checkpoint import (
     CheckpointError,
+    file_sha256,
     load_state_into,
     load_tensors,
     read_checkpoint_config,
@@ -143,6 +144,12 @@ def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
     folder = Path(folder)
     doc = read_checkpoint_config(folder, "policy")
     config = retire_fields(doc["config"], RETIRED_MODEL_FIELDS, str(folder / "config.json"))
+    expected = doc.get("encoder_sha256")  # folders written before fingerprints hold none
+    if expected is not None and file_sha256(folder / "encoder" / "model.safetensors") != expected:
+        raise CheckpointError(
+            f"{folder / 'encoder'}: not the encoder this policy was trained with (its weights changed since); "
+            "restore it or retrain the policy"
+        )
     model = AttractorLSTM(AttractorLSTMConfig(**config))
     load_state_into(model, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))
     encoder = load_encoder(folder / "encoder")

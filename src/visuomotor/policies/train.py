@@ -25,7 +25,7 @@ from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.train import split_demos
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
-from visuomotor.training.checkpoint import save_checkpoint
+from visuomotor.training.checkpoint import file_sha256, save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit, one_torch_thread
 
 ENCODER_FILES = ("config.json", "model.safetensors", "keypoints.json")
@@ -433,6 +433,9 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
             shutil.copyfile(src, enc_dir / name)
     extra = {
         "train": asdict(config),
+        # Fingerprints: run refuses an encoder/ replaced after training; the data's, for the record.
+        "encoder_sha256": file_sha256(enc_dir / "model.safetensors"),
+        "data_sha256": file_sha256(config.data),
         "task_graph": graph.to_dict(),
         "decoding": decoding,
         "data": {
@@ -498,7 +501,7 @@ def _fit_policy(
         overwrite=config.overwrite,
         progress=progress,
         desc=f"train-policy {config.effective_constraint}",
-        run_config=asdict(config),
+        run_config={**asdict(config), "data_sha256": file_sha256(config.data)},  # resume: the same data
     )
 
 

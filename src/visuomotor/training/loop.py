@@ -152,6 +152,12 @@ def fit(
                 f"{run_dir} holds a training run; pass --resume to continue it or choose another --out"
             )
         state = _load_last(last_path, model, opt)
+        saved_data = (state["run_config"] or {}).get("data_sha256")
+        if saved_data is not None and saved_data != (run_config or {}).get("data_sha256"):
+            raise ValueError(
+                f"{run_dir}: --resume on a data file whose content changed since the run began; "
+                "restore it, or start a new run in another --out"
+            )
         if _without_epochs(state["run_config"]) != _without_epochs(run_config):
             raise ValueError(
                 f"{run_dir}: --resume with a different configuration than the run it continues; "
