@@ -38,8 +38,8 @@ lint: install
 	$(VENV)/bin/lint-imports
 
 format: install
-	$(VENV)/bin/ruff format src tests benchmarks
-	$(VENV)/bin/ruff check --fix src tests benchmarks
+	$(VENV)/bin/ruff format src tests benchmarks scripts
+	$(VENV)/bin/ruff check --fix src tests benchmarks scripts
 
 bench: install
 	$(PY) benchmarks/bench_env.py
