@@ -27,6 +27,9 @@ class ImageEncoder(nn.Module):
     """Base class: preprocessing, feature normalisation, shape reporting. Subclasses define
     ``raw_features(x) -> [B, R]``, ``selected(raw) -> [B, D]`` and ``loss(batch)``."""
 
+    feature_min: torch.Tensor
+    feature_max: torch.Tensor
+
     kind: ClassVar[str] = ""
 
     def __init__(self, image_size: int, raw_dim: int) -> None:

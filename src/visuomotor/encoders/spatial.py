@@ -30,6 +30,11 @@ class SpatialSoftmax(nn.Module):
     The temperature ``alpha`` is learnable (kept positive through its logarithm).
     """
 
+    log_temperature: torch.Tensor
+    pos_x: torch.Tensor
+    pos_y: torch.Tensor
+    grid: torch.Tensor
+
     def __init__(self, height: int, width: int, temperature: float = 1.0, learnable: bool = True) -> None:
         super().__init__()
         if temperature <= 0:
@@ -178,6 +183,8 @@ def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, 
 
 class SpatialAutoencoder(ImageEncoder):
     """``x [B, 3, H, W] -> points [B, C, 2] -> grayscale [B, S, S]``; features = kept points' (x, y)."""
+
+    kept: torch.Tensor
 
     kind = "spatial"
 

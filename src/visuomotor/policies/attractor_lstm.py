@@ -204,6 +204,10 @@ class ClosedLoopUnroll(torch.autograd.Function):
 class AttractorLSTM(nn.Module):
     """``x_t [B, D] -> x_{t+1} [B, D]`` with learnable initial states ``H0 [S, 2, hidden]``."""
 
+    blend: torch.Tensor
+    joint_min: torch.Tensor
+    joint_max: torch.Tensor
+
     def __init__(self, config: AttractorLSTMConfig) -> None:
         super().__init__()
         self.config = config

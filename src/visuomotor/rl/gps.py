@@ -56,6 +56,10 @@ class NeuralPolicy(nn.Module):
     It acts like a :class:`LinearGaussianController` (``T``, ``du``, :meth:`act`), so the same rollout,
     test and video code runs it."""
 
+    x_mean: torch.Tensor
+    x_scale: torch.Tensor
+    cov: torch.Tensor
+
     def __init__(self, dx: int, du: int, T: int, config: PolicyConfig) -> None:
         super().__init__()
         self.dx, self._du, self._T, self.config = dx, du, T, config
