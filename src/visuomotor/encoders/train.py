@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -108,6 +109,9 @@ class WindowBatches:
             windows = windows[np.random.default_rng([seed, epoch]).permutation(len(windows))]
         self.frames, self.windows, self.bw = frames, windows, batch_windows
         self.seed, self.epoch, self.jitter = seed, epoch, jitter if seed is not None else 0.0
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return (self[i] for i in range(len(self)))
 
     def __len__(self) -> int:
         return math.ceil(len(self.windows) / self.bw)

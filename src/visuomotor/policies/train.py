@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -195,6 +196,9 @@ class SequenceBatches:
             if noise > 0:
                 self.noise = torch.from_numpy(rng.normal(0.0, noise, (len(seqs), state_dim)).astype(np.float32))
         self.seqs, self.order, self.bs = seqs, order, batch_size
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return (self[i] for i in range(len(self)))
 
     def __len__(self) -> int:
         return math.ceil(len(self.order) / self.bs)

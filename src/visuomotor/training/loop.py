@@ -13,10 +13,10 @@ import contextlib
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from safetensors import safe_open
@@ -110,9 +110,28 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: float(sum(r[k] for r in rows) / len(rows)) for k in keys}
 
 
+class Batches(Protocol):
+    """One epoch's batches: counted and iterated (``WindowBatches``, ``SequenceBatches``)."""
+
+    def __len__(self) -> int: ...
+
+    def __iter__(self) -> Iterator[Any]: ...
+
+
+class Trainable(Protocol):
+    """A module with ``loss(batch) -> (loss, metrics)``."""
+
+    def loss(self, batch: Any) -> tuple[torch.Tensor, dict[str, float]]: ...
+
+
+def _loss(model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+    trainable: Trainable = model  # type: ignore[assignment]  # nn.Module's attributes are untyped
+    return trainable.loss(batch)
+
+
 def fit(
     model: torch.nn.Module,
-    train_batches: Callable[[int], Sequence[Any]],
+    train_batches: Callable[[int], Batches],
     val_batches: Callable[[], Iterable[Any]],
     config: TrainConfig,
     run_dir: str | Path,
@@ -182,7 +201,7 @@ def fit(
                 group["lr"] = config.lr_at(epoch)
             rows = []
             for step, batch in enumerate(train_batches(epoch)):
-                loss, metrics = model.loss(batch)
+                loss, metrics = _loss(model, batch)
                 if not torch.isfinite(loss):
                     raise NonFiniteLossError(
                         f"non-finite training loss ({float(loss)}) at epoch {epoch}, step {step}; "
@@ -235,7 +254,7 @@ def evaluate(model: torch.nn.Module, batches: Iterable[Any]) -> dict[str, float]
     model.eval()
     rows = []
     for batch in batches:
-        loss, metrics = model.loss(batch)
+        loss, metrics = _loss(model, batch)
         rows.append({"loss": float(loss), **metrics})
     model.train()
     return _mean(rows)
