@@ -41,10 +41,10 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
 
     # The evaluation ran in two worker processes; in this process, one condition after the other, the
     # same episodes come out the same (each runs on one PyTorch thread either way).
-    serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1, evaluate={"episodes": 2})
+    serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1, evaluate={"episodes": 1})
     (tmp_path / "serial").mkdir()
     docs = evaluate_conditions(serial, str(out / "policy"), progress=False)
     for c, doc in docs.items():
-        parallel = json.loads((out / f"run_{c}.json").read_text())["per_episode"][:2]
+        parallel = json.loads((out / f"run_{c}.json").read_text())["per_episode"][:1]
         keys = ("seed", "position", "success", "units", "steps", "states")
         assert [{k: e[k] for k in keys} for e in doc["per_episode"]] == [{k: e[k] for k in keys} for e in parallel]

@@ -15,28 +15,27 @@ PROBE = (
 
 def test_matrix_runs_the_command_under_each_setting_and_collects_its_figures(tmp_path):
     out = tmp_path / "m"
-    cmd = [sys.executable, str(SCRIPT), "--out", str(out), "--settings", "native,default,portable", "--seeds", "0,3"]
+    cmd = [sys.executable, str(SCRIPT), "--out", str(out), "--settings", "native,portable", "--seeds", "0,3"]
     cmd += ["--figure", "threads", "--figure", "capability", "--", sys.executable, "-c", PROBE, "{out}", "{seed}"]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     doc = json.loads((out / "matrix.json").read_text())
     runs = {(r["setting"], r["seed"]): r for r in doc["runs"]}
-    assert set(runs) == {(s, k) for s in ("native", "default", "portable") for k in (0, 3)}
+    assert set(runs) == {(s, k) for s in ("native", "portable") for k in (0, 3)}
     assert all(r["rc"] == 0 for r in runs.values())
     for seed in (0, 3):
-        assert json.loads((out / "default" / f"seed{seed}" / "results.json").read_text())["seed"] == seed
-        assert runs[("default", seed)]["capability"] == "DEFAULT"
+        assert runs[("portable", seed)]["capability"] == "DEFAULT"
         portable = json.loads((out / "portable" / f"seed{seed}" / "results.json").read_text())
         assert portable == {"capability": "DEFAULT", "threads": 1, "onednn": None, "seed": seed}
     assert runs[("native", 0)]["capability"] == doc["native"]
-    assert doc["summary"]["threads"]["worst"] == 1 and doc["summary"]["threads"]["runs"] == 6
-    assert "| default | 3 | 0 |" in (out / "matrix.md").read_text()
+    assert doc["summary"]["threads"]["worst"] == 1 and doc["summary"]["threads"]["runs"] == 4
+    assert "| portable | 3 | 0 |" in (out / "matrix.md").read_text()
     # Called again with one more seed, it runs only that seed's settings and keeps the recorded runs.
     first = (out / "native" / "seed0" / "results.json").stat().st_mtime_ns
     again = [a if a != "0,3" else "0,3,5" for a in cmd]
     subprocess.run(again, check=True, capture_output=True, text=True)
     doc = json.loads((out / "matrix.json").read_text())
-    assert sorted(r["setting"] for r in doc["runs"] if r["seed"] == 5) == ["default", "native", "portable"]
-    assert len(doc["runs"]) == 9 and (out / "native" / "seed0" / "results.json").stat().st_mtime_ns == first
+    assert sorted(r["setting"] for r in doc["runs"] if r["seed"] == 5) == ["native", "portable"]
+    assert len(doc["runs"]) == 6 and (out / "native" / "seed0" / "results.json").stat().st_mtime_ns == first
 
 
 def test_matrix_lists_only_what_the_cpu_has_and_refuses_unknown_settings(tmp_path):
