@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -177,3 +178,51 @@ def test_collect_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch)
             assert x.units == y.units and x.seed == y.seed and x.reset_options == y.reset_options
     with pytest.raises(ValueError, match="workers"):
         collect_mod.collect(collect_mod.CollectConfig(out=str(tmp_path / "x.h5")), workers=0)
+
+
+def _children(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (from /proc)."""
+    import os
+
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(entry))
+    return out
+
+
+def test_workers_of_a_killed_collect_do_not_outlive_it(tmp_path):
+    """``collect --workers 2`` killed with SIGKILL: its worker processes notice and exit (they would
+    otherwise finish their jobs and idle as orphans, ~400 MB each)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "visuomotor.cli", "collect", "--out", str(tmp_path / "d.h5"), "--workers", "2"]
+    proc = subprocess.Popen([*cmd, "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2:
+            time.sleep(0.2)
+            workers = [c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+        assert len(workers) == 2, "the workers did not start"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(os.path.exists(f"/proc/{w}") for w in workers):
+            time.sleep(0.2)
+        alive = [w for w in workers if os.path.exists(f"/proc/{w}")]
+        for w in alive:  # leave nothing behind even when the check fails
+            os.kill(w, signal.SIGKILL)
+        assert not alive, f"workers {alive} outlived their killed parent"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

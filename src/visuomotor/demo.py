@@ -7,9 +7,7 @@ evaluate it closed loop on every condition -> analyse its hidden states -> ``OUT
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
 from visuomotor.evaluation.trajectory import trajectory_rmse
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.runtime.collect import CollectConfig, collect
+from visuomotor.runtime.workers import worker_pool
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 from visuomotor.training.loop import one_torch_thread
 
@@ -178,7 +177,7 @@ def evaluate_conditions(config: DemoConfig, pol_dir: str, progress: bool = True)
     if config.workers <= 1:
         with one_torch_thread():
             return {c: _evaluate_condition(config, pol_dir, c, progress) for c in CONDITIONS}
-    with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_pool(config.workers) as pool:
         futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in CONDITIONS}
         docs = {}
         for c in CONDITIONS:

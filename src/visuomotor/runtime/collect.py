@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.evaluation.rollout import rollout
+from visuomotor.runtime.workers import worker_pool
 
 POSITION_SETS = ("grid", "heldout")
 
@@ -103,7 +102,7 @@ def _expert_episodes(config: CollectConfig, plan: list[dict[str, Any]], workers:
     (``env.reset(seed)``, the expert's ``reset(seed)``), so the file is the same as one process writes
     (tested)."""
     chunks = [plan[i : i + CHUNK] for i in range(0, len(plan), CHUNK)]
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = worker_pool(workers)
     try:
         jobs = [pool.submit(_expert_chunk, config.task, config.image_size, c) for c in chunks]
         for job in jobs:
