@@ -182,8 +182,6 @@ def test_collect_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch)
 
 def _children(pid: int) -> list[int]:
     """The live child processes of ``pid`` (from /proc)."""
-    import os
-
     out = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -199,12 +197,6 @@ def _children(pid: int) -> list[int]:
 def test_workers_of_a_killed_collect_do_not_outlive_it(tmp_path):
     """``collect --workers 2`` killed with SIGKILL: its worker processes notice and exit (they would
     otherwise finish their jobs and idle as orphans, ~400 MB each)."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     cmd = [sys.executable, "-m", "visuomotor.cli", "collect", "--out", str(tmp_path / "d.h5"), "--workers", "2"]
     proc = subprocess.Popen([*cmd, "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

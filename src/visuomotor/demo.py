@@ -104,7 +104,7 @@ class DemoConfig:
             policy=policy,
             condition=condition,
             seed=self.seed,
-            max_pushes=self.collect_config("x").max_pushes,
+            max_pushes=self.max_pushes,
             **self.evaluate,
         )
 

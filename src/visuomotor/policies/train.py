@@ -403,6 +403,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     torch.set_flush_denormal(True)
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
+    data_sha256 = file_sha256(config.data)  # the fingerprint of what is read next (resume checks it)
     demos, graph = load_demos(config.data, encoder)
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     posture = start_posture(demos, graph.start_state) if config.rest_posture == "start" else None
@@ -426,7 +427,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     val = build_sequences([demos[i] for i in val_ids], *seq_args) if val_ids else train
     t0 = time.perf_counter()
     with one_torch_thread():
-        result = _fit_policy(model, mcfg, config, train, val, out, resume, progress)
+        result = _fit_policy(model, mcfg, config, train, val, out, resume, progress, data_sha256)
         seconds = time.perf_counter() - t0
         decoding = calibrate_decoding(model, train)
     enc_dir = out / "encoder"
@@ -439,7 +440,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         "train": asdict(config),
         # Fingerprints: run refuses an encoder/ replaced after training; the data's, for the record.
         "encoder_sha256": file_sha256(enc_dir / "model.safetensors"),
-        "data_sha256": file_sha256(config.data),
+        "data_sha256": data_sha256,
         "task_graph": graph.to_dict(),
         "decoding": decoding,
         "data": {
@@ -473,6 +474,7 @@ def _fit_policy(
     out: Path,
     resume: bool,
     progress: bool,
+    data_sha256: str,
 ) -> dict[str, Any]:
     """:func:`~visuomotor.training.loop.fit` over the sequences' batches (the seeded training batches with
     their noise and feature holds, the validation batches as they are)."""
@@ -505,7 +507,7 @@ def _fit_policy(
         overwrite=config.overwrite,
         progress=progress,
         desc=f"train-policy {config.effective_constraint}",
-        run_config={**asdict(config), "data_sha256": file_sha256(config.data)},  # resume: the same data
+        run_config={**asdict(config), "data_sha256": data_sha256},  # resume: the same data
     )
 
 
