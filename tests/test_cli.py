@@ -104,3 +104,51 @@ def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):
     for flag in ("--json", "--video"):
         assert main(["run", "--policy", "expert", "--episodes", "1", flag, str(blocker / "out"), "--quiet"]) == 2
         assert f"{flag} {blocker / 'out'}: cannot write there" in capsys.readouterr().err
+
+
+def test_run_keeps_every_finished_episode_when_interrupted_or_when_its_video_fails(tmp_path, monkeypatch, capsys):
+    import visuomotor.evaluation.run as run_module
+    from visuomotor.cli import main
+
+    real_rollout, calls = run_module.rollout, []
+
+    def interrupted_on_the_third(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # as Ctrl-C during the third episode
+        return real_rollout(*args, **kwargs)
+
+    monkeypatch.setattr(run_module, "rollout", interrupted_on_the_third)
+    out = tmp_path / "r.json"
+    with pytest.raises(KeyboardInterrupt):
+        main(["run", "--policy", "expert", "--episodes", "4", "--json", str(out), "--quiet"])
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is False and doc["episodes"] == 2 and len(doc["per_episode"]) == 2
+    assert [e["seed"] for e in doc["per_episode"]] == [0, 1]
+
+    monkeypatch.setattr(run_module, "rollout", real_rollout)
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(run_module, "write_video", full_disk)
+    assert (
+        main(
+            [
+                "run",
+                "--policy",
+                "expert",
+                "--episodes",
+                "2",
+                "--json",
+                str(out),
+                "--video",
+                str(tmp_path / "v.mp4"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
+    assert "No space left on device" in capsys.readouterr().err
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is True and doc["episodes"] == 2 and len(doc["per_episode"]) == 2

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from visuomotor.data.episodes import FORMAT_VERSION, DatasetError, Episode, EpisodeDataset, EpisodeWriter
+from visuomotor.data.episodes import FORMAT_VERSION, UNIT_DTYPE, DatasetError, Episode, EpisodeDataset, EpisodeWriter
 from visuomotor.envs import COMPOUND_PUSH_GRAPH, ENV_ID
 from visuomotor.envs.task_graph import UnitSegment
 
@@ -112,10 +112,8 @@ def test_corrupt_demo_names_the_demo(tmp_path):
         w.append(_episode())
     with h5py.File(path, "a") as f:
         del f["data/demo_1/actions"]
-    with EpisodeDataset(path) as ds:
-        ds.load(0)
-        with pytest.raises(DatasetError, match=r"\[demo_1\]: missing dataset"):
-            ds.load(1)
+    with pytest.raises(DatasetError, match=r"\[demo_1\]: no dataset 'actions'"):
+        EpisodeDataset(path)  # found on open, before any demo is trained on
     with h5py.File(path, "a") as f:
         f["data/demo_0"].attrs["num_samples"] = 3
     with pytest.raises(DatasetError, match="total=10 but the demos hold 8"):
@@ -218,3 +216,127 @@ def test_workers_of_a_killed_collect_do_not_outlive_it(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def _units(rows: list[tuple[str, str, str, int, int]]) -> np.ndarray:
+    return np.array([(n.encode(), a.encode(), b.encode(), s, e) for n, a, b, s, e in rows], dtype=UNIT_DTYPE)
+
+
+def _replace(group: h5py.Group, name: str, data: np.ndarray) -> None:
+    del group[name]
+    group.create_dataset(name, data=data)
+
+
+def _forge_huge_demo(f: h5py.File) -> None:
+    """A demo that declares 200,000 frames but stores one (a forged header of ~1 KB)."""
+    g = f["data"].create_group("demo_2")
+    t = 200_000
+    g.attrs.update({"num_samples": t, "seed": 0, "reset_options": "{}"})
+    image = g.create_dataset("obs/image", (t, 8, 8, 3), np.uint8, chunks=(1, 8, 8, 3), compression="gzip")
+    image[0] = 1
+    g.create_dataset("obs/joints", (t, 5), np.float32)
+    g.create_dataset("actions", (t, 5), np.float32)
+    g.create_dataset("states", (t, 12), np.float64)
+    g.create_dataset("units", data=_units([("approach", "HOME", "READY", 0, t)]))
+    f["data"].attrs["total"] = int(f["data"].attrs["total"]) + t
+
+
+MALFORMED = {
+    "units with a gap": (
+        lambda g: _replace(g, "units", _units([("approach", "HOME", "READY", 0, 2), ("push", "READY", "READY", 3, 5)])),
+        r"unit 1 \('push'\) spans \[3, 5\); units must tile",
+    ),
+    "units not starting at 0": (
+        lambda g: _replace(g, "units", _units([("approach", "HOME", "READY", 1, 5)])),
+        "must start at 0",
+    ),
+    "units ending before the episode": (
+        lambda g: _replace(g, "units", _units([("approach", "HOME", "READY", 0, 4)])),
+        "the last unit ends at 4, the episode at 5",
+    ),
+    "a unit not in the task graph": (
+        lambda g: _replace(g, "units", _units([("fly", "HOME", "READY", 0, 5)])),
+        r"\('fly'\) is not a unit of task graph 'compound-push'",
+    ),
+    "an unknown state name": (
+        lambda g: _replace(g, "units", _units([("approach", "HOME", "NOWHERE", 0, 5)])),
+        "goes HOME -> NOWHERE, the task graph says HOME -> READY",
+    ),
+    "states that do not chain": (
+        lambda g: _replace(
+            g, "units", _units([("approach", "HOME", "READY", 0, 2), ("relocate", "AT_BLOCK", "READY", 2, 5)])
+        ),
+        r"starts in 'AT_BLOCK' but unit 0 \('approach'\) ended in 'READY'",
+    ),
+    "int64 joints": (
+        lambda g: _replace(g, "obs/joints", np.zeros((5, 5), np.int64)),
+        "obs/joints must be float32 of rank 2",
+    ),
+    "a joint at 1e30": (
+        lambda g: g["obs/joints"].__setitem__((2, 1), 1e30),
+        r"obs/joints\[2, 1\] = .*within \+-1e\+06",
+    ),
+    "a NaN action": (
+        lambda g: g["actions"].__setitem__((4, 0), np.nan),
+        r"actions\[4, 0\] = nan",
+    ),
+    "6 joints among 5-joint demos": (
+        lambda g: _replace(g, "obs/joints", np.zeros((5, 6), np.float32)),
+        r"obs/joints has shape \[T, 6\], the first demo \[T, 5\]",
+    ),
+    "a units table of another dtype": (
+        lambda g: _replace(g, "units", np.zeros(2, np.int64)),
+        "units must be the compound",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_malformed_demos_are_refused_on_open_naming_file_demo_and_field(tmp_path, case):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, COMPOUND_PUSH_GRAPH) as w:
+        w.append(_episode(5, 0))
+        w.append(_episode(5, 1))
+    mutate, message = MALFORMED[case]
+    with h5py.File(path, "a") as f:
+        mutate(f["data/demo_1"])
+    with pytest.raises(DatasetError, match=message) as err:
+        EpisodeDataset(path)
+    assert str(err.value).startswith(f"{path} [demo_1]: ")
+
+
+def test_a_declared_size_without_its_data_is_refused_before_any_allocation(tmp_path):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, COMPOUND_PUSH_GRAPH) as w:
+        w.append(_episode(5, 0))
+        w.append(_episode(5, 1))
+    with h5py.File(path, "a") as f:
+        _forge_huge_demo(f)
+    assert path.stat().st_size < 1_000_000  # 200,000 frames of 8x8x3 would be 38 MB
+    with pytest.raises(DatasetError, match=r"\[demo_2\]: .*obs/image: \(200000, 8, 8, 3\) declared but only 1 of"):
+        EpisodeDataset(path)
+
+
+def test_corrupted_bytes_fail_their_checksum_instead_of_reading_as_data(tmp_path):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, COMPOUND_PUSH_GRAPH) as w:
+        w.append(_episode(5, 0))
+    with h5py.File(path, "r") as f:
+        ds = f["data/demo_0/obs/joints"]
+        assert ds.fletcher32 and f["data/demo_0/obs/image"].fletcher32
+        offset = ds.id.get_chunk_info(0).byte_offset
+    with open(path, "r+b") as fh:  # 16 bytes inside the joints: four float32 values
+        fh.seek(offset + 8)
+        fh.write(np.full(4, np.nan, np.float32).tobytes())
+    with pytest.raises(DatasetError, match=r"\[demo_0\]: unreadable data: a checksum failed"):
+        EpisodeDataset(path)
+
+
+def test_the_writer_refuses_units_that_break_the_task_graph(tmp_path):
+    path = tmp_path / "d.h5"
+    ep = _episode()
+    ep.units = [UnitSegment("approach", "HOME", "READY", 0, 2), UnitSegment("finish", "AT_BLOCK", "HOME", 2, 5)]
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, COMPOUND_PUSH_GRAPH) as w, pytest.raises(ValueError, match="ended in"):
+        w.append(ep)
+    with EpisodeDataset(path) as ds:
+        assert len(ds) == 0

@@ -96,14 +96,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     _check_writable("--json", args.json)
     _check_writable("--video", args.video)
-    doc = run_episodes(config, video=args.video, progress=not args.quiet)
+    doc = run_episodes(config, video=args.video, progress=not args.quiet, json_path=args.json)
     lo, hi = doc["success_ci95"]
     print(
         f"{config.policy} on {config.condition}: {doc['success_rate'] * 100:.1f}% success over {doc['episodes']} "
         f"episodes (95% CI {lo * 100:.1f}-{hi * 100:.1f}%)"
     )
-    if args.json:
-        _write_json(args.json, doc)
     stopped = [e for e in doc["per_episode"] if e.get("stopped")]
     if stopped:
         print(
@@ -470,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileExistsError, FileNotFoundError, IndexError, NonFiniteLossError) as exc:
+    except (ValueError, OSError, IndexError, NonFiniteLossError) as exc:
         from visuomotor.data.episodes import DatasetError
 
         kind = "dataset error" if isinstance(exc, DatasetError) else "error"

@@ -21,6 +21,7 @@ Writing is crash-safe: the file on disk is only ever replaced whole (write to a 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
@@ -34,6 +35,16 @@ import numpy as np
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 
 FORMAT_VERSION = 1
+#: Largest magnitude accepted in joints, actions and states: no robot reads a million in any unit, so a
+#: larger value is corrupt bytes (a finite float32 reaches 3.4e38).
+MAX_ABS_VALUE = 1e6
+#: On-disk dtype and rank of each per-step dataset of a demo.
+DEMO_ARRAYS = {
+    "obs/image": ("uint8", 4),
+    "obs/joints": ("float32", 2),
+    "actions": ("float32", 2),
+    "states": ("float64", 2),
+}
 UNIT_DTYPE = np.dtype(
     [("name", "S32"), ("from_state", "S32"), ("to_state", "S32"), ("t_start", "<i8"), ("t_end", "<i8")]
 )
@@ -65,24 +76,72 @@ class Episode:
     def num_samples(self) -> int:
         return int(self.images.shape[0])
 
-    def validate(self, where: str = "episode") -> None:
-        """Check dtypes, shapes and unit labels; raise ``ValueError`` naming the first problem."""
+    def validate(self, where: str = "episode", graph: TaskGraph | None = None) -> None:
+        """Check shapes, finite values and unit labels; raise ``ValueError`` naming the first problem.
+
+        Units must tile the episode (the first starts at 0, each where the previous ends, the last ends
+        at ``T``), chain (``to_state`` of one is ``from_state`` of the next) and, given ``graph``, be
+        units of it with its states.
+        """
         t = self.num_samples
         if self.images.ndim != 4 or self.images.shape[-1] != 3 or self.images.dtype != np.uint8:
             raise ValueError(f"{where}: images must be uint8 [T, H, W, 3], got {self.images.dtype} {self.images.shape}")
         for name, arr in (("joints", self.joints), ("actions", self.actions), ("states", self.states)):
             if arr.ndim != 2 or arr.shape[0] != t:
                 raise ValueError(f"{where}: {name} must be [T={t}, D], got {arr.shape}")
+            check_values(arr, f"{where}: {name}")
         if t < 1:
             raise ValueError(f"{where}: an episode needs at least one step")
-        if self.units:
-            prev_end = 0
-            for u in self.units:
-                if not (0 <= u.t_start < u.t_end <= t):
-                    raise ValueError(f"{where}: unit {u.name!r} spans [{u.t_start}, {u.t_end}) outside [0, {t})")
-                if u.t_start < prev_end:
-                    raise ValueError(f"{where}: unit {u.name!r} starts at {u.t_start}, before the previous one ends")
-                prev_end = u.t_end
+        if self.units is not None:
+            check_units(self.units, t, where, graph)
+
+
+def check_values(arr: np.ndarray, where: str) -> None:
+    """Raise ``ValueError`` unless ``arr`` is a float array of finite values within +-``MAX_ABS_VALUE``."""
+    if arr.dtype.kind != "f":
+        raise ValueError(f"{where} must be floating point, got {arr.dtype}")
+    if arr.size == 0:
+        return
+    bad = ~np.isfinite(arr) | (np.abs(arr) > MAX_ABS_VALUE)
+    if bad.any():
+        row, col = (int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{where}[{row}, {col}] = {float(arr[row, col])!r}: values must be finite and within +-{MAX_ABS_VALUE:g} "
+            "(corrupt bytes or a unit mix-up?)"
+        )
+
+
+def check_units(units: list[UnitSegment], t: int, where: str, graph: TaskGraph | None = None) -> None:
+    """Units tile ``[0, t)`` in order, chain state to state and, given ``graph``, follow it."""
+    if not units:
+        raise ValueError(f"{where}: an empty unit list; label the episode or store no units")
+    expected_start = 0
+    for i, u in enumerate(units):
+        if u.t_start != expected_start or not u.t_start < u.t_end <= t:
+            raise ValueError(
+                f"{where}: unit {i} ({u.name!r}) spans [{u.t_start}, {u.t_end}); units must tile the episode "
+                f"[0, {t}) in order, so it must start at {expected_start} and end after it, at {t} at most"
+            )
+        if i and u.from_state != units[i - 1].to_state:
+            raise ValueError(
+                f"{where}: unit {i} ({u.name!r}) starts in {u.from_state!r} but unit {i - 1} "
+                f"({units[i - 1].name!r}) ended in {units[i - 1].to_state!r}"
+            )
+        if graph is not None:
+            if u.name not in graph.unit_names:
+                raise ValueError(
+                    f"{where}: unit {i} ({u.name!r}) is not a unit of task graph {graph.name!r}: "
+                    f"{list(graph.unit_names)}"
+                )
+            g = graph.unit(u.name)
+            if (u.from_state, u.to_state) != (g.from_state, g.to_state):
+                raise ValueError(
+                    f"{where}: unit {i} ({u.name!r}) goes {u.from_state} -> {u.to_state}, the task graph "
+                    f"says {g.from_state} -> {g.to_state}"
+                )
+        expected_start = u.t_end
+    if expected_start != t:
+        raise ValueError(f"{where}: the last unit ends at {expected_start}, the episode at {t}: units must tile it")
 
 
 def _units_array(units: list[UnitSegment]) -> np.ndarray:
@@ -126,6 +185,7 @@ class EpisodeWriter:
             raise FileExistsError(f"{self.path} exists; pass overwrite=True (--overwrite) or choose another --out")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self.task_graph = task_graph
         self.count = 0
         self.total = 0
         env_args = {"env_name": env_id, "type": 2, "env_kwargs": env_kwargs}
@@ -146,7 +206,7 @@ class EpisodeWriter:
     def append(self, episode: Episode) -> str:
         """Write ``episode`` as the next ``demo_<i>``; return its key."""
         key = f"demo_{self.count}"
-        episode.validate(f"{self.path} [{key}]")
+        episode.validate(f"{self.path} [{key}]", self.task_graph)
         shutil.copyfile(self.path, self._tmp)
         try:
             with h5py.File(self._tmp, "a") as f:
@@ -157,14 +217,20 @@ class EpisodeWriter:
                 g.attrs["reset_options"] = json.dumps(episode.reset_options, sort_keys=True)
                 obs = g.create_group("obs")
                 h, w = episode.images.shape[1:3]
+                # fletcher32: a checksum per chunk, so corrupted bytes are an error on read, never data.
                 obs.create_dataset(
-                    "image", data=episode.images, chunks=(1, h, w, 3), compression="gzip", compression_opts=4
+                    "image",
+                    data=episode.images,
+                    chunks=(1, h, w, 3),
+                    compression="gzip",
+                    compression_opts=4,
+                    fletcher32=True,
                 )
-                obs.create_dataset("joints", data=episode.joints.astype(np.float32))
-                g.create_dataset("actions", data=episode.actions.astype(np.float32))
-                g.create_dataset("states", data=episode.states.astype(np.float64))
+                obs.create_dataset("joints", data=episode.joints.astype(np.float32), fletcher32=True)
+                g.create_dataset("actions", data=episode.actions.astype(np.float32), fletcher32=True)
+                g.create_dataset("states", data=episode.states.astype(np.float64), fletcher32=True)
                 if episode.units is not None:
-                    g.create_dataset("units", data=_units_array(episode.units))
+                    g.create_dataset("units", data=_units_array(episode.units), fletcher32=True)
                 f["data"].attrs["total"] = int(f["data"].attrs["total"]) + t
         except BaseException:
             self._tmp.unlink(missing_ok=True)
@@ -186,6 +252,34 @@ class EpisodeWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _read_units(ds: h5py.Dataset) -> list[UnitSegment]:
+    rows = ds[()]
+    if rows.dtype != UNIT_DTYPE:
+        raise ValueError(f"units must be the compound {UNIT_DTYPE.descr}, got {rows.dtype}")
+    return [
+        UnitSegment(
+            r["name"].decode(), r["from_state"].decode(), r["to_state"].decode(), int(r["t_start"]), int(r["t_end"])
+        )
+        for r in rows
+    ]
+
+
+def _check_storage(ds: h5py.Dataset) -> None:
+    """A declared size must be backed by data in the file: every chunk allocated (a chunked dataset) or
+    the whole array stored (a contiguous one), so a forged shape is an error, not a huge allocation."""
+    if ds.size == 0:
+        return
+    if ds.chunks is not None:
+        expected = math.prod(-(-n // c) for n, c in zip(ds.shape, ds.chunks, strict=True))
+        stored = ds.id.get_num_chunks()
+        if stored != expected:
+            raise ValueError(f"{ds.name}: {ds.shape} declared but only {stored} of its {expected} chunks are stored")
+    elif ds.id.get_storage_size() < ds.nbytes:
+        raise ValueError(
+            f"{ds.name}: {ds.shape} declared but only {ds.id.get_storage_size()} of {ds.nbytes} bytes stored"
+        )
 
 
 def _demo_index(key: str) -> int:
@@ -253,6 +347,48 @@ class EpisodeDataset:
         counted = sum(int(f["data"][k].attrs.get("num_samples", -1)) for k in self.keys)
         if counted != self.total:
             raise DatasetError(self.path, f"/data total={self.total} but the demos hold {counted} samples")
+        widths: dict[str, tuple[int, ...]] = {}
+        for key in self.keys:
+            self._check_demo(key, widths)
+
+    def _check_demo(self, key: str, widths: dict[str, tuple[int, ...]]) -> None:
+        """Everything but the image pixels: datasets present with their dtype, rank and row count, the
+        same widths as the first demo, storage for every declared row, finite values, unit labels."""
+        g = self._file["data"][key]
+        try:
+            t = int(g.attrs["num_samples"])
+            for name, (dtype, rank) in DEMO_ARRAYS.items():
+                ds = g.get(name)
+                if not isinstance(ds, h5py.Dataset):
+                    raise DatasetError(self.path, f"no dataset {name!r}", key)
+                if ds.dtype != np.dtype(dtype) or ds.ndim != rank or ds.shape[0] != t:
+                    raise DatasetError(
+                        self.path,
+                        f"{name} must be {dtype} of rank {rank} with num_samples={t} rows, got {ds.dtype} {ds.shape}",
+                        key,
+                    )
+                if widths.setdefault(name, ds.shape[1:]) != ds.shape[1:]:
+                    raise DatasetError(
+                        self.path,
+                        f"{name} has shape [T, {', '.join(map(str, ds.shape[1:]))}], the first demo "
+                        f"[T, {', '.join(map(str, widths[name]))}]: every demo of a file must match",
+                        key,
+                    )
+                _check_storage(ds)
+                if name != "obs/image":
+                    check_values(ds[()], name)
+            if "units" in g:
+                check_units(_read_units(g["units"]), t, "units", self.task_graph)
+        except DatasetError:
+            raise
+        except KeyError as exc:
+            raise DatasetError(self.path, f"missing dataset or attribute ({exc})", key) from exc
+        except OSError as exc:
+            raise DatasetError(
+                self.path, f"unreadable data: a checksum failed or the file is corrupt ({exc})", key
+            ) from exc
+        except (ValueError, TypeError) as exc:
+            raise DatasetError(self.path, str(exc), key) from exc
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -268,18 +404,7 @@ class EpisodeDataset:
             raise DatasetError(self.path, f"no such demo; the file has {len(self.keys)} demos", key)
         g = self._file["data"][key]
         try:
-            units = None
-            if "units" in g:
-                units = [
-                    UnitSegment(
-                        r["name"].decode(),
-                        r["from_state"].decode(),
-                        r["to_state"].decode(),
-                        int(r["t_start"]),
-                        int(r["t_end"]),
-                    )
-                    for r in g["units"][()]
-                ]
+            units = _read_units(g["units"]) if "units" in g else None
             ep = Episode(
                 images=g["obs/image"][()],
                 joints=g["obs/joints"][()],
@@ -293,14 +418,14 @@ class EpisodeDataset:
             raise DatasetError(self.path, f"missing dataset or attribute ({exc})", key) from exc
         except (OSError, ValueError, TypeError) as exc:
             raise DatasetError(
-                self.path, f"unreadable data, the file may be corrupt or truncated ({exc})", key
+                self.path, f"unreadable data: a checksum failed or the file is corrupt or truncated ({exc})", key
             ) from exc
         if int(g.attrs["num_samples"]) != ep.num_samples:
             raise DatasetError(
                 self.path, f"num_samples={int(g.attrs['num_samples'])} but obs/image has {ep.num_samples} rows", key
             )
         try:
-            ep.validate("demo")
+            ep.validate("demo", self.task_graph)
         except ValueError as exc:
             raise DatasetError(self.path, str(exc).removeprefix("demo: "), key) from exc
         return ep

@@ -18,6 +18,7 @@ from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
 from visuomotor.policies.base import Policy
+from visuomotor.training.checkpoint import atomic_write_json
 
 
 @dataclass
@@ -91,8 +92,14 @@ def load_policy(spec: str, env: Any) -> Policy:
     return load_policy_folder(spec, env.unwrapped.max_joint_step)
 
 
-def run_episodes(config: RunConfig, video: str | None = None, progress: bool = True) -> dict[str, Any]:
-    """Run ``config.episodes`` episodes and return the ``run --json`` document."""
+def run_episodes(
+    config: RunConfig, video: str | None = None, progress: bool = True, json_path: str | None = None
+) -> dict[str, Any]:
+    """Run ``config.episodes`` episodes and return the ``run --json`` document.
+
+    With ``json_path`` the document is rewritten (atomically) after every episode, ``"complete": false``
+    until the last one, so an interrupted run or a failed video keeps every finished episode's result.
+    """
     env = make_task_env(config.task, image_size=config.image_size)
     results: list[EpisodeResult] = []
     try:
@@ -104,11 +111,14 @@ def run_episodes(config: RunConfig, video: str | None = None, progress: bool = T
             )
             results.append(r)
             bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+            if json_path is not None:
+                done = len(results) == config.episodes
+                atomic_write_json(json_path, {**success_summary(config.condition, results), "complete": done})
     finally:
         env.close()
     if video is not None:
         write_video(video, episode_frames(results[0]))
-    return success_summary(config.condition, results)
+    return {**success_summary(config.condition, results), "complete": True}
 
 
 def episode_frames(result: EpisodeResult) -> list:
