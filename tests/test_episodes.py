@@ -156,6 +156,9 @@ def test_killed_writer_leaves_every_finished_demo(tmp_path, delay):
         assert finished <= len(ds) <= finished + 1
         for i, ep in enumerate(ds):
             assert np.array_equal(ep.images, _episode(t=40, seed=i).images)
+    # The killed writer's temporary file (if the kill came mid-append) goes with the next writer.
+    EpisodeWriter(tmp_path / "killed.h5", ENV_ID, {}, 10.0, overwrite=True).abort()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["killed.h5"]
 
 
 def test_collect_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch):
@@ -216,6 +219,47 @@ def test_workers_of_a_killed_collect_do_not_outlive_it(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+    # What a kill mid-append leaves (made certain here): the next command cleans it up.
+    (tmp_path / f".d.h5.{proc.pid}.tmp").write_bytes(b"half a demo")
+    from visuomotor.cli import main
+
+    assert (
+        main(
+            [
+                "collect",
+                "--out",
+                str(tmp_path / "d.h5"),
+                "--overwrite",
+                "--max-pushes",
+                "1",
+                "--demos-per-position",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]
+
+
+def test_overwrite_keeps_the_old_file_until_the_new_one_is_complete(tmp_path):
+    path = tmp_path / "d.h5"
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, COMPOUND_PUSH_GRAPH) as w:
+        w.append(_episode(5, 0))
+        w.append(_episode(6, 1))
+    with pytest.raises(KeyboardInterrupt), EpisodeWriter(path, ENV_ID, {}, 10.0, overwrite=True) as w:
+        w.append(_episode(7, 2))
+        with EpisodeDataset(path) as ds:  # the new demo is not in the file yet
+            assert [ds.load(i).num_samples for i in range(len(ds))] == [5, 6]
+        raise KeyboardInterrupt  # a run stopped half-way
+    with EpisodeDataset(path) as ds:
+        assert [ds.load(i).num_samples for i in range(len(ds))] == [5, 6]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]
+    with EpisodeWriter(path, ENV_ID, {}, 10.0, overwrite=True) as w:
+        w.append(_episode(7, 2))
+    with EpisodeDataset(path) as ds:
+        assert len(ds) == 1 and ds.load(0).num_samples == 7
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]
 
 
 def _units(rows: list[tuple[str, str, str, int, int]]) -> np.ndarray:

@@ -168,6 +168,11 @@ class EpisodeWriter:
     Each :meth:`append` copies the file, adds the demo to the copy, flushes it and atomically replaces
     the original, so a process killed at any moment leaves the last complete file. The copy makes the
     cost of writing grow with the file size; at the default dataset size (~100 demos) it is ~1 s in all.
+
+    With ``overwrite`` over an existing file, the demos go to a working copy beside it and replace the
+    old file only at :meth:`close`: a run that fails or is killed before then leaves the old file whole
+    (:meth:`abort`, or leaving a ``with`` block by an exception, discards the new demos). Temporary files
+    of killed writers (``.NAME.<pid>[.new].tmp`` of a process no longer running) are removed on creation.
     """
 
     def __init__(
@@ -184,7 +189,12 @@ class EpisodeWriter:
         if self.path.exists() and not overwrite:
             raise FileExistsError(f"{self.path} exists; pass overwrite=True (--overwrite) or choose another --out")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(self.path)
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        # Where the demos go: the file itself, or (replacing an existing one) a working copy until close().
+        self._work: Path | None = self.path
+        if self.path.exists():
+            self._work = self.path.with_name(f".{self.path.name}.{os.getpid()}.new.tmp")
         self.task_graph = task_graph
         self.count = 0
         self.total = 0
@@ -205,9 +215,11 @@ class EpisodeWriter:
 
     def append(self, episode: Episode) -> str:
         """Write ``episode`` as the next ``demo_<i>``; return its key."""
+        if self._work is None:
+            raise ValueError(f"{self.path}: the writer was closed")
         key = f"demo_{self.count}"
         episode.validate(f"{self.path} [{key}]", self.task_graph)
-        shutil.copyfile(self.path, self._tmp)
+        shutil.copyfile(self._work, self._tmp)
         try:
             with h5py.File(self._tmp, "a") as f:
                 g = f["data"].create_group(key)
@@ -241,17 +253,58 @@ class EpisodeWriter:
         return key
 
     def _publish(self) -> None:
+        assert self._work is not None
         _fsync(self._tmp)
-        os.replace(self._tmp, self.path)
+        os.replace(self._tmp, self._work)
 
     def close(self) -> None:
+        """Finish the file: a working copy (``overwrite``) now replaces the old file."""
+        if self._work is not None and self._work != self.path:
+            _fsync(self._work)
+            os.replace(self._work, self.path)
+        self._work = None
+        self._tmp.unlink(missing_ok=True)
+
+    def abort(self) -> None:
+        """Stop without finishing: the demos written since an ``overwrite`` are dropped, the old file kept."""
+        if self._work is not None and self._work != self.path:
+            self._work.unlink(missing_ok=True)
+        self._work = None
         self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> EpisodeWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove ``.NAME.<pid>*.tmp`` beside ``path`` left by writers that are no longer running."""
+    path = Path(path)
+    removed = []
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        pid_text = tmp.name[len(path.name) + 2 :].split(".", 1)[0]
+        if not pid_text.isdigit() or _alive(int(pid_text)):
+            continue
+        tmp.unlink(missing_ok=True)
+        removed.append(tmp)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _read_units(ds: h5py.Dataset) -> list[UnitSegment]:

@@ -126,6 +126,7 @@ def collect_images(
                     reset_options={"condition": c, "offset": r.offset.tolist()},
                 )
             )
+    writer.close()
     tmp.replace(path)
 
 

@@ -155,6 +155,9 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
             bar.update()
             bar.set_postfix(demos=writer.count, failed=len(failed))
         bar.close()
+    except BaseException:
+        writer.abort()  # an interrupted --overwrite keeps the old file
+        raise
     finally:
         if recorded is not None:
             recorded.close()
