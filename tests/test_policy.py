@@ -414,3 +414,66 @@ def test_rest_rows_extend_only_the_last_unit_with_the_final_observation():
     assert torch.equal(at["features"], out["features"]) and torch.equal(at["joints"][:-3], out["joints"][:-3])
     with pytest.raises(ValueError, match="no demo starts in 'HOME'"):
         start_posture([other], "HOME")
+
+
+def _policy_folder(small_encoder, folder):
+    """A policy folder as train-policy writes it (untrained weights: only the loader is under test)."""
+    import shutil
+    from dataclasses import asdict
+
+    from visuomotor.encoders import load_encoder
+    from visuomotor.training.checkpoint import file_sha256, save_checkpoint
+
+    shutil.copytree(small_encoder, folder / "encoder")
+    cfg = AttractorLSTMConfig(feature_dim=load_encoder(small_encoder).feature_dim, joint_dim=5, hidden=16)
+    extra = {
+        "encoder_sha256": file_sha256(folder / "encoder" / "model.safetensors"),
+        "task_graph": COMPOUND_PUSH_GRAPH.to_dict(),
+        "decoding": {"threshold": 0.1},
+    }
+    save_checkpoint(folder, "policy", "attractor_lstm", asdict(cfg), AttractorLSTM(cfg).state_dict(), extra)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("hidden 8000", r"tensor 'h0' has shape \(3, 16\), the model expects \(3, 8000\); config.json and the weights"),
+        ("unknown field", r"unknown configuration fields \['hiden'\]"),
+        ("missing field", r"bad configuration .*feature_dim"),
+        ("wrong type", r"field 'hidden' must be int, got '16'"),
+        ("config a list", r"a JSON object with a 'config' object"),
+        ("document a list", r"a JSON object with a 'config' object"),
+        ("no decoding", r"missing or malformed task_graph or decoding"),
+    ],
+)
+def test_the_policy_loader_checks_config_json_before_allocating(small_encoder, tmp_path, case, message):
+    import json
+    import resource
+
+    from visuomotor.policies.runner import load_policy_folder
+    from visuomotor.training.checkpoint import CheckpointError
+
+    folder = _policy_folder(small_encoder, tmp_path / "policy")
+    assert isinstance(load_policy_folder(folder, 0.15), AttractorPolicy)  # as written, it loads
+    path = folder / "config.json"
+    doc = json.loads(path.read_text())
+    if case == "hidden 8000":  # the LSTM's weights would be ~1.3 GB
+        doc["config"]["hidden"] = 8000
+    elif case == "unknown field":
+        doc["config"]["hiden"] = 16
+    elif case == "missing field":
+        del doc["config"]["feature_dim"]
+    elif case == "wrong type":
+        doc["config"]["hidden"] = "16"
+    elif case == "config a list":
+        doc["config"] = [16]
+    elif case == "document a list":
+        doc = [doc]
+    else:
+        del doc["decoding"]
+    path.write_text(json.dumps(doc))
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(CheckpointError, match=message):
+        load_policy_folder(folder, 0.15)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib < 200_000  # nothing large allocated

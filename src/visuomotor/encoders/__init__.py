@@ -7,13 +7,14 @@ import json
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from visuomotor.encoders.base import ImageEncoder, ImageShapeError, hwc_to_chw
 from visuomotor.encoders.cae import CAEConfig, ConvAutoencoder
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder, SpatialSoftmax
 from visuomotor.training.checkpoint import (
     CheckpointError,
-    load_state_into,
-    load_tensors,
+    build_and_load,
     read_checkpoint_config,
     retire_fields,
 )
@@ -47,10 +48,11 @@ def load_encoder(folder: str | Path) -> ImageEncoder:
     if kind == "spatial":
         config = retire_fields(config, RETIRED_SPATIAL_FIELDS, str(folder / "config.json"))
     try:
-        encoder = build_encoder(kind, config)
+        with torch.device("meta"):  # the configuration's checks, with nothing allocated
+            build_encoder(kind, config)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder}/config.json: bad {kind} configuration ({exc})") from exc
-    load_state_into(encoder, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))
+    encoder = build_and_load(lambda: build_encoder(kind, config), folder / "model.safetensors")
     encoder.eval()
     return encoder
 

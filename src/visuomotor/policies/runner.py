@@ -22,11 +22,11 @@ from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfi
 from visuomotor.robot import UnsafeCommandError
 from visuomotor.training.checkpoint import (
     CheckpointError,
+    build_and_load,
     file_sha256,
-    load_state_into,
-    load_tensors,
     read_checkpoint_config,
     retire_fields,
+    typed_config,
 )
 
 #: Model options removed after lab-v23, with the value a policy folder written before stores for them.
@@ -150,12 +150,15 @@ def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
             f"{folder / 'encoder'}: not the encoder this policy was trained with (its weights changed since); "
             "restore it or retrain the policy"
         )
-    model = AttractorLSTM(AttractorLSTMConfig(**config))
-    load_state_into(model, load_tensors(folder / "model.safetensors"), str(folder / "model.safetensors"))
+    model_config = typed_config(AttractorLSTMConfig, config, str(folder / "config.json"))
+    model = build_and_load(lambda: AttractorLSTM(model_config), folder / "model.safetensors")
     encoder = load_encoder(folder / "encoder")
-    graph = TaskGraph.from_dict(doc["task_graph"])
+    try:
+        graph = TaskGraph.from_dict(doc["task_graph"])
+        threshold = float(doc["decoding"]["threshold"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{folder / 'config.json'}: missing or malformed task_graph or decoding ({exc})") from exc
     names = ("SHARED",) if model.config.constraint == "single" else model.config.states
-    threshold = float(doc["decoding"]["threshold"])
     if not 0 < threshold < float("inf"):  # NaN would decode every state as undefined, silently
         raise CheckpointError(f"{folder / 'config.json'}: decoding threshold {threshold} is not a positive number")
     decoder = AttractorDecoder(model.attractors().detach().numpy(), names, threshold)

@@ -7,16 +7,21 @@ folder in every error.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import typing
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 CHECKPOINT_VERSION = 1
+T = TypeVar("T")
+M = TypeVar("M", bound=torch.nn.Module)
 
 
 class CheckpointError(ValueError):
@@ -91,8 +96,10 @@ def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, An
         raise CheckpointError(f"{folder}: no config.json; not a visuomotor checkpoint folder")
     try:
         doc = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{cfg_path}: not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict):
+        raise CheckpointError(f"{cfg_path}: not a checkpoint configuration (a JSON object with a 'config' object)")
     version = doc.get("format_version")
     if version != CHECKPOINT_VERSION:
         raise CheckpointError(
@@ -117,23 +124,83 @@ def retire_fields(config: dict[str, Any], retired: dict[str, Any], where: str) -
     return {k: v for k, v in config.items() if k not in retired}
 
 
-def load_state_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], where: str) -> None:
-    """Load ``tensors`` into ``module`` strictly, naming missing, unexpected and mis-shaped tensors."""
-    own = module.state_dict()
-    missing = sorted(set(own) - set(tensors))
-    unexpected = sorted(set(tensors) - set(own))
+def typed_config(cls: Callable[..., T], config: Any, where: str) -> T:
+    """``cls(**config)`` from a checkpoint's stored configuration, every fault a :class:`CheckpointError`
+    naming ``where``: not an object, unknown fields, missing required fields, wrong types or values."""
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{where}: the configuration must be a JSON object, got {type(config).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set(config)
+    unknown = sorted(set(config) - known)
+    if unknown:
+        raise CheckpointError(f"{where}: unknown configuration fields {unknown}; known: {sorted(known)}")
+    hints = typing.get_type_hints(cls) if dataclasses.is_dataclass(cls) else {}
+    for name, value in config.items():
+        expected = hints.get(name)
+        if expected in _SCALARS and not _SCALARS[expected](value):
+            raise CheckpointError(f"{where}: field {name!r} must be {expected.__name__}, got {value!r}")
+    try:
+        return cls(**config)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: bad configuration ({exc})") from exc
+
+
+#: JSON values a scalar field accepts (a bool is not a number here, an int is a float).
+_SCALARS: dict[Any, Callable[[Any], bool]] = {
+    int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+    float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+    bool: lambda v: isinstance(v, bool),
+    str: lambda v: isinstance(v, str),
+}
+
+
+def build_and_load(build: Callable[[], M], path: str | os.PathLike) -> M:
+    """The module ``build()`` makes, with the weights of ``path``, checked before any allocation.
+
+    The module is first built on PyTorch's ``meta`` device (shapes, no memory) and its tensor names and
+    shapes compared with the safetensors header, so a configuration that disagrees with its weights (say
+    a hidden size of 8,000 beside weights for 64) is an error before gigabytes are allocated.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing; the checkpoint folder is incomplete")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (not a dict)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
+    with torch.device("meta"):
+        shape_only = build()
+    check_shapes({k: tuple(v.shape) for k, v in shape_only.state_dict().items()}, stored, str(path))
+    module = build()
+    load_state_into(module, load_tensors(path), str(path))
+    return module
+
+
+def check_shapes(own: dict[str, tuple[int, ...]], stored: dict[str, tuple[int, ...]], where: str) -> None:
+    """Raise :class:`CheckpointError` naming missing, unexpected and mis-shaped tensors."""
+    missing = sorted(set(own) - set(stored))
+    unexpected = sorted(set(stored) - set(own))
     if missing or unexpected:
         raise CheckpointError(
             f"{where}: tensors missing {missing[:8]}, unexpected {unexpected[:8]}; "
             "the checkpoint is for another model or configuration"
         )
-    shapes = [k for k in own if tuple(own[k].shape) != tuple(tensors[k].shape)]
+    shapes = [k for k in own if own[k] != stored[k]]
     if shapes:
         k = shapes[0]
         raise CheckpointError(
-            f"{where}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the model expects "
-            f"{tuple(own[k].shape)}; the checkpoint is for another configuration"
+            f"{where}: tensor {k!r} has shape {stored[k]}, the model expects {own[k]}; "
+            "config.json and the weights disagree (the checkpoint is for another configuration)"
         )
+
+
+def load_state_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], where: str) -> None:
+    """Load ``tensors`` into ``module`` strictly, naming missing, unexpected and mis-shaped tensors."""
+    check_shapes(
+        {k: tuple(v.shape) for k, v in module.state_dict().items()},
+        {k: tuple(v.shape) for k, v in tensors.items()},
+        where,
+    )
     module.load_state_dict(tensors, strict=True)
 
 
