@@ -30,7 +30,7 @@ test: install
 	$(PY) -m pytest -q -m "not slow"
 
 test-all: install
-	$(PY) -m pytest -q
+	HYPOTHESIS_PROFILE=thorough $(PY) -m pytest -q
 
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks scripts

@@ -439,7 +439,7 @@ def _policy_folder(small_encoder, folder):
     ("case", "message"),
     [
         ("hidden 8000", r"tensor 'h0' has shape \(3, 16\), the model expects \(3, 8000\); config.json and the weights"),
-        ("unknown field", r"unknown configuration fields \['hiden'\]"),
+        ("unknown field", r"unknown fields \[.hiden.\]"),
         ("missing field", r"bad configuration .*feature_dim"),
         ("wrong type", r"field 'hidden' must be int, got '16'"),
         ("config a list", r"a JSON object with a 'config' object"),

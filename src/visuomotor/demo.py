@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from visuomotor.configs import load_preset
+from visuomotor.configs import check_fields, load_preset
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
@@ -64,13 +64,18 @@ class DemoConfig:
         unknown = set(doc) - set(SECTIONS)
         if unknown:
             raise ValueError(f"attractor preset {self.preset!r}: unknown sections {sorted(unknown)}; use {SECTIONS}")
-        for name in SECTIONS:
-            setattr(self, name, {**doc.get(name, {}), **getattr(self, name)})
+        for name, cls in zip(SECTIONS, (CollectConfig, EncoderTrainConfig, PolicyTrainConfig, RunConfig), strict=True):
+            where = f"attractor preset {self.preset!r}, section {name!r}"
+            section = check_fields(cls, doc.get(name, {}), where)
+            setattr(self, name, {**section, **check_fields(cls, getattr(self, name), f"DemoConfig.{name}")})
         # Validated now, with the typed configs' own checks, rather than minutes into the run.
-        self.collect_config("x")
-        self.encoder_config("x", "x")
-        self.policy_config("x", "x", "x")
-        self.run_config("x", CONDITIONS[0])
+        try:
+            self.collect_config("x")
+            self.encoder_config("x", "x")
+            self.policy_config("x", "x", "x")
+            self.run_config("x", CONDITIONS[0])
+        except TypeError as exc:  # e.g. a field the demo sets itself (seed, out, data)
+            raise ValueError(f"attractor preset {self.preset!r}: {exc}") from exc
 
     @property
     def episodes(self) -> int:

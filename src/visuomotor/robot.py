@@ -54,7 +54,8 @@ def clamp_command(
     """Clamp joint targets to ``[lower, upper]`` and to ``current +- max_step``.
 
     Returns the safe targets (float64 ``[J]``) and whether anything was changed. Raises
-    :class:`UnsafeCommandError` for a wrong shape or a non-finite value, which no clamp can repair.
+    :class:`UnsafeCommandError` for a wrong shape or a non-finite target or measured joint, which no
+    clamp can repair.
     """
     t = np.asarray(targets, dtype=np.float64)
     cur = np.asarray(current, dtype=np.float64)
@@ -62,6 +63,8 @@ def clamp_command(
         raise UnsafeCommandError(f"joint command has shape {t.shape}, the robot has {cur.shape[0]} joints")
     if not np.all(np.isfinite(t)):
         raise UnsafeCommandError(f"joint command contains NaN or inf: {t.tolist()}; the robot was not moved")
+    if not np.all(np.isfinite(cur)):  # a faulty joint reading: the step bound around it means nothing
+        raise UnsafeCommandError(f"measured joints contain NaN or inf: {cur.tolist()}; the robot was not moved")
     safe = np.clip(t, lower, upper)
     safe = np.clip(safe, cur - max_step, cur + max_step)
     # The step clamp can leave a limit when the measured joint sits just outside it.

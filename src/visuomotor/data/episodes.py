@@ -24,7 +24,7 @@ import json
 import math
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -307,6 +307,27 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _json_object(text: Any) -> dict[str, Any]:
+    value = json.loads(text)
+    if not isinstance(value, dict):
+        raise ValueError(f"a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _count(value: Any) -> int:
+    n = int(value)
+    if n != value or n < 0:
+        raise ValueError(f"a count >= 0, got {value!r}")
+    return n
+
+
+def _positive(value: Any) -> float:
+    x = float(value)
+    if not 0 < x < math.inf:
+        raise ValueError(f"a positive number, got {value!r}")
+    return x
+
+
 def _read_units(ds: h5py.Dataset) -> list[UnitSegment]:
     rows = ds[()]
     if rows.dtype != UNIT_DTYPE:
@@ -368,48 +389,59 @@ class EpisodeDataset:
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise DatasetError(self.path, "no /data group: not a visuomotor episode file")
         attrs = f["data"].attrs
-        version = attrs.get("format_version")
-        if version is None:
+        if attrs.get("format_version") is None:
             raise DatasetError(self.path, "no format_version attribute on /data: not a visuomotor episode file")
-        if int(version) != FORMAT_VERSION:
+        version = self._attr(attrs, "format_version", int)
+        if version != FORMAT_VERSION:
             raise DatasetError(
                 self.path,
-                f"format version {int(version)}, this visuomotor reads version {FORMAT_VERSION}; "
+                f"format version {version}, this visuomotor reads version {FORMAT_VERSION}; "
                 "re-record it with `visuomotor collect` or use the visuomotor release that wrote it",
             )
-        try:
-            self.env_id = str(attrs["env_id"])
-            self.env_kwargs = json.loads(attrs["env_kwargs"])
-            self.fps = float(attrs["fps"])
-            self.total = int(attrs["total"])
-        except (KeyError, ValueError) as exc:
-            raise DatasetError(self.path, f"missing or malformed /data attribute ({exc})") from exc
+        self.env_id = self._attr(attrs, "env_id", str)
+        self.env_kwargs = self._attr(attrs, "env_kwargs", _json_object)
+        self.fps = self._attr(attrs, "fps", _positive)
+        self.total = self._attr(attrs, "total", int)
         self.collect_config: dict[str, Any] | None = (
-            json.loads(attrs["collect_config"]) if "collect_config" in attrs else None
+            self._attr(attrs, "collect_config", _json_object) if "collect_config" in attrs else None
         )
-        graph = attrs.get("task_graph")
-        try:
-            self.task_graph: TaskGraph | None = TaskGraph.from_json(graph) if graph is not None else None
-        except ValueError as exc:
-            raise DatasetError(self.path, f"task_graph attribute: {exc}") from exc
+        self.task_graph: TaskGraph | None = (
+            self._attr(attrs, "task_graph", TaskGraph.from_json) if "task_graph" in attrs else None
+        )
         keys = [k for k in f["data"] if k.startswith("demo_")]
         bad = [k for k in keys if _demo_index(k) < 0]
         if bad:
             raise DatasetError(self.path, f"demo groups with malformed names: {bad}")
         self.keys: list[str] = sorted(keys, key=_demo_index)
-        counted = sum(int(f["data"][k].attrs.get("num_samples", -1)) for k in self.keys)
+        counted = 0
+        for k in self.keys:
+            if "num_samples" not in f["data"][k].attrs:
+                raise DatasetError(self.path, "no num_samples attribute", k)
+            counted += self._attr(f["data"][k].attrs, "num_samples", _count, k)
         if counted != self.total:
             raise DatasetError(self.path, f"/data total={self.total} but the demos hold {counted} samples")
         widths: dict[str, tuple[int, ...]] = {}
         for key in self.keys:
             self._check_demo(key, widths)
 
+    def _attr(
+        self, attrs: h5py.AttributeManager, name: str, parse: Callable[[Any], Any], demo: str | None = None
+    ) -> Any:
+        """Attribute ``name`` parsed by ``parse``; a missing or malformed one is a :class:`DatasetError`."""
+        try:
+            value = attrs[name]
+            return parse(value.decode() if isinstance(value, bytes) else value)
+        except (KeyError, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            raise DatasetError(self.path, f"missing or malformed attribute {name!r} ({exc})", demo) from exc
+
     def _check_demo(self, key: str, widths: dict[str, tuple[int, ...]]) -> None:
         """Everything but the image pixels: datasets present with their dtype, rank and row count, the
         same widths as the first demo, storage for every declared row, finite values, unit labels."""
         g = self._file["data"][key]
+        t = self._attr(g.attrs, "num_samples", _count, key)
+        self._attr(g.attrs, "seed", int, key)
+        self._attr(g.attrs, "reset_options", _json_object, key)
         try:
-            t = int(g.attrs["num_samples"])
             for name, (dtype, rank) in DEMO_ARRAYS.items():
                 ds = g.get(name)
                 if not isinstance(ds, h5py.Dataset):
@@ -469,7 +501,7 @@ class EpisodeDataset:
             )
         except KeyError as exc:
             raise DatasetError(self.path, f"missing dataset or attribute ({exc})", key) from exc
-        except (OSError, ValueError, TypeError) as exc:
+        except (OSError, ValueError, TypeError, OverflowError) as exc:
             raise DatasetError(
                 self.path, f"unreadable data: a checksum failed or the file is corrupt or truncated ({exc})", key
             ) from exc

@@ -7,10 +7,8 @@ folder in every error.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
-import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -18,6 +16,8 @@ from typing import Any, TypeVar
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
+
+from visuomotor.configs import check_fields
 
 CHECKPOINT_VERSION = 1
 T = TypeVar("T")
@@ -127,30 +127,11 @@ def retire_fields(config: dict[str, Any], retired: dict[str, Any], where: str) -
 def typed_config(cls: Callable[..., T], config: Any, where: str) -> T:
     """``cls(**config)`` from a checkpoint's stored configuration, every fault a :class:`CheckpointError`
     naming ``where``: not an object, unknown fields, missing required fields, wrong types or values."""
-    if not isinstance(config, dict):
-        raise CheckpointError(f"{where}: the configuration must be a JSON object, got {type(config).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set(config)
-    unknown = sorted(set(config) - known)
-    if unknown:
-        raise CheckpointError(f"{where}: unknown configuration fields {unknown}; known: {sorted(known)}")
-    hints = typing.get_type_hints(cls) if dataclasses.is_dataclass(cls) else {}
-    for name, value in config.items():
-        expected = hints.get(name)
-        if expected in _SCALARS and not _SCALARS[expected](value):
-            raise CheckpointError(f"{where}: field {name!r} must be {expected.__name__}, got {value!r}")
     try:
+        check_fields(cls, config, where)  # type: ignore[arg-type]
         return cls(**config)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{where}: bad configuration ({exc})") from exc
-
-
-#: JSON values a scalar field accepts (a bool is not a number here, an int is a float).
-_SCALARS: dict[Any, Callable[[Any], bool]] = {
-    int: lambda v: isinstance(v, int) and not isinstance(v, bool),
-    float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
-    bool: lambda v: isinstance(v, bool),
-    str: lambda v: isinstance(v, str),
-}
 
 
 def build_and_load(build: Callable[[], M], path: str | os.PathLike) -> M:
