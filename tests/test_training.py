@@ -138,7 +138,7 @@ def test_resume_equals_uninterrupted_and_checkpoint_round_trip(small_dataset, tm
     assert len((tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()) == 2
 
 
-def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys):
+def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys, monkeypatch):
     out = tmp_path / "enc"
     rc = main(
         [
@@ -193,6 +193,17 @@ def test_train_and_evaluate_encoder_commands(small_dataset, tmp_path, capsys):
     assert doc["best_point"]["index"] in doc["kept_points"] == kp["kept"]
     assert video.stat().st_size > 1000
     assert "best point" in capsys.readouterr().out
+    # Without --fit-data the recorded training file is used only when it is there with its content.
+    cfg_path = out / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["data"]["path"] = "data.h5"  # as recorded by a train-encoder run in another folder
+    cfg_path.write_text(json.dumps(cfg))
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate-encoder", "--encoder", str(out), "--data", str(small_dataset)]) == 2
+    assert "its training file 'data.h5' is not here" in capsys.readouterr().err
+    (tmp_path / "data.h5").write_bytes(b"another file")
+    assert main(["evaluate-encoder", "--encoder", str(out), "--data", str(small_dataset)]) == 2
+    assert "data.h5 is not the file the encoder was trained on" in capsys.readouterr().err
 
 
 def test_bad_datasets_stop_with_a_clear_message(small_dataset, tmp_path):

@@ -24,6 +24,7 @@ from visuomotor.encoders.spatial import SpatialAutoencoder
 from visuomotor.encoders.train import WindowBatches, encode_all
 from visuomotor.envs import DEFAULT_ARM, DEFAULT_TASK
 from visuomotor.envs.kinematics import inverse_kinematics
+from visuomotor.training.checkpoint import file_sha256
 from visuomotor.training.loop import evaluate
 
 
@@ -56,6 +57,24 @@ def arm_home_mask(frames: FrameSet) -> np.ndarray:
     return np.max(np.abs(frames.joints - home), axis=1) <= DEFAULT_TASK.home_tol
 
 
+def _training_file(encoder_dir: str, cfg: dict[str, Any]) -> str:
+    """The encoder's training file as recorded, refused unless it is there with the recorded content
+    (the path is relative to where ``train-encoder`` ran, so another folder may hold another file)."""
+    path = str(cfg.get("data", {}).get("path", ""))
+    if not Path(path).is_file():
+        raise ValueError(
+            f"{encoder_dir}: its training file {path!r} is not here (the path is relative to where "
+            "train-encoder ran); pass --fit-data FILE"
+        )
+    expected = (cfg.get("train") or {}).get("data_sha256")
+    if expected is not None and file_sha256(path) != expected:
+        raise ValueError(
+            f"{encoder_dir}: {path} is not the file the encoder was trained on (its content differs); "
+            "pass --fit-data FILE"
+        )
+    return path
+
+
 def evaluate_encoder(
     encoder_dir: str, data: str, fit_data: str | None = None, video: str | None = None
 ) -> dict[str, Any]:
@@ -63,7 +82,7 @@ def evaluate_encoder(
     torch.set_flush_denormal(True)
     encoder = load_encoder(encoder_dir)
     cfg = json.loads((Path(encoder_dir) / "config.json").read_text())
-    fit_path = fit_data or cfg["data"]["path"]
+    fit_path = fit_data or _training_file(encoder_dir, cfg)
     fit = load_frames(fit_path, image_size=encoder.image_size)
     test = load_frames(data, image_size=encoder.image_size)
     for fs in (fit, test):
