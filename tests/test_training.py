@@ -1,3 +1,4 @@
+import contextlib
 import json
 
 import pytest
@@ -237,6 +238,9 @@ def test_a_finished_checkpoint_is_replaced_only_with_overwrite(small_dataset, sm
     assert "holds a finished checkpoint" in capsys.readouterr().err
     assert (folder / "model.safetensors").read_bytes() == before
     assert main([*args, "--overwrite"]) == 0
+    assert (folder / "train_state").is_dir()  # a folder with a run of its own: --overwrite starts a new run
+    assert main([*args, "--overwrite", "--seed", "1"]) == 0
+    assert load_encoder(folder) is not None
 
 
 def test_resume_refuses_a_data_file_whose_content_changed(small_dataset, tmp_path):
@@ -257,3 +261,88 @@ def test_resume_refuses_a_data_file_whose_content_changed(small_dataset, tmp_pat
     more = EncoderTrainConfig(data=str(data), out=str(tmp_path / "enc"), epochs=2, points=8, val_share=0.25)
     with pytest.raises(ValueError, match="content changed"):
         train_encoder(more, resume=True, progress=False)
+
+
+def test_a_save_killed_at_any_point_leaves_the_old_checkpoint_or_the_new_one_whole(tmp_path, monkeypatch):
+    """``save_checkpoint`` over an existing checkpoint, interrupted at each of its file moves in turn: the
+    folder then reads as entirely the old checkpoint or entirely the new one, never a mix."""
+    import os
+
+    import torch
+
+    from visuomotor.training import checkpoint as ckpt
+
+    def save(folder, value):
+        ckpt.save_checkpoint(
+            folder,
+            "encoder",
+            "toy",
+            {"v": value},
+            {"w": torch.full((3,), float(value))},
+            {"note": value},
+            {"keypoints.json": f'{{"v": {value}}}'.encode(), "encoder/config.json": f'{{"v": {value}}}'.encode()},
+        )
+
+    def read(folder):
+        doc = ckpt.read_checkpoint_config(folder, "encoder")
+        w = float(ckpt.load_tensors(folder / "model.safetensors")["w"][0])
+        extra = [json.loads((folder / p).read_text())["v"] for p in ("keypoints.json", "encoder/config.json")]
+        assert not (folder / ckpt.STAGED).exists()
+        return {doc["config"]["v"], doc["note"], w, *extra}
+
+    real_replace, outcomes = os.replace, set()
+    for crash_at in range(1, 8):
+        folder = tmp_path / f"c{crash_at}"
+        save(folder, 1)
+        calls = []
+
+        def replace(src, dst, crash_at=crash_at, calls=calls):
+            calls.append(dst)
+            if len(calls) == crash_at:
+                raise KeyboardInterrupt  # the process dies here
+            real_replace(src, dst)
+
+        monkeypatch.setattr(ckpt.os, "replace", replace)
+        with contextlib.suppress(KeyboardInterrupt):
+            save(folder, 2)
+        monkeypatch.setattr(ckpt.os, "replace", real_replace)
+        values = read(folder)
+        assert values in ({1}, {2}), f"crash at move {crash_at}: a mix of saves {values}"
+        outcomes.add(min(values))
+    assert outcomes == {1, 2}  # some crashes came before the commit point, some after
+
+
+def test_weights_replaced_behind_config_json_are_refused(tmp_path):
+    import torch
+
+    from visuomotor.training import checkpoint as ckpt
+
+    for folder, value in ((tmp_path / "a", 1.0), (tmp_path / "b", 2.0)):
+        ckpt.save_checkpoint(folder, "encoder", "toy", {}, {"w": torch.full((3,), value)})
+    (tmp_path / "a" / "model.safetensors").write_bytes((tmp_path / "b" / "model.safetensors").read_bytes())
+    with pytest.raises(ckpt.CheckpointError, match=r"not the file config\.json was saved with"):
+        ckpt.read_checkpoint_config(tmp_path / "a", "encoder")
+
+
+def test_a_pickle_payload_in_place_of_weights_or_training_state_is_refused_unread(small_encoder, tmp_path):
+    import pickle
+    import shutil
+
+    from visuomotor.training.checkpoint import CheckpointError, load_tensors
+
+    class Payload:
+        def __reduce__(self):
+            return (print, ("unpickled!",))
+
+    folder = tmp_path / "enc"
+    shutil.copytree(small_encoder, folder)
+    payload = pickle.dumps({"w": Payload()})
+    (folder / "model.safetensors").write_bytes(payload)
+    doc = json.loads((folder / "config.json").read_text())
+    doc.pop("weights_sha256", None)  # as a folder written before the weights' hash was recorded
+    (folder / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+        load_encoder(folder)
+    (tmp_path / "last.safetensors").write_bytes(payload)
+    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+        load_tensors(tmp_path / "last.safetensors")

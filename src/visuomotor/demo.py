@@ -139,13 +139,11 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
 
     t = time.perf_counter()
     enc_dir = out / "encoder"
-    _fresh(enc_dir)
     train_encoder(config.encoder_config(str(data), str(enc_dir)), progress=progress)
     times["encoder"] = time.perf_counter() - t
 
     t = time.perf_counter()
     pol_dir = out / "policy"
-    _fresh(pol_dir)
     train_policy(config.policy_config(str(data), str(enc_dir), str(pol_dir)), progress=progress)
     times["policy"] = time.perf_counter() - t
 
@@ -209,14 +207,6 @@ def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dic
         "median_ratio": float(np.median([r["ratio"] for r in rows])),
         "median_dtw_ratio": float(np.median([r["dtw_ratio"] for r in rows])),
     }
-
-
-def _fresh(folder: Path) -> None:
-    """A demo run retrains from scratch: drop the previous run's training state in that folder."""
-    import shutil
-
-    if (folder / "train_state").exists():
-        shutil.rmtree(folder / "train_state")
 
 
 def success_table(results: dict[str, Any]) -> str:

@@ -8,6 +8,7 @@ rotates with the epoch, so every frame is seen once per epoch; the order depends
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterator
@@ -24,7 +25,7 @@ from visuomotor.encoders import ENCODERS, build_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.keypoints import SelectionConfig, select_points
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder
-from visuomotor.training.checkpoint import atomic_write_json, file_sha256, save_checkpoint
+from visuomotor.training.checkpoint import file_sha256, save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit
 
 WINDOW = 3
@@ -218,9 +219,8 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
         "train_seconds": seconds,
         "feature_dim": encoder.feature_dim,
     }
-    if keypoints is not None:
-        atomic_write_json(out / "keypoints.json", keypoints)
-    save_checkpoint(out, "encoder", config.model, asdict(encoder.config), encoder.state_dict(), extra)
+    files = {"keypoints.json": (json.dumps(keypoints, indent=2) + "\n").encode()} if keypoints is not None else {}
+    save_checkpoint(out, "encoder", config.model, asdict(encoder.config), encoder.state_dict(), extra, files)
     _plots(out, encoder, result["history"], val if val is not None else train)
     return {
         "out": str(out),

@@ -9,8 +9,8 @@ masks, a validation split by demo, the best checkpoint by validation loss.
 
 from __future__ import annotations
 
+import hashlib
 import math
-import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
@@ -430,16 +430,16 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         result = _fit_policy(model, mcfg, config, train, val, out, resume, progress, data_sha256)
         seconds = time.perf_counter() - t0
         decoding = calibrate_decoding(model, train)
-    enc_dir = out / "encoder"
-    enc_dir.mkdir(parents=True, exist_ok=True)
-    for name in ENCODER_FILES:
-        src = Path(config.encoder) / name
-        if src.is_file():
-            shutil.copyfile(src, enc_dir / name)
+    # The encoder goes in with the policy, as one change (the old policy and its encoder/ stay until then).
+    encoder_files = {
+        f"encoder/{name}": (Path(config.encoder) / name).read_bytes()
+        for name in ENCODER_FILES
+        if (Path(config.encoder) / name).is_file()
+    }
     extra = {
         "train": asdict(config),
         # Fingerprints: run refuses an encoder/ replaced after training; the data's, for the record.
-        "encoder_sha256": file_sha256(enc_dir / "model.safetensors"),
+        "encoder_sha256": hashlib.sha256(encoder_files["encoder/model.safetensors"]).hexdigest(),
         "data_sha256": data_sha256,
         "task_graph": graph.to_dict(),
         "decoding": decoding,
@@ -454,7 +454,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         "best_val_loss": result["best_val"],
         "train_seconds": seconds,
     }
-    save_checkpoint(out, "policy", "attractor_lstm", asdict(mcfg), model.state_dict(), extra)
+    save_checkpoint(out, "policy", "attractor_lstm", asdict(mcfg), model.state_dict(), extra, encoder_files)
     _loss_plot(out, result["history"])
     return {
         "out": str(out),

@@ -7,8 +7,10 @@ folder in every error.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -71,6 +73,10 @@ def load_tensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
 
 
+#: Where a save puts the new files before they replace the folder's (see :func:`save_checkpoint`).
+STAGED = ".staged"
+
+
 def save_checkpoint(
     folder: str | os.PathLike,
     kind: str,
@@ -78,19 +84,79 @@ def save_checkpoint(
     config: dict[str, Any],
     tensors: dict[str, torch.Tensor],
     extra: dict[str, Any] | None = None,
+    files: dict[str, bytes] | None = None,
 ) -> Path:
-    """Write ``folder/model.safetensors`` then ``folder/config.json`` (``{"format_version", "kind",
-    "model", "config", ...extra}``)."""
+    """Write ``folder/model.safetensors``, ``folder/config.json`` (``{"format_version", "kind", "model",
+    "config", "weights_sha256", ...extra}``) and ``files`` (relative path -> content), replacing what the
+    folder held as one change.
+
+    Everything is first written to ``folder/.staged/``; moving the weights into place is the commit
+    point, after which the rest follows (``config.json`` last). A save killed before the commit leaves the
+    old checkpoint whole; one killed after it is completed by the next :func:`read_checkpoint_config`.
+    """
     folder = Path(folder)
-    save_tensors(folder / "model.safetensors", tensors)
-    doc = {"format_version": CHECKPOINT_VERSION, "kind": kind, "model": model, "config": config, **(extra or {})}
-    atomic_write_json(folder / "config.json", doc)
+    staged = folder / STAGED
+    if staged.exists():
+        shutil.rmtree(staged)
+    staged.mkdir(parents=True)
+    save_tensors(staged / "model.safetensors", tensors)
+    for rel, content in (files or {}).items():
+        (staged / rel).parent.mkdir(parents=True, exist_ok=True)
+        (staged / rel).write_bytes(content)
+    doc = {
+        "format_version": CHECKPOINT_VERSION,
+        "kind": kind,
+        "model": model,
+        "config": config,
+        "weights_sha256": file_sha256(staged / "model.safetensors"),
+        **(extra or {}),
+    }
+    (staged / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
+    for path in staged.rglob("*"):
+        if path.is_file():
+            _fsync_file(path)
+    os.replace(staged / "model.safetensors", folder / "model.safetensors")  # the commit point
+    _complete_staged(folder)
     return folder
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _complete_staged(folder: Path) -> None:
+    """Finish a save whose weights are in place (move the staged files in, ``config.json`` last), or
+    drop one that never reached its commit point."""
+    staged = folder / STAGED
+    if not staged.is_dir():
+        return
+    staged_config = staged / "config.json"
+    committed = False
+    if staged_config.is_file() and (folder / "model.safetensors").is_file():
+        try:
+            expected = json.loads(staged_config.read_text()).get("weights_sha256")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            expected = None
+        committed = expected is not None and file_sha256(folder / "model.safetensors") == expected
+    if committed:
+        rest = sorted(p for p in staged.rglob("*") if p.is_file() and p != staged_config)
+        for path in [*rest, staged_config]:
+            target = folder / path.relative_to(staged)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+    shutil.rmtree(staged, ignore_errors=True)
 
 
 def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, Any]:
     """Read and check ``folder/config.json`` for a checkpoint of ``kind`` (e.g. ``"encoder"``)."""
     folder = Path(folder)
+    if (folder / STAGED).is_dir():
+        with contextlib.suppress(OSError):  # a read-only folder: the check below still refuses a mixed pair
+            _complete_staged(folder)
     cfg_path = folder / "config.json"
     if not cfg_path.is_file():
         raise CheckpointError(f"{folder}: no config.json; not a visuomotor checkpoint folder")
@@ -108,6 +174,13 @@ def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, An
         )
     if doc.get("kind") != kind:
         raise CheckpointError(f"{folder}: a checkpoint of a {doc.get('kind')!r}, not of an {kind!r}")
+    expected = doc.get("weights_sha256")  # folders written before it hold none
+    weights = folder / "model.safetensors"
+    if expected is not None and weights.is_file() and file_sha256(weights) != expected:
+        raise CheckpointError(
+            f"{folder}: model.safetensors is not the file config.json was saved with (a save was interrupted "
+            "or a file was replaced); retrain, or restore the folder"
+        )
     return doc
 
 

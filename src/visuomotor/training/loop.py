@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
@@ -165,10 +166,13 @@ def fit(
         raise FileExistsError(
             f"{run_dir} holds a finished checkpoint; choose another --out, or pass --overwrite to replace it"
         )
+    if last_path.exists() and overwrite and not resume:
+        shutil.rmtree(state_dir)  # a new run; the old checkpoint stays until the new one is saved
     if last_path.exists():
         if not resume:
             raise FileExistsError(
-                f"{run_dir} holds a training run; pass --resume to continue it or choose another --out"
+                f"{run_dir} holds a training run; pass --resume to continue it, --overwrite to replace it, "
+                "or choose another --out"
             )
         state = _load_last(last_path, model, opt)
         saved_data = (state["run_config"] or {}).get("data_sha256")
