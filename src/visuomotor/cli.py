@@ -155,7 +155,7 @@ def policy_config(args: argparse.Namespace) -> Any:
     """The :class:`PolicyTrainConfig` of ``train-policy``'s flags; a flag left out keeps the config's default."""
     from visuomotor.policies.train import PolicyTrainConfig
 
-    knobs = ("constraint", "chain", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
+    knobs: tuple[str, ...] = ("constraint", "chain", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
     knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     return PolicyTrainConfig(

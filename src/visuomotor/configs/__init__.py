@@ -37,7 +37,7 @@ def check_fields(cls: type, values: Any, where: str) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
     for name, value in values.items():
         expected = hints.get(name)
-        if expected in _SCALARS and not _SCALARS[expected](value):
+        if expected is not None and expected in _SCALARS and not _SCALARS[expected](value):
             raise ValueError(f"{where}: field {name!r} must be {expected.__name__}, got {value!r}")
     return values
 

@@ -13,10 +13,10 @@ from PIL import Image, ImageDraw, ImageFont
 
 def annotate(frame: np.ndarray, lines: Sequence[str], size: int = 256) -> np.ndarray:
     """Upscale ``frame`` [H, W, 3] to ``size`` x ``size`` (nearest) and write ``lines`` on top."""
-    img = Image.fromarray(frame).resize((size, size), Image.NEAREST)
+    img = Image.fromarray(frame).resize((size, size), Image.Resampling.NEAREST)
     draw = ImageDraw.Draw(img)
     font = ImageFont.load_default(size=max(10, size // 20))
-    y = 2
+    y = 2.0
     for line in lines:
         box = draw.textbbox((4, y), line, font=font)
         draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=(0, 0, 0))

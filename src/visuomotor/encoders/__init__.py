@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,7 @@ from visuomotor.training.checkpoint import (
 )
 
 #: Model kinds of ``train-encoder --model``: their config class and module class.
-ENCODERS: dict[str, tuple[type, type[ImageEncoder]]] = {
+ENCODERS: dict[str, tuple[type, Callable[[Any], ImageEncoder]]] = {
     "cae": (CAEConfig, ConvAutoencoder),
     "spatial": (SpatialAEConfig, SpatialAutoencoder),
 }

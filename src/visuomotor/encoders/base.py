@@ -29,6 +29,8 @@ class ImageEncoder(nn.Module):
 
     feature_min: torch.Tensor
     feature_max: torch.Tensor
+    #: The subclass's configuration dataclass (``CAEConfig``, ``SpatialAEConfig``).
+    config: Any
 
     kind: ClassVar[str] = ""
 

@@ -46,7 +46,7 @@ def select_points(
     else:
         accel = np.zeros(points.shape[1])
     jitter = accel / np.maximum(2 * std**2, 1e-12)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for c in range(points.shape[1]):
         if pres[c] < config.min_presence:
             reason = f"presence {pres[c]:.2f} < {config.min_presence}"

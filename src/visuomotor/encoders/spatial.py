@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -133,6 +133,8 @@ class SpatialAEConfig:
 
 
 _NNPACK: bool | None = None
+#: A convolution with its batch norm folded in: ``(weight, bias, stride, padding)``.
+Folded = tuple[torch.Tensor, torch.Tensor, tuple[int, ...], Any]
 
 
 def nnpack_ready() -> bool:
@@ -160,7 +162,7 @@ def _layout(weight: torch.Tensor, stride: tuple[int, ...]) -> torch.Tensor:
     return weight.contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
 
 
-def _run_folded(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor, Any, Any]]) -> torch.Tensor:
+def _run_folded(x: torch.Tensor, layers: list[Folded]) -> torch.Tensor:
     """``relu(conv(.))`` through folded layers ``(weight, bias, stride, padding)`` (no autograd): stride-1
     layers by NNPACK where available (:func:`_by_nnpack`), the others by oneDNN in the layout of their
     weight (:func:`_layout`)."""
@@ -247,9 +249,7 @@ class SpatialAutoencoder(ImageEncoder):
         dist = F.softmax(h.reshape(b, c, height * width), dim=-1)
         return torch.matmul(dist, self.softmax.grid).flatten(1)
 
-    def _kept_head(
-        self, last: tuple[torch.Tensor, torch.Tensor, int, int]
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _kept_head(self, last: Folded) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The folded last convolution cut to the kept channels, and the kept features' normalisation
         (``2 (f - lo) / (hi - lo) - 1``), rebuilt when the folded layers, ``kept`` or the range change."""
         key = (self._fold_count, self.kept._version, self.feature_min._version, self.feature_max._version)
@@ -261,7 +261,7 @@ class SpatialAutoencoder(ImageEncoder):
             self._kept_head_key = key
         return self._kept_head_cache
 
-    def _inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, int, int]]:
+    def _inference_layers(self) -> list[Folded]:
         """The convolutions with batch norm folded in (``w' = w g / sqrt(v + eps)``,
         ``b' = (b - m) g / sqrt(v + eps) + beta``) and, in the last, the softmax's division by its
         temperature ``t`` (``relu(z) / t = relu(z / t)`` as ``t > 0``); rebuilt whenever a weight,
@@ -275,13 +275,15 @@ class SpatialAutoencoder(ImageEncoder):
         version = tuple((id(t), t._version, t.data_ptr()) for d, n in self._fold_sources if (t := d[n]) is not None)
         if getattr(self, "_folded_version", None) != version:
             convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
-            norms = [m for m in self.conv if isinstance(m, nn.BatchNorm2d)] or [None] * len(convs)
-            layers = []
+            norms: list[nn.BatchNorm2d | None] = [m for m in self.conv if isinstance(m, nn.BatchNorm2d)]
+            norms = norms or [None] * len(convs)
+            layers: list[Folded] = []
             for i, (conv, bn) in enumerate(zip(convs, norms, strict=True)):
-                w, b = conv.weight.detach(), conv.bias.detach()
+                w, b = conv.weight.detach(), cast(torch.Tensor, conv.bias).detach()
                 if bn is not None:
-                    scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
-                    w, b = w * scale[:, None, None, None], (b - bn.running_mean) * scale + bn.bias.detach()
+                    var, mean = cast(torch.Tensor, bn.running_var), cast(torch.Tensor, bn.running_mean)
+                    scale = bn.weight.detach() / torch.sqrt(var + bn.eps)
+                    w, b = w * scale[:, None, None, None], (b - mean) * scale + bn.bias.detach()
                 if i == len(convs) - 1:
                     k = 1.0 / self.softmax.temperature.detach()
                     w, b = w * k, b * k

@@ -14,7 +14,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from visuomotor.data.episodes import EpisodeDataset
 from visuomotor.data.frames import FrameSet, load_frames
 from visuomotor.encoders import ENCODERS, build_encoder
 from visuomotor.encoders.base import ImageEncoder
+from visuomotor.encoders.cae import ConvAutoencoder
 from visuomotor.encoders.keypoints import SelectionConfig, select_points
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder
 from visuomotor.training.checkpoint import file_sha256, save_checkpoint
@@ -129,7 +130,7 @@ class WindowBatches:
     def _offset_windows(self, images: torch.Tensor, batch: int, amount: float, stream: int) -> torch.Tensor:
         """``images`` with one random offset per window and colour channel, uniform in ``+-amount * 255``
         (drawn from ``(seed, epoch, batch, stream)``), then rounded and clipped to uint8."""
-        rng = np.random.default_rng([self.seed, self.epoch, batch, stream])
+        rng = np.random.default_rng([int(self.seed or 0), self.epoch, batch, stream])  # seeded batches only
         offset = rng.uniform(-amount, amount, (len(images) // WINDOW, 1, 3, 1, 1)) * 255.0
         x = images.view(-1, WINDOW, *images.shape[1:]).to(torch.float32)
         moved = x + torch.from_numpy(offset).float()
@@ -261,7 +262,8 @@ def _plots(out: Path, encoder: ImageEncoder, history: list[dict[str, Any]], fram
             rows = [target.numpy(), decoded.numpy()]
             kept = encoder.kept_indices
         else:
-            rows = [x.permute(0, 2, 3, 1).numpy(), encoder.reconstruct(images).permute(0, 2, 3, 1).numpy()]
+            decoded = cast(ConvAutoencoder, encoder).reconstruct(images)
+            rows = [x.permute(0, 2, 3, 1).numpy(), decoded.permute(0, 2, 3, 1).numpy()]
             points, kept = None, []
     fig, axes = plt.subplots(2, 8, figsize=(12, 3.2))
     for r, row in enumerate(rows):

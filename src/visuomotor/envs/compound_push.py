@@ -8,7 +8,7 @@ joint limits and a maximum change per step before it reaches the simulated servo
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -44,7 +44,7 @@ class CompoundPushEnv(gym.Env):
     targets. ``reset(seed=S, options={"condition": C, "position": (x, y) or None})``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 (gymnasium's)
 
     def __init__(
         self,

@@ -76,14 +76,15 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
     demos, _ = load_demos(data, policy.encoder)
     seqs = build_sequences(demos, model, whole=False)
     b = seqs.batch(np.arange(len(seqs)))
-    pred, states, final = model.rollout(b["x"], b["start"], b["lengths"])
+    pred, states, final_t = model.rollout(b["x"], b["start"], b["lengths"])
     att = model.attractors().numpy()
-    final = final.numpy()
+    final = final_t.numpy()
     lengths = b["lengths"].numpy()
 
     unit_of = {u.name: u for u in graph.units}
     e_set = set(graph.constraint_pairs())
-    in_e, not_e = [], []
+    in_e: list[float] = []
+    not_e: list[float] = []
     for i, p in enumerate(seqs.names):
         for q in graph.units:
             d = float(np.linalg.norm(final[i] - att[model.state_index(q.from_state)]))
@@ -104,11 +105,12 @@ def analyze(policy_dir: str, data: str, out: str) -> dict[str, Any]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = dict(zip(graph.unit_names, plt.cm.tab10.colors, strict=False))
+    tab10: Any = plt.get_cmap("tab10")
+    colours = dict(zip(graph.unit_names, tab10.colors, strict=False))
     names = ("SHARED",) if model.config.constraint == "single" else model.config.states
     for dim in (2, 3):
         fig = plt.figure(figsize=(6, 5))
-        ax = fig.add_subplot(111, projection="3d" if dim == 3 else None)
+        ax: Any = fig.add_subplot(111, projection="3d" if dim == 3 else None)  # 2-D or 3-D axes
         shown = set()
         for i, name in enumerate(seqs.names):
             z = proj(states[i, : lengths[i]].numpy())

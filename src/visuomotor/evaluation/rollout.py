@@ -75,7 +75,7 @@ def rollout(
     command t; one last row holds the final observation with the last command repeated (a hold).
     """
     obs, info = env.reset(seed=seed, options=options)
-    base = env.unwrapped
+    base: Any = env.unwrapped  # a task environment: get_state / set_state besides gymnasium's API
     policy.reset(seed)
     images, joints, actions, states = [], [], [], []
     frames = [obs["image"]] if keep_frames else None
@@ -122,7 +122,7 @@ def rollout(
         )
     return EpisodeResult(
         seed=int(seed),
-        position=tuple(float(v) for v in info["position"]),
+        position=(float(info["position"][0]), float(info["position"][1])),
         success=bool(info["is_success"]) and stopped is None,
         steps=steps,
         units=policy.units(steps + 1 if record else steps),

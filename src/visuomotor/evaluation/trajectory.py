@@ -49,7 +49,7 @@ def trajectory_rmse(
     """Joint RMSE (rad) of ``policy`` and of holding the start posture, against the expert's episode on
     ``env`` (a ``compound-push`` environment) from the same seed and start position."""
     options = {"condition": condition, "position": (float(position[0]), float(position[1]))}
-    expert = rollout(env, ScriptedExpert(env.unwrapped), seed, options, record=True).episode
+    expert = rollout(env, ScriptedExpert(env.unwrapped), seed, options, record=True).episode  # type: ignore[arg-type]
     run = rollout(env, policy, seed, options, record=True).episode
     assert expert is not None and run is not None
     ref = expert.joints.astype(np.float64)

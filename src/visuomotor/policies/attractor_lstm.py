@@ -22,7 +22,7 @@ from and is pulled back to: the authors' earlier single-attractor method), ``con
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -111,7 +111,7 @@ class ClosedLoopUnroll(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: Any,
         gates: torch.Tensor,
         measured: torch.Tensor,
@@ -155,7 +155,7 @@ class ClosedLoopUnroll(torch.autograd.Function):
         return hh, cc, jj
 
     @staticmethod
-    def backward(  # type: ignore[override]
+    def backward(
         ctx: Any, d_h: torch.Tensor, d_c: torch.Tensor, d_jhat: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
         hh, cc, sig, g, inputs, h0, c0, w_j, w_hh, w_hj = ctx.saved_tensors
@@ -236,7 +236,8 @@ class AttractorLSTM(nn.Module):
     def _joint_span(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``joint_min`` and ``(joint_max - joint_min).clamp_min(1e-6)``, the latter recomputed only when
         a bound changes (it is in the control loop; the same bits as computing it every call)."""
-        lo, hi = self._buffers["joint_min"], self._buffers["joint_max"]
+        buffers = cast(dict[str, torch.Tensor], self._buffers)  # not the modules' __getattr__: the control loop
+        lo, hi = buffers["joint_min"], buffers["joint_max"]
         key = (lo._version, hi._version, lo.data_ptr(), hi.data_ptr())
         cached = self.__dict__.get("_span_cache")
         if cached is None or cached[0] != key:
@@ -260,7 +261,9 @@ class AttractorLSTM(nn.Module):
         return torch.cat([self.h0, self.c0], dim=1)
 
     # ------------------------------------------------------------------ dynamics
-    def step(self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, tuple]:
+    def step(
+        self, x: torch.Tensor, hc: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """One LSTM step: ``x [B, D]`` -> prediction of the next step ``[B, D]`` and the new ``(h, c)``.
 
         With ``residual`` (default) the output layer gives the change, ``x_{t+1} = x_t + head(h_t)``: the
@@ -272,8 +275,8 @@ class AttractorLSTM(nn.Module):
         # nn.LSTMCell's and nn.Linear's own kernels, called without the modules' per-call overhead (a
         # third of a step's time at batch 1; the same bits).
         p, q = self.cell._parameters, self.head._parameters
-        h, c = torch.lstm_cell(x, hc, p["weight_ih"], p["weight_hh"], p["bias_ih"], p["bias_hh"])
-        out = nn.functional.linear(h, q["weight"], q["bias"])
+        h, c = torch.lstm_cell(x, hc, p["weight_ih"], p["weight_hh"], p["bias_ih"], p["bias_hh"])  # type: ignore[arg-type]
+        out = nn.functional.linear(h, q["weight"], q["bias"])  # type: ignore[arg-type]
         return (x + out if self.config.residual else out), (h, c)
 
     def rollout(

@@ -104,7 +104,8 @@ class AttractorPolicy:
     def reset(self, seed: int) -> None:
         idx = torch.tensor([self.model.state_index(self.start)])
         with torch.no_grad():
-            self.hc = tuple(v.clone() for v in self.model.initial_state(idx))
+            h, c = self.model.initial_state(idx)
+            self.hc = (h.clone(), c.clone())
         self.states: list[str] = []
         self.distances: list[float] = []
         self.hidden: list[np.ndarray] = []

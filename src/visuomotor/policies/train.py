@@ -134,7 +134,11 @@ class Sequences:
             "lengths": lengths,
             "start": self.start[i],
             "end": self.end[i],
-            **({"bounds": self.bounds[i], "bound_state": self.bound_state[i]} if self.bounds is not None else {}),
+            **(
+                {"bounds": self.bounds[i], "bound_state": self.bound_state[i]}
+                if self.bounds is not None and self.bound_state is not None
+                else {}
+            ),
         }
 
 
@@ -224,7 +228,7 @@ class SequenceBatches:
 
     def _normal(self, batch: int, stream: int, std: float, shape: tuple[int, ...]) -> torch.Tensor:
         """Gaussian noise (float32) drawn from ``(seed, epoch, batch, stream)``: a resumed run redraws it."""
-        rng = np.random.default_rng([self.seed, self.epoch, batch, stream])
+        rng = np.random.default_rng([int(self.seed or 0), self.epoch, batch, stream])  # seeded batches only
         return torch.from_numpy(rng.normal(0.0, std, shape).astype(np.float32))
 
 

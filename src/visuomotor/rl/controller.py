@@ -10,8 +10,21 @@ float64 and vectorised over time where the recursion allows it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+
+
+class Actor(Protocol):
+    """What a rollout runs: a linear-Gaussian controller or the GPS network policy."""
+
+    @property
+    def T(self) -> int: ...
+
+    @property
+    def du(self) -> int: ...
+
+    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray: ...
 
 
 @dataclass

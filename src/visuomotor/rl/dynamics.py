@@ -62,6 +62,7 @@ class GMM:
             resp = np.zeros((n, k))
             resp[np.arange(n), rng.integers(0, k, n)] = 1.0
         else:
+            assert self.logw is not None
             logp = self._log_gauss(X) + self.logw[None]
             resp = np.exp(logp - logsumexp(logp, axis=1, keepdims=True))
         self.log_likelihood = []
@@ -90,7 +91,7 @@ class GMM:
     def moments_by_group(self, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of the mixture re-weighted by each group of points (the cluster weights are
         the group's average posterior responsibility): ``groups [G, n, D]`` -> ``[G, D]``, ``[G, D, D]``."""
-        assert self.mu is not None and self.sigma is not None
+        assert self.mu is not None and self.sigma is not None and self.logw is not None
         g, n, d = groups.shape
         logp = self._log_gauss(groups.reshape(g * n, d)) + self.logw[None]
         logr = (logp - logsumexp(logp, axis=1, keepdims=True)).reshape(g, n, -1)

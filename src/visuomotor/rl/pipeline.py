@@ -114,6 +114,7 @@ def collect_images(
     for c, ctrl in enumerate(controllers):
         for _ in range(per_condition):
             r = rollout(task, builder, ctrl, c, rng, config.perturbation, images=True)
+            assert r.images is not None
             # the columns of stage2_columns, in its order
             states = np.concatenate([r.object_xy, r.tip, r.X[:, builder.layout["joint_velocities"]]], axis=1)
             writer.append(
@@ -371,6 +372,7 @@ def write_rollout_video(
     frames = []
     for c, ctrl in enumerate(controllers):
         r = rollout(task, builder, ctrl, c, rng, config.perturbation, noise=False, images=True)
+        assert r.images is not None
         for img in r.images:
             big = np.kron(img, np.ones((4, 4, 1), dtype=np.uint8))
             if isinstance(encoder, SpatialAutoencoder):  # the kept points, in image coordinates [-1, 1]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from visuomotor.rl.config import CostWeights, RLConfig
-from visuomotor.rl.controller import LinearGaussianController
+from visuomotor.rl.controller import Actor, LinearGaussianController
 from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost
 from visuomotor.rl.learner import ConditionState, new_condition_state, update_condition
 from visuomotor.rl.state import StateBuilder
@@ -97,7 +98,7 @@ def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: fl
     object's height."""
     nominal = np.asarray(task.spec.conditions[condition], dtype=np.float64)
     goal = task.goal_xy(condition, np.zeros(2))
-    direction = (goal - nominal) / max(np.linalg.norm(goal - nominal), 1e-9)
+    direction = (goal - nominal) / max(float(np.linalg.norm(goal - nominal)), 1e-9)
     xy = nominal + offset - (0.08 - depth) * direction
     return np.array([xy[0], xy[1], PUSH_HEIGHT])
 
@@ -105,7 +106,7 @@ def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: fl
 def rollout(
     task: GymTask,
     builder: StateBuilder,
-    controller: LinearGaussianController,
+    controller: Actor,
     condition: int,
     rng: np.random.Generator,
     perturbation: float,
@@ -159,7 +160,7 @@ def make_cost(
     du = task.du
     terms: list[Any] = [ActionCost(weight=w.torque, per_dim=np.ones(du))]
     tip_xy = builder.select("tip")[:2]
-    dist = {"l2": w.l2, "l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
+    dist: dict[str, Any] = {"l2": w.l2, "l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
     pusher = task.spec.goal_xy is not None
     if builder.kind == "oracle":
         obj = builder.select("object")
@@ -428,9 +429,7 @@ def write_stage(out: Path, kind: str, config: RLConfig, builder: StateBuilder, d
     _plots(out, doc)
 
 
-def evaluate(
-    config: RLConfig, task: GymTask, builder: StateBuilder, controllers: list[LinearGaussianController]
-) -> dict[str, Any]:
+def evaluate(config: RLConfig, task: GymTask, builder: StateBuilder, controllers: Sequence[Actor]) -> dict[str, Any]:
     """Final distances of ``test_rollouts`` noise-free rollouts per condition (own seeded perturbations)."""
     rng = np.random.default_rng([config.seed, 2])
     per = []

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -23,13 +23,14 @@ class StateBuilder:
             raise ValueError(f"unknown state {kind!r}; choose one of {list(STATES)}")
         if kind == "vision" and encoder is None:
             raise ValueError("the vision state needs an encoder")
-        self.task, self.kind, self.encoder = task, kind, encoder
+        self.task, self.kind = task, kind
+        self.encoder: Any = cast(Any, encoder)
         n, d = task.spec.arm_joints, task.spec.tip_dims
         parts = [("joints", n), ("joint_velocities", n), ("tip", d), ("tip_velocity", d)]
         if kind == "oracle":
             parts += [("object", 2), ("object_velocity", 2)]
         elif kind == "vision":
-            self.n_features = int(encoder.feature_dim)
+            self.n_features = int(self.encoder.feature_dim)
             if self.n_features % 2:
                 raise ValueError(f"vision features come in (x, y) pairs; the encoder gives {self.n_features}")
             parts += [("features", self.n_features), ("feature_velocities", self.n_features)]

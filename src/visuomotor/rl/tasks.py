@@ -17,7 +17,7 @@ State vectors (``--state``), every part in SI units:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import mujoco
@@ -121,14 +121,14 @@ class GymTask:
         if render:
             kwargs.update(render_mode="rgb_array", width=image_size, height=image_size)
         self.env = gym.make(env_id, **kwargs)
-        self.base = self.env.unwrapped
+        self.base: Any = cast(Any, self.env.unwrapped)  # Gymnasium's MuJoCo env: model, data, dt, set_state
         self.model, self.data = self.base.model, self.base.data
         self.model.vis.quality.shadowsize = 0
         self._viewer_ready = False
         self.dt = float(self.base.dt)
         self.tip_id = self.model.body(self.spec.tip_body).id
         self.obj_id = self.model.body(self.spec.object_body).id
-        space = self.env.action_space
+        space: Any = self.env.action_space  # a Box
         self.u_low, self.u_high = space.low.astype(np.float64), space.high.astype(np.float64)
         self.du = int(space.shape[0])
         self.rendering = render

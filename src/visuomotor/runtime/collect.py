@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Generator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -96,7 +96,7 @@ def _expert_chunk(task: str, image_size: int, items: list[dict[str, Any]]) -> li
         env.close()
 
 
-def _expert_episodes(config: CollectConfig, plan: list[dict[str, Any]], workers: int) -> Iterator[Episode | None]:
+def _expert_episodes(config: CollectConfig, plan: list[dict[str, Any]], workers: int) -> Generator[Episode | None]:
     """The expert's episodes of ``plan`` in plan order, recorded by ``workers`` processes (spawned, one
     renderer each) :data:`CHUNK` episodes at a time. Every episode is seeded by its plan entry alone
     (``env.reset(seed)``, the expert's ``reset(seed)``), so the file is the same as one process writes
