@@ -4,6 +4,7 @@ the GPS stage end to end, and the held-out object positions."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -82,23 +83,38 @@ def test_s_step_imitates_the_controllers_with_their_precision():
 
 
 def test_policy_checkpoint_round_trip_and_refuses_other_formats(tmp_path):
+    from safetensors.torch import save_file
+
+    from visuomotor.training.checkpoint import CheckpointError
+
     pol = NeuralPolicy(5, 2, 8, PolicyConfig(hidden=16))
     pol.set_normalisation(np.random.default_rng(0).normal(size=(30, 5)))
     pol.set_covariance(np.diag([0.2, 0.1]))
-    save_policy(tmp_path, pol)
-    back = load_policy(tmp_path)
+    folder = tmp_path / "policy"
+    save_policy(folder, pol)
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]  # one format for all
+    back = load_policy(folder)
     x = np.random.default_rng(1).normal(size=(3, 8, 5))
     np.testing.assert_array_equal(back.mean_actions(x), pol.mean_actions(x))
     np.testing.assert_array_equal(back.act(3, x[0, 3], np.ones(2)), pol.act(3, x[0, 3], np.ones(2)))
-    meta = json.loads((tmp_path / "policy.json").read_text())
-    (tmp_path / "policy.json").write_text(json.dumps({**meta, "format": 99}))
-    with pytest.raises(ValueError, match="format"):
-        load_policy(tmp_path)
-    with pytest.raises(ValueError, match="no policy"):
+    doc = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**doc, "format_version": 99}))
+    with pytest.raises(CheckpointError, match="format version 99"):
+        load_policy(folder)
+    with pytest.raises(CheckpointError, match="no policy"):
         load_policy(tmp_path / "missing")
-    (tmp_path / "policy.json").write_text(json.dumps({**meta, "dx": 6}))  # another network than the weights
-    with pytest.raises(ValueError, match="does not match"):
-        load_policy(tmp_path)
+    doc["config"]["dx"] = 6  # another network than the weights
+    (folder / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="the model expects"):
+        load_policy(folder)
+    # A GPS folder written before the checkpoint folders (policy.json + policy.safetensors) converts on read.
+    old = tmp_path / "old_gps"
+    old.mkdir()
+    save_file({k: v.contiguous() for k, v in pol.state_dict().items()}, str(old / "policy.safetensors"))
+    meta = {"format": 1, "dx": 5, "du": 2, "T": 8, "config": {"hidden": 16}}
+    (old / "policy.json").write_text(json.dumps({**meta, "config": asdict(pol.config)}))
+    np.testing.assert_array_equal(load_policy(old / "policy").mean_actions(x), pol.mean_actions(x))
+    assert (old / "policy" / "config.json").is_file()
 
 
 def test_held_out_positions_place_the_object_where_no_condition_is(tmp_path):
@@ -149,9 +165,9 @@ def test_gps_stage_writes_a_policy_counts_trials_and_is_reproducible(tmp_path):
         assert main([*args, "--json", str(tmp_path / f"{name}.json")]) == 0
         docs.append(json.loads((tmp_path / f"{name}.json").read_text()))
         x = np.zeros((1, 50, docs[-1]["state_dim"]))
-        actions.append(load_policy(out / "gps").mean_actions(x))
+        actions.append(load_policy(out / "gps" / "policy").mean_actions(x))
         for stage in ("controllers", "gps"):  # the learner's stage, then the policy's from its controllers
-            assert (out / stage / "controllers.safetensors").is_file() and (out / stage / "curves.png").is_file()
+            assert (out / stage / "controllers" / "config.json").is_file() and (out / stage / "curves.png").is_file()
         cfg = json.loads((out / "gps" / "config.json").read_text())
         assert cfg["kind"] == "gps_stage" and cfg["config"]["policy"]["steps"] == 50
         assert cfg["config"]["iterations"] == 3

@@ -200,7 +200,7 @@ def test_reacher_oracle_reaches_target_and_is_reproducible(tmp_path):
     assert doc["final_distance_cm"]["mean"] <= 2.0
     assert doc["trials_per_condition"] == 50 and len(doc["cost_per_iteration"]) == 10
     assert doc["cost_per_iteration"][-1] < doc["cost_per_iteration"][0]
-    assert (out / "controllers.safetensors").is_file() and (out / "curves.png").is_file()
+    assert (out / "controllers" / "config.json").is_file() and (out / "curves.png").is_file()
 
 
 def test_same_seed_same_controller(tmp_path):
@@ -216,7 +216,7 @@ def test_same_seed_same_controller(tmp_path):
                 "Reacher-v5", out=str(tmp_path / name), iterations=2, initial_conditions=1, test_rollouts=1
             )
             train_stage(cfg, task, StateBuilder(task, "oracle"), progress=False)
-            ctrls.append(load_controllers(tmp_path / name / "controllers.safetensors")[0])
+            ctrls.append(load_controllers(tmp_path / name / "controllers")[0])
     finally:
         task.close()
     np.testing.assert_array_equal(ctrls[0].K, ctrls[1].K)
@@ -243,7 +243,7 @@ def test_keep_best_returns_the_sampled_controller_with_the_lowest_cost(tmp_path)
                 keep=keep,
             )
             docs[keep, iters] = train_stage(cfg, task, builder, progress=False)
-            ctrls[keep, iters] = load_controllers(tmp_path / f"{keep}{iters}" / "controllers.safetensors")
+            ctrls[keep, iters] = load_controllers(tmp_path / f"{keep}{iters}" / "controllers")
         start = initial_controller(task, builder, 0, cfg)
     finally:
         task.close()
@@ -271,7 +271,7 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     doc = run_rl(cfg, image_rollouts=3, encoder_epochs=1, progress=False, video=str(tmp_path / "v.gif"))
     out = tmp_path / "v"
     for stage in ("oracle", "vision"):
-        assert (out / stage / "controllers.safetensors").is_file() and (out / stage / "results.json").is_file()
+        assert (out / stage / "controllers" / "config.json").is_file() and (out / stage / "results.json").is_file()
     assert (out / "encoder" / "model.safetensors").is_file() and (tmp_path / "v.gif").is_file()
     probe = json.loads((out / "encoder_probe.json").read_text())
     assert len(probe["points"]) == RL_POINTS and all(r["r2_tip"] <= 1.0 for r in probe["points"])
@@ -280,14 +280,14 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
     # 2 iterations x 5 samples (stage 1) + 3 image rollouts + 1 mean-path rollout + 2 x 5 (stage 4)
     assert doc["trials_per_condition"] == 10 + 3 + 1 + 10
     assert doc["state_dim"] > 8  # joints, velocities, tip, tip velocity + feature points and velocities
-    stamp = (out / "vision" / "controllers.safetensors").stat().st_mtime_ns
+    stamp = (out / "vision" / "controllers" / "model.safetensors").stat().st_mtime_ns
     # The same run from the command line reuses every stage and counts the same trials.
     args = ["rl", "--env", "Reacher-v5", "--state", "vision", "--out", str(out), "--iterations", "2"]
     args += ["--stage1-iterations", "2", "--image-rollouts", "3", "--initial-conditions", "1"]
     assert main([*args, "--set", "test_rollouts=2", "--json", str(tmp_path / "v.json"), "--quiet"]) == 0
     again = json.loads((tmp_path / "v.json").read_text())
     assert again["final_distance_cm"] == doc["final_distance_cm"] and again["trials_per_condition"] == 24
-    assert (out / "vision" / "controllers.safetensors").stat().st_mtime_ns == stamp
+    assert (out / "vision" / "controllers" / "model.safetensors").stat().st_mtime_ns == stamp
 
     def stages_1_to_3(folder):  # a run folder holding this run's stages 1-3: only stage 4 runs there
         folder.mkdir()
@@ -609,3 +609,34 @@ def test_the_rl_demo_presets_give_the_documented_trial_counts():
     }
     with pytest.raises(ValueError, match="integer >= 1"):
         RLDemoSettings(epochs=0)
+
+
+def test_controllers_are_a_checkpoint_folder_and_old_files_convert(tmp_path):
+    from safetensors.numpy import save_file
+
+    from visuomotor.rl.controller import LinearGaussianController
+    from visuomotor.rl.run import load_controllers, save_controllers
+    from visuomotor.training.checkpoint import CheckpointError
+
+    rng = np.random.default_rng(0)
+    ctrls = [
+        LinearGaussianController(rng.normal(size=(4, 2, 3)), rng.normal(size=(4, 2)), np.tile(np.eye(2), (4, 1, 1)))
+        for _ in range(2)
+    ]
+    save_controllers(tmp_path / "controllers", ctrls)
+    for a, b in zip(load_controllers(tmp_path / "controllers"), ctrls, strict=True):
+        assert all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("K", "k", "cov"))  # float64, bit for bit
+    doc = json.loads((tmp_path / "controllers" / "config.json").read_text())
+    assert doc["kind"] == "controllers" and doc["config"] == {"count": 2, "T": 4, "du": 2, "dx": 3}
+    doc["config"]["count"] = 3
+    (tmp_path / "controllers" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="do not hold the controllers"):
+        load_controllers(tmp_path / "controllers")
+    old = tmp_path / "old"  # a stage folder from before: controllers.safetensors
+    old.mkdir()
+    save_file(
+        {f"c{i}.{n}": getattr(c, n) for i, c in enumerate(ctrls) for n in ("K", "k", "cov")},
+        str(old / "controllers.safetensors"),
+    )
+    back = load_controllers(old / "controllers")
+    assert len(back) == 2 and np.array_equal(back[1].K, ctrls[1].K) and (old / "controllers" / "config.json").is_file()

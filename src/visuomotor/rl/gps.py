@@ -40,14 +40,22 @@ from visuomotor.rl.config import PolicyConfig
 from visuomotor.rl.controller import LinearGaussianController
 from visuomotor.rl.dynamics import GMM, niw_regression
 from visuomotor.rl.learner import update_condition
-from visuomotor.training.checkpoint import atomic_write_json
+from visuomotor.training.checkpoint import (
+    CheckpointError,
+    build_and_load,
+    load_state_into,
+    read_checkpoint_config,
+    save_checkpoint,
+    typed_config,
+)
 
 if TYPE_CHECKING:  # run.py imports this module for PolicyConfig
     from visuomotor.rl.run import RLConfig
     from visuomotor.rl.state import StateBuilder
     from visuomotor.rl.tasks import GymTask
 
-POLICY_FORMAT = 1
+#: The ``policy.json`` format of GPS folders written before the checkpoint folders (converted on read).
+LEGACY_POLICY_FORMAT = 1
 
 
 class NeuralPolicy(nn.Module):
@@ -201,38 +209,46 @@ def train_policy(
         return float(torch.einsum("bu,buv,bv->b", d, p, d).mean())
 
 
-def save_policy(path: str | Path, policy: NeuralPolicy) -> None:
-    """``path/policy.safetensors`` (weights, normalisation, covariance) and ``path/policy.json`` (its
-    shape and config): no pickle; both written atomically."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    tmp = path / "policy.safetensors.tmp"
-    save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, str(tmp))
-    tmp.replace(path / "policy.safetensors")
-    meta = {"format": POLICY_FORMAT, "dx": policy.dx, "du": policy.du, "T": policy.T, "config": asdict(policy.config)}
-    atomic_write_json(path / "policy.json", meta)
+def save_policy(folder: str | Path, policy: NeuralPolicy) -> None:
+    """A checkpoint folder (``config.json`` + ``model.safetensors``: weights, normalisation, covariance)."""
+    shape = {"dx": policy.dx, "du": policy.du, "T": policy.T, "policy": asdict(policy.config)}
+    save_checkpoint(folder, "gps_policy", "neural_policy", shape, policy.state_dict())
 
 
-def load_policy(path: str | Path) -> NeuralPolicy:
-    """The policy :func:`save_policy` wrote; a missing file or another format raises ``ValueError``."""
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    meta_path, weights = path / "policy.json", path / "policy.safetensors"
-    if not meta_path.is_file() or not weights.is_file():
-        raise ValueError(f"{path} holds no policy (policy.json and policy.safetensors)")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{meta_path}: policy format {meta.get('format')!r}, this version reads {POLICY_FORMAT}")
-    policy = NeuralPolicy(meta["dx"], meta["du"], meta["T"], PolicyConfig(**meta["config"]))
+def load_policy(folder: str | Path) -> NeuralPolicy:
+    """The policy :func:`save_policy` wrote (its shapes checked against the weights before allocating).
+    A GPS folder from before the checkpoint folders (``policy.json`` + ``policy.safetensors`` in the
+    folder above) is converted on first read."""
+    folder = Path(folder)
+    if not folder.is_dir() and (folder.parent / "policy.json").is_file():
+        _convert_legacy_policy(folder.parent, folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder} holds no policy (config.json and model.safetensors)")
+    doc = read_checkpoint_config(folder, "gps_policy")
+    shape = doc["config"]
+    where = str(folder / "config.json")
     try:
-        policy.load_state_dict(load_file(str(weights)))
-    except RuntimeError as err:  # missing or misshapen tensors: not the network policy.json describes
-        raise ValueError(f"{weights} does not match {meta_path}: {err}") from err
+        dx, du, horizon = int(shape["dx"]), int(shape["du"]), int(shape["T"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: missing or malformed dx, du, T ({exc})") from exc
+    cfg = typed_config(PolicyConfig, shape.get("policy", {}), where)
+    policy = build_and_load(lambda: NeuralPolicy(dx, du, horizon, cfg), folder / "model.safetensors")
     policy.set_covariance(policy.cov.numpy().copy())
     return policy
+
+
+def _convert_legacy_policy(old: Path, folder: Path) -> None:
+    """``old/policy.json`` + ``old/policy.safetensors`` (format 1) -> the checkpoint folder ``folder``."""
+    from safetensors.torch import load_file
+
+    meta = json.loads((old / "policy.json").read_text())
+    if meta.get("format") != LEGACY_POLICY_FORMAT:
+        raise CheckpointError(
+            f"{old / 'policy.json'}: policy format {meta.get('format')!r}; this version converts {LEGACY_POLICY_FORMAT}"
+        )
+    policy = NeuralPolicy(meta["dx"], meta["du"], meta["T"], PolicyConfig(**meta["config"]))
+    load_state_into(policy, load_file(str(old / "policy.safetensors")), str(old / "policy.safetensors"))
+    save_policy(folder, policy)
 
 
 def train_gps_stage(
@@ -252,9 +268,9 @@ def train_gps_stage(
     the dynamics priors and joins the first S-step's states (its targets: the start controllers' means
     there); neither counts as a trial.
 
-    Writes ``policy.safetensors`` / ``policy.json`` (the kept policy: of those sampled, the one whose
+    Writes ``policy/`` (a checkpoint folder; the kept policy: of those sampled, the one whose
     rollouts had the lowest mean cost over all conditions when ``keep="best"``, else the last),
-    ``controllers.safetensors`` (the last C-step's controllers), ``config.json``, ``results.json``."""
+    ``controllers/`` (the last C-step's controllers), ``config.json``, ``results.json``."""
     from visuomotor.rl.run import (
         evaluate,
         evaluate_unseen,
@@ -324,8 +340,8 @@ def train_gps_stage(
         policy.load_state_dict(kept[1])
     test = evaluate(config, task, builder, [policy] * len(conds))
     unseen = evaluate_unseen(config, task, builder, [policy] * len(conds))
-    save_policy(out, policy)
-    save_controllers(out / "controllers.safetensors", [st.controller for st in states])
+    save_policy(out / "policy", policy)
+    save_controllers(out / "controllers", [st.controller for st in states])
     doc = stage_document(
         config,
         builder,

@@ -52,10 +52,15 @@ def stage2_columns(task: GymTask) -> dict[str, slice]:
 
 def _stage(config: RLConfig, task: GymTask, builder: StateBuilder, name: str, **kw: Any) -> tuple[dict, list]:
     out = Path(config.out) / name
-    if (out / "results.json").is_file() and (out / "controllers.safetensors").is_file():
-        return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers.safetensors")
+    if (out / "results.json").is_file() and has_controllers(out):
+        return json.loads((out / "results.json").read_text()), load_controllers(out / "controllers")
     doc = train_stage(replace(config, out=str(out), state=builder.kind), task, builder, **kw)
-    return doc, load_controllers(out / "controllers.safetensors")
+    return doc, load_controllers(out / "controllers")
+
+
+def has_controllers(out: Path) -> bool:
+    """Whether stage folder ``out`` holds its controllers (as a checkpoint folder, or the earlier file)."""
+    return (out / "controllers" / "config.json").is_file() or (out / "controllers.safetensors").is_file()
 
 
 def gps_stage(
@@ -76,7 +81,8 @@ def gps_stage(
     ``config.gps_step`` says whether the stage starts from a KL step multiplier of 1 or the previous
     stage's last."""
     out = Path(config.out) / "gps"
-    if not ((out / "results.json").is_file() and (out / "policy.safetensors").is_file()):
+    has_policy = (out / "policy" / "config.json").is_file() or (out / "policy.json").is_file()
+    if not ((out / "results.json").is_file() and has_policy):
         stage = replace(config, out=str(out), state=builder.kind, iterations=config.gps_iterations)
         mults = [h[-1]["step_mult"] for h in before["history"]] if config.gps_step == "inherit" else None
         samples = Path(before_dir) / "samples.safetensors"
@@ -88,7 +94,7 @@ def gps_stage(
     keys = (*JSON_KEYS, "unseen")
     stages = before["stages"] if "stages" in before else {"controllers": {k: before[k] for k in keys if k in before}}
     doc["stages"] = {**stages, "gps": {k: gps_doc[k] for k in keys}}
-    policy = load_policy(out)
+    policy = load_policy(out / "policy")
     return doc, [policy] * len(gps_doc["per_condition_cm"])
 
 
@@ -278,7 +284,7 @@ def _run_rl(
                 atomic_write_json(out / "results.json", doc)
             else:
                 doc = train_stage(config, task, builder, progress=progress)
-                controllers = load_controllers(out / "controllers.safetensors")
+                controllers = load_controllers(out / "controllers")
         else:
             oracle_builder = StateBuilder(task, "oracle")
             stage1 = replace(config, iterations=oracle_iterations or config.iterations)

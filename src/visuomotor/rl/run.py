@@ -1,7 +1,7 @@
 """``visuomotor rl``: the learner on a Gymnasium task with an oracle, vision or blind state (METHODS B2).
 
 Each stage trains one linear-Gaussian controller per initial condition and writes a folder with its
-``config.json``, ``controllers.safetensors`` (no pickle), ``results.json`` and plots. Every rollout
+``config.json``, ``controllers/`` (a checkpoint folder), ``results.json`` and plots. Every rollout
 (training and test) perturbs the object (Reacher: the target) uniformly within ``perturbation`` metres
 of its condition, so a controller must react to what its state shows.
 """
@@ -25,7 +25,13 @@ from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost
 from visuomotor.rl.learner import ConditionState, new_condition_state, update_condition
 from visuomotor.rl.state import StateBuilder
 from visuomotor.rl.tasks import GymTask, Rollout
-from visuomotor.training.checkpoint import atomic_write_json
+from visuomotor.training.checkpoint import (
+    CheckpointError,
+    atomic_write_json,
+    load_tensors,
+    read_checkpoint_config,
+    save_checkpoint,
+)
 
 
 def config_for_env(env: str, **overrides: Any) -> RLConfig:
@@ -240,15 +246,16 @@ def initial_controller(
     return LinearGaussianController(K, k, cov)
 
 
-def save_controllers(path: Path, controllers: list[LinearGaussianController]) -> None:
-    from safetensors.numpy import save_file
+def save_controllers(folder: str | Path, controllers: Sequence[LinearGaussianController]) -> None:
+    """A checkpoint folder (``config.json`` + ``model.safetensors``, :func:`save_checkpoint`) holding each
+    condition's ``K``, ``k`` and ``cov`` in float64, bit for bit."""
+    import torch
 
     tensors = {}
     for i, c in enumerate(controllers):
-        tensors.update({f"c{i}.K": c.K, f"c{i}.k": c.k, f"c{i}.cov": c.cov})
-    tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp))
-    tmp.replace(path)
+        tensors.update({f"c{i}.{n}": torch.from_numpy(np.ascontiguousarray(getattr(c, n))) for n in ("K", "k", "cov")})
+    shape = {"count": len(controllers), "T": controllers[0].T, "du": controllers[0].du, "dx": controllers[0].K.shape[2]}
+    save_checkpoint(folder, "controllers", "linear_gaussian", shape, tensors)
 
 
 def save_samples(path: Path, states: list[ConditionState]) -> None:
@@ -275,12 +282,30 @@ def load_samples(path: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(t[f"c{i}.X"], t[f"c{i}.U"]) for i in range(n)]
 
 
-def load_controllers(path: str | Path) -> list[LinearGaussianController]:
-    from safetensors.numpy import load_file
+def load_controllers(folder: str | Path) -> list[LinearGaussianController]:
+    """The controllers :func:`save_controllers` wrote. A run folder from before the checkpoint folders
+    (``controllers.safetensors`` beside where the folder goes) is converted on first read."""
+    folder = Path(folder)
+    legacy = folder.with_suffix(".safetensors")
+    if not folder.is_dir() and legacy.is_file():
+        from safetensors.numpy import load_file
 
-    t = load_file(str(path))
-    n = len({k.split(".")[0] for k in t})
-    return [LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"]) for i in range(n)]
+        t = load_file(str(legacy))
+        n = len({k.split(".")[0] for k in t})
+        save_controllers(
+            folder, [LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"]) for i in range(n)]
+        )
+    doc = read_checkpoint_config(folder, "controllers")
+    t = {k: v.numpy() for k, v in load_tensors(folder / "model.safetensors").items()}
+    try:
+        return [
+            LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"])
+            for i in range(int(doc["config"]["count"]))
+        ]
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(
+            f"{folder}: the weights do not hold the controllers config.json describes ({exc})"
+        ) from exc
 
 
 def train_stage(
@@ -335,7 +360,7 @@ def train_stage(
     final = [ctrl for _, ctrl in kept]
     test = evaluate(config, task, builder, final)
     unseen = evaluate_unseen(config, task, builder, final)
-    save_controllers(out / "controllers.safetensors", final)
+    save_controllers(out / "controllers", final)
     save_samples(out / "samples.safetensors", states)
     doc = stage_document(
         config,
