@@ -152,3 +152,27 @@ def test_run_keeps_every_finished_episode_when_interrupted_or_when_its_video_fai
     assert "No space left on device" in capsys.readouterr().err
     doc = json.loads(out.read_text())
     assert doc["complete"] is True and doc["episodes"] == 2 and len(doc["per_episode"]) == 2
+
+
+def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_env():
+    """``visuomotor --help`` imports neither torch, numpy, MuJoCo nor Gymnasium (it answers at once); the
+    environment is registered as soon as Gymnasium is imported, in either order."""
+    import subprocess
+    import sys
+
+    heavy = ("torch", "numpy", "mujoco", "gymnasium")
+    code = (
+        "import sys\nfrom visuomotor.cli import build_parser\n"
+        "for sub in ('', 'run', 'train-policy', 'rl', 'demo'):\n"
+        "    try:\n        build_parser().parse_args([sub, '--help'] if sub else ['--help'])\n"
+        "    except SystemExit:\n        pass\n"
+        f"print([m for m in {heavy!r} if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+    for order in ("import visuomotor, gymnasium as gym", "import gymnasium as gym, visuomotor"):
+        code = f"{order}\nprint(visuomotor.ENV_ID in gym.registry)"
+        assert (
+            subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+            == "True"
+        )

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS
+from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, TASKS
 
 
 def _write_json(path: str, doc: Any) -> None:

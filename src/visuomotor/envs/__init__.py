@@ -1,17 +1,46 @@
-"""Simulated robots and tasks; ``import visuomotor`` registers them with Gymnasium."""
+"""Simulated robots and tasks; ``import visuomotor`` registers them with Gymnasium.
 
-from visuomotor.envs.compound_push import CONDITIONS, DISTRACTOR_PARTS, CompoundPushEnv, condition_positions
-from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
-from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph, Unit
+The names below are imported from their modules on first use (PEP 562), so importing the package (and
+``visuomotor --help``) loads neither numpy, MuJoCo nor Gymnasium.
+"""
 
-ENV_ID = "visuomotor/CompoundPush-v0"
-#: Task names of the command line and the Gymnasium ids they stand for.
-TASKS: dict[str, str] = {"compound-push": ENV_ID}
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, TASKS
+
+if TYPE_CHECKING:
+    from visuomotor.envs.compound_push import CompoundPushEnv, condition_positions
+    from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
+    from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph, Unit
+
+_LAZY = {
+    "CompoundPushEnv": "compound_push",
+    "condition_positions": "compound_push",
+    "DEFAULT_ARM": "geometry",
+    "DEFAULT_TASK": "geometry",
+    "JOINT_NAMES": "geometry",
+    "ArmGeometry": "geometry",
+    "TaskGeometry": "geometry",
+    "COMPOUND_PUSH_GRAPH": "task_graph",
+    "TaskGraph": "task_graph",
+    "Unit": "task_graph",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"visuomotor.envs.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'visuomotor.envs' has no attribute {name!r}")
 
 
 def register_envs() -> None:
     """Register ``visuomotor/CompoundPush-v0`` (idempotent)."""
     import gymnasium as gym
+
+    from visuomotor.envs.geometry import DEFAULT_TASK
 
     if ENV_ID not in gym.registry:
         gym.register(
@@ -21,7 +50,7 @@ def register_envs() -> None:
         )
 
 
-def make_task_env(task: str = "compound-push", image_size: int = 64):
+def make_task_env(task: str = "compound-push", image_size: int = 64) -> Any:
     """Make the Gymnasium environment of a task (with its time limit) by its command-line name."""
     import gymnasium as gym
 

@@ -17,15 +17,12 @@ from gymnasium import spaces
 
 from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
 from visuomotor.envs.kinematics import inverse_kinematics
+from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS
 from visuomotor.envs.rendering import make_renderer
 from visuomotor.envs.scene import BLOCK_RGBA, TABLE_RGBA, build_scene_xml
 from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH, TaskGraph
 from visuomotor.robot import UnsafeCommandError, clamp_command
 
-CONDITIONS: tuple[str, ...] = ("trained", "heldout", "distractor", "disturbed")
-#: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra
-#: object, the table colour, or both — to tell which of the two a policy is sensitive to.
-DISTRACTOR_PARTS: tuple[str, ...] = ("both", "object", "table")
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere")
 

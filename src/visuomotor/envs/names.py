@@ -1,0 +1,13 @@
+"""The names the command line offers (conditions, distractor parts, tasks), importable without numpy,
+MuJoCo or Gymnasium, so ``visuomotor --help`` answers at once."""
+
+from __future__ import annotations
+
+ENV_ID = "visuomotor/CompoundPush-v0"
+#: Task names of the command line and the Gymnasium ids they stand for.
+TASKS: dict[str, str] = {"compound-push": ENV_ID}
+#: Evaluation conditions of ``compound-push`` (DESIGN.md).
+CONDITIONS: tuple[str, ...] = ("trained", "heldout", "distractor", "disturbed")
+#: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra
+#: object, the table colour, or both — to tell which of the two a policy is sensitive to.
+DISTRACTOR_PARTS: tuple[str, ...] = ("both", "object", "table")
