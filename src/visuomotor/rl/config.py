@@ -155,3 +155,52 @@ class RLConfig:
         if isinstance(self.policy, dict):
             self.policy = PolicyConfig(**self.policy)
         LearnerConfig(**asdict(self.learner))
+
+
+def config_for_env(env: str, **overrides: Any) -> RLConfig:
+    """An :class:`RLConfig` with the environment's preset (``configs/rl/<env>.json``), then ``overrides``
+    (``None`` values skipped)."""
+    from visuomotor.configs import load_preset, preset_names
+
+    preset = load_preset("rl", env) if env in preset_names("rl") else {}
+    kw = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
+    return RLConfig(env=env, **kw)
+
+
+#: The nested settings of :class:`RLConfig` that ``--set GROUP.FIELD=VALUE`` reaches.
+GROUPS = ("learner", "costs", "policy")
+
+
+def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
+    """``config`` with ``FIELD=VALUE`` settings applied (``rl --set``): a field of :class:`RLConfig`
+    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``), of its
+    :class:`CostWeights` (``costs.tip_object``) or of its GPS :class:`PolicyConfig` (``policy.hidden``);
+    each value is converted to the field's type and the result is validated as a new config would be."""
+    top = asdict(config)
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set takes FIELD=VALUE, got {pair!r}")
+        group, _, name = key.rpartition(".")
+        if group not in ("", *GROUPS):
+            raise ValueError(
+                f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD, costs.FIELD or policy.FIELD"
+            )
+        target = top if not group else top[group]
+        if name not in target or (not group and name in GROUPS):
+            known = sorted(k for k in target if k not in GROUPS)
+            raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
+        current = target[name]
+        try:
+            target[name] = _parse_bool(raw) if isinstance(current, bool) else type(current)(raw)
+        except ValueError as err:
+            raise ValueError(f"--set {key}: {raw!r} is not of type {type(current).__name__}") from err
+    return RLConfig(**top)
+
+
+def _parse_bool(raw: str) -> bool:
+    """``true/false``, ``yes/no``, ``on/off``, ``1/0`` (any case); anything else is an error, never False."""
+    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
+    if raw.lower() not in value:
+        raise ValueError(f"{raw!r} is not a boolean")
+    return value[raw.lower()]

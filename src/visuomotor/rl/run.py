@@ -1,6 +1,9 @@
 """``visuomotor rl``: the learner on a Gymnasium task with an oracle, vision or blind state (METHODS B2).
 
-Each stage trains one linear-Gaussian controller per initial condition and writes a folder with its
+The stage loop and its evaluation; the settings are in :mod:`~visuomotor.rl.config`, the rollouts in
+:mod:`~visuomotor.rl.rollout`, the costs in :mod:`~visuomotor.rl.task_cost`, the files in
+:mod:`~visuomotor.rl.checkpoints`. Each stage trains one linear-Gaussian controller per initial
+condition and writes a folder with its
 ``config.json``, ``controllers/`` (a checkpoint folder), ``results.json`` and plots. Every rollout
 (training and test) perturbs the object (Reacher: the target) uniformly within ``perturbation`` metres
 of its condition, so a controller must react to what its state shows.
@@ -19,188 +22,16 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from visuomotor.rl.config import CostWeights, RLConfig
+from visuomotor.rl.checkpoints import load_controllers, load_samples, save_controllers, save_samples
+from visuomotor.rl.config import GROUPS, CostWeights, RLConfig, apply_overrides, config_for_env
 from visuomotor.rl.controller import Actor, LinearGaussianController
-from visuomotor.rl.costs import ActionCost, DistanceCost, SumCost
+from visuomotor.rl.costs import SumCost
 from visuomotor.rl.learner import ConditionState, new_condition_state, update_condition
+from visuomotor.rl.rollout import PUSH_HEIGHT, disc_offset, push_tip_target, rollout
 from visuomotor.rl.state import StateBuilder
-from visuomotor.rl.tasks import GymTask, Rollout
-from visuomotor.training.checkpoint import (
-    CheckpointError,
-    atomic_write_json,
-    load_tensors,
-    read_checkpoint_config,
-    save_checkpoint,
-)
-
-
-def config_for_env(env: str, **overrides: Any) -> RLConfig:
-    """An :class:`RLConfig` with the environment's preset (``configs/rl/<env>.json``), then ``overrides``
-    (``None`` values skipped)."""
-    from visuomotor.configs import load_preset, preset_names
-
-    preset = load_preset("rl", env) if env in preset_names("rl") else {}
-    kw = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
-    return RLConfig(env=env, **kw)
-
-
-#: The nested settings of :class:`RLConfig` that ``--set GROUP.FIELD=VALUE`` reaches.
-GROUPS = ("learner", "costs", "policy")
-
-
-def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
-    """``config`` with ``FIELD=VALUE`` settings applied (``rl --set``): a field of :class:`RLConfig`
-    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``), of its
-    :class:`CostWeights` (``costs.tip_object``) or of its GPS :class:`PolicyConfig` (``policy.hidden``);
-    each value is converted to the field's type and the result is validated as a new config would be."""
-    top = asdict(config)
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--set takes FIELD=VALUE, got {pair!r}")
-        group, _, name = key.rpartition(".")
-        if group not in ("", *GROUPS):
-            raise ValueError(
-                f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD, costs.FIELD or policy.FIELD"
-            )
-        target = top if not group else top[group]
-        if name not in target or (not group and name in GROUPS):
-            known = sorted(k for k in target if k not in GROUPS)
-            raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
-        current = target[name]
-        try:
-            target[name] = _parse_bool(raw) if isinstance(current, bool) else type(current)(raw)
-        except ValueError as err:
-            raise ValueError(f"--set {key}: {raw!r} is not of type {type(current).__name__}") from err
-    return RLConfig(**top)
-
-
-def _parse_bool(raw: str) -> bool:
-    """``true/false``, ``yes/no``, ``on/off``, ``1/0`` (any case); anything else is an error, never False."""
-    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
-    if raw.lower() not in value:
-        raise ValueError(f"{raw!r} is not a boolean")
-    return value[raw.lower()]
-
-
-def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
-    """A point uniform in the disc of ``radius`` around 0."""
-    r = radius * np.sqrt(rng.uniform())
-    a = rng.uniform(0, 2 * np.pi)
-    return np.array([r * np.cos(a), r * np.sin(a)])
-
-
-#: Tip height for pushing (m): Pusher's table is the plane z = -0.325 and its object a cylinder (radius
-#: and half-height 5 cm) standing on it, centred at z = -0.275. The palm, held level
-#: (:meth:`GymTask.joint_target` with ``forward``), pushes the object's side 1.5 cm above its centre, the
-#: fingers on either side of it. (At -0.215, above the object's top, the palm stood upright with its
-#: lower end on the table and caught the object with one finger, which slid off: docs/rl.md.)
-PUSH_HEIGHT = -0.26
-
-
-def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: float = 0.0) -> np.ndarray:
-    """Where the tip stands to push an object at ``conditions[condition] + offset`` towards the goal:
-    ``0.08 - depth`` m behind it along the push direction (from the nominal object to the goal), at the
-    object's height."""
-    nominal = np.asarray(task.spec.conditions[condition], dtype=np.float64)
-    goal = task.goal_xy(condition, np.zeros(2))
-    direction = (goal - nominal) / max(float(np.linalg.norm(goal - nominal)), 1e-9)
-    xy = nominal + offset - (0.08 - depth) * direction
-    return np.array([xy[0], xy[1], PUSH_HEIGHT])
-
-
-def rollout(
-    task: GymTask,
-    builder: StateBuilder,
-    controller: Actor,
-    condition: int,
-    rng: np.random.Generator,
-    perturbation: float,
-    noise: bool = True,
-    images: bool = False,
-    shift: np.ndarray | None = None,
-) -> Rollout:
-    """Run one rollout of ``controller``; the object (target) perturbed within ``perturbation`` around
-    ``conditions[condition] + shift`` (``shift`` places it at a position no condition has)."""
-    offset = disc_offset(rng, perturbation)
-    if shift is not None:
-        offset = offset + np.asarray(shift, dtype=np.float64)
-    task.reset(condition, offset, seed=int(rng.integers(2**31)))
-    builder.reset()
-    T = controller.T
-    X = np.zeros((T, builder.dim))
-    U = np.zeros((T, controller.du))
-    obj = np.zeros((T, 2))
-    tip = np.zeros((T, task.spec.tip_dims))
-    frames = []
-    for t in range(T):
-        X[t] = builder()
-        obj[t] = task.object_xy() if task.spec.goal_xy is not None else task.tip()[:2]
-        tip[t] = task.tip()
-        if images:
-            frames.append(
-                builder.last_image if builder.last_image is not None and builder.kind == "vision" else task.render()
-            )
-        eps = rng.standard_normal(controller.du) if noise else None
-        U[t] = task.step(controller.act(t, X[t], eps))
-    return Rollout(
-        X, U, obj, tip, task.goal_xy(condition, offset), condition, offset, np.stack(frames) if images else None
-    )
-
-
-def make_cost(
-    task: GymTask,
-    builder: StateBuilder,
-    condition: int,
-    weights: CostWeights,
-    T: int,
-    feature_target: np.ndarray | None,
-) -> SumCost:
-    """The cost of one condition and state kind (sec. V of the paper; METHODS B2):
-
-    - oracle: tip to object + object to goal (Reacher: tip to target) + torque;
-    - vision: feature points to their goal-image values + tip to the push-end position + torque;
-    - blind: tip to the push-end position + torque.
-    """
-    w = weights
-    du = task.du
-    terms: list[Any] = [ActionCost(weight=w.torque, per_dim=np.ones(du))]
-    tip_xy = builder.select("tip")[:2]
-    dist: dict[str, Any] = {"l2": w.l2, "l1": w.l1, "alpha": w.alpha, "final_weight": w.final_weight}
-    pusher = task.spec.goal_xy is not None
-    if builder.kind == "oracle":
-        obj = builder.select("object")
-        if pusher:
-            terms.append(DistanceCost(tip_xy - obj, np.zeros(2), weight=w.tip_object, name="tip_object", **dist))
-            goal = np.asarray(task.spec.goal_xy)
-            terms.append(DistanceCost(obj, goal, weight=w.object_goal, name="object_goal", **dist))
-        else:
-            terms.append(DistanceCost(tip_xy - obj, np.zeros(2), weight=w.object_goal, name="tip_target", **dist))
-        return SumCost(terms)
-    # Vision and blind: the tip's target is where a push towards the goal ends (Reacher: the nominal target).
-    if pusher:
-        end = push_tip_target(
-            task, condition, np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
-        )
-        target = end[:2]
-    else:
-        target = np.asarray(task.spec.conditions[condition])
-    ramp = w.target_ramp
-    terms.append(DistanceCost(tip_xy, target, weight=w.tip_target, name="tip_target", ramp=ramp, **dist))
-    if builder.kind == "vision":
-        if feature_target is None:
-            raise ValueError("the vision cost needs feature-point targets (from an image of the goal)")
-        terms.append(
-            DistanceCost(
-                builder.select("features"),
-                feature_target,
-                weight=w.features,
-                name="features",
-                ramp=ramp,
-                **dist,
-            )
-        )
-    return SumCost(terms)
+from visuomotor.rl.task_cost import make_cost
+from visuomotor.rl.tasks import GymTask
+from visuomotor.training.checkpoint import atomic_write_json
 
 
 def initial_controller(
@@ -244,68 +75,6 @@ def initial_controller(
     k = config.kp * q_target
     cov = np.repeat(config.init_variance * np.eye(task.du)[None], T, axis=0)
     return LinearGaussianController(K, k, cov)
-
-
-def save_controllers(folder: str | Path, controllers: Sequence[LinearGaussianController]) -> None:
-    """A checkpoint folder (``config.json`` + ``model.safetensors``, :func:`save_checkpoint`) holding each
-    condition's ``K``, ``k`` and ``cov`` in float64, bit for bit."""
-    import torch
-
-    tensors = {}
-    for i, c in enumerate(controllers):
-        tensors.update({f"c{i}.{n}": torch.from_numpy(np.ascontiguousarray(getattr(c, n))) for n in ("K", "k", "cov")})
-    shape = {"count": len(controllers), "T": controllers[0].T, "du": controllers[0].du, "dx": controllers[0].K.shape[2]}
-    save_checkpoint(folder, "controllers", "linear_gaussian", shape, tensors)
-
-
-def save_samples(path: Path, states: list[ConditionState]) -> None:
-    """The trajectories each condition's dynamics prior holds at the end of a stage (its last
-    ``learner.prior_max_samples`` rollouts, ``X [N, T, dx]``, ``U [N, T, du]``), for a later stage to
-    start from (:func:`load_samples`; GPS's first S-step and prior)."""
-    from safetensors.numpy import save_file
-
-    tensors = {}
-    for i, st in enumerate(states):
-        if st.prior.X is not None and st.prior.U is not None:
-            tensors.update({f"c{i}.X": np.ascontiguousarray(st.prior.X), f"c{i}.U": np.ascontiguousarray(st.prior.U)})
-    tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp))
-    tmp.replace(path)
-
-
-def load_samples(path: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per condition ``(X, U)`` as :func:`save_samples` wrote them."""
-    from safetensors.numpy import load_file
-
-    t = load_file(str(path))
-    n = len({k.split(".")[0] for k in t})
-    return [(t[f"c{i}.X"], t[f"c{i}.U"]) for i in range(n)]
-
-
-def load_controllers(folder: str | Path) -> list[LinearGaussianController]:
-    """The controllers :func:`save_controllers` wrote. A run folder from before the checkpoint folders
-    (``controllers.safetensors`` beside where the folder goes) is converted on first read."""
-    folder = Path(folder)
-    legacy = folder.with_suffix(".safetensors")
-    if not folder.is_dir() and legacy.is_file():
-        from safetensors.numpy import load_file
-
-        t = load_file(str(legacy))
-        n = len({k.split(".")[0] for k in t})
-        save_controllers(
-            folder, [LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"]) for i in range(n)]
-        )
-    doc = read_checkpoint_config(folder, "controllers")
-    t = {k: v.numpy() for k, v in load_tensors(folder / "model.safetensors").items()}
-    try:
-        return [
-            LinearGaussianController(t[f"c{i}.K"], t[f"c{i}.k"], t[f"c{i}.cov"])
-            for i in range(int(doc["config"]["count"]))
-        ]
-    except (KeyError, ValueError, TypeError) as exc:
-        raise CheckpointError(
-            f"{folder}: the weights do not hold the controllers config.json describes ({exc})"
-        ) from exc
 
 
 def train_stage(
@@ -519,14 +288,24 @@ def _plots(out: Path, doc: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+# Moved to their own modules (config, rollout, task_cost, checkpoints); still importable from here.
 __all__ = [
+    "GROUPS",
+    "PUSH_HEIGHT",
     "CostWeights",
     "RLConfig",
     "apply_overrides",
+    "config_for_env",
+    "disc_offset",
     "evaluate",
     "evaluate_unseen",
     "json",
     "load_controllers",
+    "load_samples",
+    "make_cost",
+    "push_tip_target",
     "rollout",
+    "save_controllers",
+    "save_samples",
     "train_stage",
 ]
