@@ -53,7 +53,8 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     )
     assert rc == 0
     doc = json.loads(run_json.read_text())
-    assert set(doc) == {"condition", "episodes", "success_rate", "success_ci95", "per_episode"}
+    assert set(doc) == {"condition", "episodes", "success_rate", "success_ci95", "per_episode", "complete"}
+    assert doc["complete"] is True
     assert doc["condition"] == "heldout" and doc["episodes"] == 3 and doc["success_rate"] == 1.0
     assert [e["seed"] for e in doc["per_episode"]] == [4, 5, 6]
     from visuomotor.envs import condition_positions

@@ -169,7 +169,7 @@ ATTRS = {
 }
 JUNK = st.one_of(
     st.integers(-(2**40), 2**40),
-    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False),
     st.text(st.characters(exclude_characters="\x00", exclude_categories=["Cs"]), max_size=20),  # what HDF5 can store
     st.just("{}"),
     st.just("[1, 2"),
@@ -199,7 +199,7 @@ CONFIG_VALUES = st.one_of(
     st.none(),
     st.booleans(),
     st.integers(-(10**6), 10**6),
-    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False),
     st.text(max_size=8),
     st.lists(st.integers(0, 4), max_size=3),
     st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
@@ -256,20 +256,24 @@ def test_a_random_policy_configuration_is_a_checkpoint_error_or_a_valid_config(c
 
 
 # ------------------------------------------------------------------------------------------------ clamp
-FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
+# No subnormals: a PyTorch run in the same process may have set flush-to-zero (the encoders do).
+FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64, allow_subnormal=False)
 
 
 @given(
     n=st.integers(1, 7),
     data=st.data(),
-    max_step=st.floats(1e-4, 1.0),
+    max_step=st.floats(1e-4, 1.0, allow_subnormal=False),
 )
 def test_the_clamp_sends_only_finite_bounded_commands(n: int, data: st.DataObject, max_step: float) -> None:
     lower = np.full(n, -2.0)
     upper = np.full(n, 2.0)
     targets = np.array(data.draw(st.lists(FLOATS, min_size=n, max_size=n), label="targets"))
     current = np.array(
-        data.draw(st.lists(st.one_of(st.floats(-3, 3), FLOATS), min_size=n, max_size=n), label="current")
+        data.draw(
+            st.lists(st.one_of(st.floats(-3, 3, allow_subnormal=False), FLOATS), min_size=n, max_size=n),
+            label="current",
+        )
     )
     try:
         safe, _ = clamp_command(targets, current, lower, upper, max_step)

@@ -304,7 +304,7 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     assert "states" in ep and "control_latency_ms" in run and ep["steps"] >= 1
     # A folder written before an option was removed stores it at its off value and still loads; one
     # trained with it on is refused by name.
-    from visuomotor.training.checkpoint import CheckpointError, load_tensors, save_tensors
+    from visuomotor.training.checkpoint import CheckpointError, file_sha256, load_tensors, save_tensors
 
     old = json.loads((tmp_path / "resumed" / "config.json").read_text())
     for value, loads in ((0.0, True), (2.0, False)):
@@ -335,6 +335,9 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
     shutil.copytree(folder, broken)
     tensors = load_tensors(broken / "model.safetensors")
     save_tensors(broken / "model.safetensors", {k: torch.full_like(v, float("nan")) for k, v in tensors.items()})
+    doc = json.loads((broken / "config.json").read_text())  # as saved so (else its hash refuses the weights)
+    doc["weights_sha256"] = file_sha256(broken / "model.safetensors")
+    (broken / "config.json").write_text(json.dumps(doc))
     stopped_json = tmp_path / "stopped.json"
     assert main(["run", "--policy", str(broken), "--episodes", "1", "--json", str(stopped_json), "--quiet"]) == 3
     assert "robot was stopped in 1 of 1" in capsys.readouterr().err

@@ -94,7 +94,7 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
     with pytest.raises(ValueError, match="unknown sections"):
         DemoConfig(preset=str(own))
     own.write_text(json.dumps({"policy": {"lamda": 0.1}}))
-    with pytest.raises(TypeError, match="lamda"):
+    with pytest.raises(ValueError, match=r"section 'policy': unknown fields \['lamda'\]"):
         DemoConfig(preset=str(own))
 
 
