@@ -146,6 +146,7 @@ def test_random_unit_labels_load_only_when_they_tile_and_follow_the_graph(good_f
         == (COMPOUND_PUSH_GRAPH.unit(u.name).from_state, COMPOUND_PUSH_GRAPH.unit(u.name).to_state)
         for u in units
     )
+    valid = valid and units[0].from_state == COMPOUND_PUSH_GRAPH.start_state
     valid = valid and units[0].t_start == 0 and units[-1].t_end == t
     valid = valid and all(a.t_end == b.t_start and a.to_state == b.from_state for a, b in itertools.pairwise(units))
     valid = valid and all(u.t_start < u.t_end for u in units)

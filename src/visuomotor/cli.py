@@ -67,6 +67,19 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_label(args: argparse.Namespace) -> int:
+    from visuomotor.data.label import label_dataset
+    from visuomotor.envs.task_graph import TaskGraph
+
+    graph = TaskGraph.from_file(args.task_graph) if args.task_graph else None
+    result = label_dataset(args.file, args.units, graph, preview=args.preview)
+    print(
+        f"labelled {result['demos']} demos of {result['file']}"
+        + (f"; previews in {args.preview}" if args.preview else "")
+    )
+    return 0
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
     from visuomotor.data.inspect import demo_video, format_summary, summarize
 
@@ -156,7 +169,7 @@ def policy_config(args: argparse.Namespace) -> Any:
     from visuomotor.policies.train import PolicyTrainConfig
 
     knobs: tuple[str, ...] = ("constraint", "chain", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture")
+    knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture", "task_graph")
     given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
     return PolicyTrainConfig(
         data=args.data,
@@ -288,6 +301,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--demo", type=int, default=0, help="which demo --video shows")
     i.set_defaults(func=cmd_inspect)
 
+    lb = sub.add_parser("label", help="add or replace the unit labels of an episode file (docs/data.md)")
+    lb.add_argument("file")
+    lb.add_argument("--units", required=True, help="labels: a .json or .csv file (demo, name, t_start, t_end)")
+    lb.add_argument("--task-graph", help="the task graph as a JSON file (default: the file's own)")
+    lb.add_argument("--preview", help="write one contact sheet per demo here, unit boundaries marked")
+    lb.set_defaults(func=cmd_label)
+
     r = sub.add_parser("run", help="closed-loop evaluation episodes")
     r.add_argument(
         "--policy",
@@ -387,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
     )
+    tp.add_argument("--task-graph", help="train with this task graph (a JSON file) instead of the data file's own")
     tp.add_argument("--resume", action="store_true")
     tp.add_argument("--overwrite", action="store_true", help="replace a finished checkpoint in --out")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -112,9 +112,15 @@ def check_values(arr: np.ndarray, where: str) -> None:
 
 
 def check_units(units: list[UnitSegment], t: int, where: str, graph: TaskGraph | None = None) -> None:
-    """Units tile ``[0, t)`` in order, chain state to state and, given ``graph``, follow it."""
+    """Units tile ``[0, t)`` in order, chain state to state and, given ``graph``, follow it (from its start
+    state, each unit one of its units)."""
     if not units:
         raise ValueError(f"{where}: an empty unit list; label the episode or store no units")
+    if graph is not None and units[0].from_state != graph.start_state:
+        raise ValueError(
+            f"{where}: unit 0 ({units[0].name!r}) starts in {units[0].from_state!r}, but an episode of task graph "
+            f"{graph.name!r} starts in {graph.start_state!r}"
+        )
     expected_start = 0
     for i, u in enumerate(units):
         if u.t_start != expected_start or not u.t_start < u.t_end <= t:

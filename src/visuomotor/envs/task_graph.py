@@ -55,6 +55,25 @@ class TaskGraph:
         for s in (self.start_state, self.final_state):
             if s not in self.states:
                 raise ValueError(f"task graph {self.name!r}: unknown start/final state {s!r}")
+        if not self.units:
+            raise ValueError(f"task graph {self.name!r}: no units")
+        reached, frontier = {self.start_state}, [self.start_state]
+        while frontier:
+            here = frontier.pop()
+            for u in self.units_from(here):
+                if u.to_state not in reached:
+                    reached.add(u.to_state)
+                    frontier.append(u.to_state)
+        unreachable = [s for s in self.states if s not in reached]
+        if unreachable:
+            raise ValueError(
+                f"task graph {self.name!r}: states {unreachable} cannot be reached from {self.start_state!r}"
+            )
+        dead_ends = [s for s in self.states if s != self.final_state and not self.units_from(s)]
+        if dead_ends:
+            raise ValueError(
+                f"task graph {self.name!r}: no unit leaves states {dead_ends} (only the final state may end)"
+            )
 
     @property
     def unit_names(self) -> tuple[str, ...]:
@@ -105,6 +124,21 @@ class TaskGraph:
     @classmethod
     def from_json(cls, text: str) -> TaskGraph:
         return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def from_file(cls, path: str) -> TaskGraph:
+        """A task graph from a JSON file (``{"name", "states", "units": [{"name", "from_state", "to_state"}],
+        "start_state", "final_state"}``); every fault is a ``ValueError`` naming the file."""
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+            if not isinstance(doc, dict):
+                raise ValueError("a task graph is a JSON object")
+            return cls.from_dict(doc)
+        except OSError as exc:
+            raise ValueError(f"--task-graph {path}: cannot read it ({exc.strerror or exc})") from exc
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"--task-graph {path}: {exc}") from exc
 
 
 #: States and units of ``compound-push`` (DESIGN.md; the towel-rolling task of Kase et al. 2019).

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from visuomotor.data.episodes import DatasetError, EpisodeDataset
+from visuomotor.data.episodes import DatasetError, EpisodeDataset, check_units
 from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.train import split_demos
@@ -65,6 +65,8 @@ class PolicyTrainConfig:
     keep: str = "last"
     #: Replace a finished policy already in ``out`` (otherwise refused, so nothing is lost by accident).
     overwrite: bool = False
+    #: A task graph JSON file to train with instead of the data file's own (its units are checked against it).
+    task_graph: str | None = None
     #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
     snapshot_every: int = 0
     seed: int = 0
@@ -239,18 +241,26 @@ def demo_features(encoder: ImageEncoder, images: np.ndarray, batch: int = 256) -
     return torch.cat([encoder.encode(chw[i : i + batch]) for i in range(0, len(chw), batch)])
 
 
-def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], TaskGraph]:
-    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels."""
+def load_demos(
+    path: str, encoder: ImageEncoder, graph: TaskGraph | None = None
+) -> tuple[list[dict[str, Any]], TaskGraph]:
+    """Per demo: features ``[T, Df]``, joints ``[T, J]`` and unit labels; with ``graph``, the units are
+    checked against it and it replaces the file's own."""
     demos = []
     with EpisodeDataset(path) as ds:
-        if ds.task_graph is None:
+        graph = graph or ds.task_graph
+        if graph is None:
             raise DatasetError(path, "has no task graph; train-policy needs unit-labelled demos of a compound task")
         if len(ds) == 0:
             raise DatasetError(path, "holds no demos; record some with `visuomotor collect`")
         for i in range(len(ds)):
             ep = ds.load(i)
             if not ep.units:
-                raise DatasetError(path, "has no unit labels", ds.keys[i])
+                raise DatasetError(path, "has no unit labels; add them with `visuomotor label`", ds.keys[i])
+            try:
+                check_units(ep.units, ep.num_samples, "units", graph)
+            except ValueError as exc:
+                raise DatasetError(path, f"{exc} (--task-graph)", ds.keys[i]) from exc
             demo = {
                 "features": demo_features(encoder, ep.images),
                 "joints": torch.from_numpy(ep.joints),
@@ -259,7 +269,7 @@ def load_demos(path: str, encoder: ImageEncoder) -> tuple[list[dict[str, Any]], 
                 "index": i,
             }
             demos.append(demo)
-        return demos, ds.task_graph
+        return demos, graph
 
 
 def drop_holds(demo: dict[str, Any]) -> dict[str, Any]:
@@ -408,7 +418,8 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
     out = Path(config.out)
     encoder = load_encoder(config.encoder)
     data_sha256 = file_sha256(config.data)  # the fingerprint of what is read next (resume checks it)
-    demos, graph = load_demos(config.data, encoder)
+    override = TaskGraph.from_file(config.task_graph) if config.task_graph else None
+    demos, graph = load_demos(config.data, encoder, override)
     train_ids, val_ids = split_demos(len(demos), config.val_share, config.seed)
     posture = start_posture(demos, graph.start_state) if config.rest_posture == "start" else None
     demos = [rest_at_end(drop_holds(d) if config.drop_holds else d, d, config.rest_steps, posture) for d in demos]
