@@ -32,6 +32,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from visuomotor.data.files import fsync_file
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 
 FORMAT_VERSION = 1
@@ -160,14 +161,6 @@ def _units_array(units: list[UnitSegment]) -> np.ndarray:
     return np.array(rows, dtype=UNIT_DTYPE)
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class EpisodeWriter:
     """Appends demos to an HDF5 file, each one whole or not at all.
 
@@ -260,13 +253,13 @@ class EpisodeWriter:
 
     def _publish(self) -> None:
         assert self._work is not None
-        _fsync(self._tmp)
+        fsync_file(self._tmp)
         os.replace(self._tmp, self._work)
 
     def close(self) -> None:
         """Finish the file: a working copy (``overwrite``) now replaces the old file."""
         if self._work is not None and self._work != self.path:
-            _fsync(self._work)
+            fsync_file(self._work)
             os.replace(self._work, self.path)
         self._work = None
         self._tmp.unlink(missing_ok=True)

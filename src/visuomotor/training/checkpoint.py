@@ -20,6 +20,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from visuomotor.configs import check_fields
+from visuomotor.data.files import fsync_file
 
 CHECKPOINT_VERSION = 1
 T = TypeVar("T")
@@ -114,18 +115,10 @@ def save_checkpoint(
     (staged / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
     for path in staged.rglob("*"):
         if path.is_file():
-            _fsync_file(path)
+            fsync_file(path)
     os.replace(staged / "model.safetensors", folder / "model.safetensors")  # the commit point
     _complete_staged(folder)
     return folder
-
-
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _complete_staged(folder: Path) -> None:
