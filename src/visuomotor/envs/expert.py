@@ -285,11 +285,17 @@ class ScriptedExpert:
         }[kind]
         start = self._tip_cmd()
         n = self._steps_for(float(np.linalg.norm(target - start)), speed)
-        for _ in range(40):  # 1.3^40: a line that still jumps is not a matter of its duration
+        for attempt in range(40):  # 1.3^40: a line that still jumps is not a matter of its duration
             qs = [inverse_kinematics(start + (target - start) * s, self.env.arm) for s in min_jerk(n)]
             steps = np.abs(np.diff(np.vstack([self._q_cmd, *qs]), axis=0))
             if steps.max() <= self.config.max_joint_rate:
                 return qs
+            # However slow the line, its first step tends to the start's own IK posture: when that is a
+            # jump from the last command, longer lines cannot help (the search would spin for seconds).
+            if attempt == 0 and np.abs(inverse_kinematics(start, self.env.arm) - self._q_cmd).max() > (
+                self.config.max_joint_rate
+            ):
+                break
             n = math.ceil(n * 1.3)
         raise ExpertPlanningError(
             f"no line from tip {np.round(start, 4).tolist()} to {np.round(target, 4).tolist()} keeps joint "
