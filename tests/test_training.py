@@ -287,7 +287,7 @@ def test_a_save_killed_at_any_point_leaves_the_old_checkpoint_or_the_new_one_who
         doc = ckpt.read_checkpoint_config(folder, "encoder")
         w = float(ckpt.load_tensors(folder / "model.safetensors")["w"][0])
         extra = [json.loads((folder / p).read_text())["v"] for p in ("keypoints.json", "encoder/config.json")]
-        assert not (folder / ckpt.STAGED).exists()
+        assert not list(folder.glob(f"{ckpt.STAGED}*"))
         return {doc["config"]["v"], doc["note"], w, *extra}
 
     real_replace, outcomes = os.replace, set()
@@ -310,6 +310,17 @@ def test_a_save_killed_at_any_point_leaves_the_old_checkpoint_or_the_new_one_who
         assert values in ({1}, {2}), f"crash at move {crash_at}: a mix of saves {values}"
         outcomes.add(min(values))
     assert outcomes == {1, 2}  # some crashes came before the commit point, some after
+    # A save in progress in another (running) process is left alone by a reader; a dead one's is dropped.
+    folder = tmp_path / "c1"
+    for pid, kept in ((os.getppid(), True), (2**22 + 12345, False)):
+        other = folder / f"{ckpt.STAGED}.{pid}"
+        other.mkdir()
+        (other / "model.safetensors").write_bytes(b"half written")
+        assert ckpt.read_checkpoint_config(folder, "encoder")["config"] == {"v": 1}
+        assert other.exists() == kept
+        if kept:
+            (other / "model.safetensors").unlink()
+            other.rmdir()
 
 
 def test_weights_replaced_behind_config_json_are_refused(tmp_path):

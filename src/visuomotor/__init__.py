@@ -37,6 +37,9 @@ class _ThenRegister(importlib.abc.Loader):
         self.loader.exec_module(module)
         register_envs()
 
+    def __getattr__(self, name: str) -> object:  # everything else is the original loader's
+        return getattr(self.loader, name)
+
 
 class _RegisterAfterGymnasium(importlib.abc.MetaPathFinder):
     """Registers the environments when ``gymnasium`` is first imported, then steps aside."""

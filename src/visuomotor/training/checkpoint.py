@@ -74,7 +74,7 @@ def load_tensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
 
 
-#: Where a save puts the new files before they replace the folder's (see :func:`save_checkpoint`).
+#: Where a save puts the new files before they replace the folder's: ``.staged.<pid>`` (:func:`save_checkpoint`).
 STAGED = ".staged"
 
 
@@ -91,12 +91,12 @@ def save_checkpoint(
     "config", "weights_sha256", ...extra}``) and ``files`` (relative path -> content), replacing what the
     folder held as one change.
 
-    Everything is first written to ``folder/.staged/``; moving the weights into place is the commit
+    Everything is first written to ``folder/.staged.<pid>/``; moving the weights into place is the commit
     point, after which the rest follows (``config.json`` last). A save killed before the commit leaves the
     old checkpoint whole; one killed after it is completed by the next :func:`read_checkpoint_config`.
     """
     folder = Path(folder)
-    staged = folder / STAGED
+    staged = folder / f"{STAGED}.{os.getpid()}"
     if staged.exists():
         shutil.rmtree(staged)
     staged.mkdir(parents=True)
@@ -117,16 +117,14 @@ def save_checkpoint(
         if path.is_file():
             fsync_file(path)
     os.replace(staged / "model.safetensors", folder / "model.safetensors")  # the commit point
-    _complete_staged(folder)
+    _complete_staged(folder, staged)
     return folder
 
 
-def _complete_staged(folder: Path) -> None:
-    """Finish a save whose weights are in place (move the staged files in, ``config.json`` last), or
-    drop one that never reached its commit point."""
-    staged = folder / STAGED
-    if not staged.is_dir():
-        return
+def _complete_staged(folder: Path, staged: Path) -> None:
+    """Finish a save whose weights are in place (move the staged files in, ``config.json`` last), or drop
+    one that never reached its commit point and whose process is gone (or is this one: a save runs to its
+    end before anything here reads)."""
     staged_config = staged / "config.json"
     committed = False
     if staged_config.is_file() and (folder / "model.safetensors").is_file():
@@ -141,15 +139,29 @@ def _complete_staged(folder: Path) -> None:
             target = folder / path.relative_to(staged)
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(path, target)
+    elif _process_running(staged.name.rpartition(".")[2]):
+        return  # another process's save in progress: not ours to drop
     shutil.rmtree(staged, ignore_errors=True)
+
+
+def _process_running(pid_text: str) -> bool:
+    if not pid_text.isdigit() or int(pid_text) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid_text), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, Any]:
     """Read and check ``folder/config.json`` for a checkpoint of ``kind`` (e.g. ``"encoder"``)."""
     folder = Path(folder)
-    if (folder / STAGED).is_dir():
+    for staged in sorted(folder.glob(f"{STAGED}.*")):
         with contextlib.suppress(OSError):  # a read-only folder: the check below still refuses a mixed pair
-            _complete_staged(folder)
+            _complete_staged(folder, staged)
     cfg_path = folder / "config.json"
     if not cfg_path.is_file():
         raise CheckpointError(f"{folder}: no config.json; not a visuomotor checkpoint folder")
