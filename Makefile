@@ -18,10 +18,10 @@ $(STAMP): requirements.lock pyproject.toml
 	@touch $(STAMP)
 
 demo: install
-	$(VENV)/bin/visuomotor demo
+	$(VENV)/bin/visuomotor demo --overwrite
 
 demo-quick: install
-	$(VENV)/bin/visuomotor demo --quick
+	$(VENV)/bin/visuomotor demo --quick --overwrite
 
 demo-rl: install
 	$(VENV)/bin/visuomotor demo --pipeline spatial-rl

@@ -131,3 +131,12 @@ def test_a_refused_collect_leaves_no_file_behind(tmp_path, capsys):
     out = tmp_path / "d.h5"
     assert main(["collect", "--out", str(out), "--seed", "-1", "--quiet"]) == 2
     assert "seed" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_finished_demo_run_is_replaced_only_with_overwrite(tmp_path, capsys):
+    from visuomotor.cli import main
+
+    (tmp_path / "results.json").write_text("{}")
+    assert main(["demo", "--quick", "--out", str(tmp_path)]) == 2
+    assert "holds a finished demo run; pass --overwrite" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]  # nothing touched

@@ -221,7 +221,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.out is None:
         args.out = "runs/demo"
 
-    run_demo(DemoConfig(out=args.out, quick=args.quick, preset=args.preset, seed=args.seed, workers=args.workers))
+    config = DemoConfig(
+        out=args.out,
+        quick=args.quick,
+        preset=args.preset,
+        seed=args.seed,
+        workers=args.workers,
+        overwrite=args.overwrite,
+    )
+    run_demo(config)
     results = json.loads((Path(args.out) / "results.json").read_text())
     print(success_table(results))
     print(f"report: {Path(args.out) / 'report.md'}")
@@ -473,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="attractor pipeline: evaluation processes, one PyTorch thread each (the results do not depend on it)",
     )
+    d.add_argument("--overwrite", action="store_true", help="attractor pipeline: replace a finished run in --out")
     d.set_defaults(func=cmd_demo)
     return p
 

@@ -48,6 +48,8 @@ class DemoConfig:
     #: Worker processes of the collection (the same file as one process writes) and of the evaluation
     #: (one PyTorch thread each; the conditions are shared among them).
     workers: int = 2
+    #: Replace a finished run (``OUT/results.json``) in ``out``; otherwise it is refused, so nothing is lost.
+    overwrite: bool = False
     collect: dict[str, Any] = field(default_factory=dict)
     encoder: dict[str, Any] = field(default_factory=dict)
     policy: dict[str, Any] = field(default_factory=dict)
@@ -117,7 +119,7 @@ class DemoConfig:
         """Every config the run uses, in full (``OUT/config.json``)."""
         data, enc, pol = str(out / "data.h5"), str(out / "encoder"), str(out / "policy")
         return {
-            **{k: getattr(self, k) for k in ("out", "preset", "seed", "workers")},
+            **{k: getattr(self, k) for k in ("out", "preset", "seed", "workers", "overwrite")},
             "collect": asdict(self.collect_config(data)),
             "encoder": asdict(self.encoder_config(data, enc)),
             "policy": asdict(self.policy_config(data, enc, pol)),
@@ -128,6 +130,8 @@ class DemoConfig:
 def run_demo(config: DemoConfig, progress: bool = True) -> str:
     """Run the pipeline into ``config.out``; return the report (also written as ``report.md``)."""
     out = Path(config.out)
+    if (out / "results.json").is_file() and not config.overwrite:
+        raise FileExistsError(f"{out} holds a finished demo run; pass --overwrite to replace it, or another --out")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", config.resolved(out))
     times: dict[str, float] = {}
