@@ -32,7 +32,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from visuomotor.data.files import fsync_file
+from visuomotor.data.files import fsync_file, process_running
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 
 FORMAT_VERSION = 1
@@ -287,23 +287,11 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     removed = []
     for tmp in path.parent.glob(f".{path.name}.*.tmp"):
         pid_text = tmp.name[len(path.name) + 2 :].split(".", 1)[0]
-        if not pid_text.isdigit() or _alive(int(pid_text)):
+        if not pid_text.isdigit() or int(pid_text) == os.getpid() or process_running(int(pid_text)):
             continue
         tmp.unlink(missing_ok=True)
         removed.append(tmp)
     return removed
-
-
-def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
 
 
 def _json_object(text: Any) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from visuomotor.configs import check_fields
-from visuomotor.data.files import fsync_file
+from visuomotor.data.files import fsync_file, process_running
 
 CHECKPOINT_VERSION = 1
 T = TypeVar("T")
@@ -139,21 +139,9 @@ def _complete_staged(folder: Path, staged: Path) -> None:
             target = folder / path.relative_to(staged)
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(path, target)
-    elif _process_running(staged.name.rpartition(".")[2]):
+    elif (pid := staged.name.rpartition(".")[2]).isdigit() and int(pid) != os.getpid() and process_running(int(pid)):
         return  # another process's save in progress: not ours to drop
     shutil.rmtree(staged, ignore_errors=True)
-
-
-def _process_running(pid_text: str) -> bool:
-    if not pid_text.isdigit() or int(pid_text) == os.getpid():
-        return False
-    try:
-        os.kill(int(pid_text), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, Any]:
