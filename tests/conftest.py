@@ -57,3 +57,18 @@ def small_encoder(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory)
         EncoderTrainConfig(data=str(small_dataset), out=str(out), epochs=1, points=8, val_share=0.25), progress=False
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def small_policy(small_dataset: Path, small_encoder: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An attractor LSTM trained for two epochs on the small dataset (real, if weak)."""
+    from visuomotor.policies.train import PolicyTrainConfig, train_policy
+
+    out = tmp_path_factory.mktemp("policy") / "lstm"
+    train_policy(
+        PolicyTrainConfig(
+            data=str(small_dataset), encoder=str(small_encoder), out=str(out), epochs=2, hidden=16, val_share=0.25
+        ),
+        progress=False,
+    )
+    return out

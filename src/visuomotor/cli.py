@@ -92,7 +92,81 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robot_option(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON, or a string), got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _make_robot(args: argparse.Namespace) -> Any:
+    from visuomotor.runtime.robot_runner import check_robot, load_robot_factory
+
+    factory = load_robot_factory(args.robot)
+    try:
+        robot = factory(**dict(args.robot_option or []))
+    except TypeError as exc:
+        raise ValueError(f"--robot {args.robot}: {exc}") from exc
+    return check_robot(robot)
+
+
+def cmd_run_robot(args: argparse.Namespace) -> int:
+    from visuomotor.policies.runner import load_policy_folder
+    from visuomotor.runtime.robot_runner import RobotRunConfig, run_robot
+
+    if args.out is None:
+        raise ValueError("run --robot needs --out DIR (the run's episodes.h5, results.json and live step logs)")
+    if not Path(args.policy).is_dir():
+        raise FileNotFoundError(f"--policy {args.policy!r}: no such policy folder")
+    config = RobotRunConfig(
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        realtime=not args.no_realtime,
+        watchdog=args.watchdog,
+        prompt=not args.no_prompt,
+    )
+    robot = _make_robot(args)
+    try:
+        policy = load_policy_folder(args.policy, float(robot.max_joint_step))
+        doc = run_robot(robot, policy, config, args.out, progress=not args.quiet)
+    finally:
+        close = getattr(robot, "close", None)
+        if callable(close):
+            close()
+    if args.json:
+        _write_json(args.json, doc)
+    rate = doc["success_rate"]
+    lat = doc["control_latency_ms"] or {"median": float("nan")}
+    print(
+        f"{args.policy} on {args.robot}: {doc['episodes']} episodes"
+        + (f", {rate * 100:.1f}% success" if rate is not None else "")
+        + f", control step {lat['median']:.2f} ms median, {doc['overruns']} overruns -> {args.out}"
+    )
+    if doc["stopped"]:
+        print(f"visuomotor run: the robot was stopped safely: {doc['stopped']}", file=sys.stderr)
+        return EXIT_STOPPED
+    return 0
+
+
+def cmd_serve_robot(args: argparse.Namespace) -> int:
+    from visuomotor.runtime.socket_robot import serve_robot
+
+    robot = _make_robot(args)
+    try:
+        serve_robot(robot, args.host, args.port, realtime=args.realtime, once=args.once)
+    finally:
+        close = getattr(robot, "close", None)
+        if callable(close):
+            close()
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.robot is not None:
+        return cmd_run_robot(args)
     from visuomotor.evaluation.run import RunConfig, run_episodes
 
     config = RunConfig(
@@ -341,7 +415,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", help="write the results as JSON here")
     r.add_argument("--video", help="write a video of the first episode here")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    rr = r.add_argument_group("a robot of your own (docs/robot.md)")
+    rr.add_argument(
+        "--robot", metavar="MODULE:FACTORY", help="drive this Robot (e.g. my_lab.arm:make_robot) instead of --task"
+    )
+    rr.add_argument(
+        "--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append", help="keyword for the factory"
+    )
+    rr.add_argument("--out", help="run folder: episodes.h5, results.json, live step logs")
+    rr.add_argument("--max-steps", type=int, default=300, help="end an episode not back in its start state by then")
+    rr.add_argument("--watchdog", type=float, default=1.0, help="stop the robot when an observation takes longer (s)")
+    rr.add_argument("--no-realtime", action="store_true", help="do not wait for the control period (a simulator)")
+    rr.add_argument("--no-prompt", action="store_true", help="do not ask for a reset between episodes")
     r.set_defaults(func=cmd_run)
+
+    sv = sub.add_parser("serve-robot", help="serve a Robot over TCP for run --robot on another process or machine")
+    sv.add_argument("--robot", metavar="MODULE:FACTORY", default="visuomotor.envs.sim_robot:SimRobot")
+    sv.add_argument("--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=5555)
+    sv.add_argument("--realtime", action="store_true", help="carry each command out over the control period")
+    sv.add_argument("--once", action="store_true", help="exit when the first client disconnects")
+    sv.set_defaults(func=cmd_serve_robot)
 
     te = sub.add_parser("train-encoder", help="train an image encoder (CAE or spatial autoencoder)")
     te.add_argument("--data", required=True, help="episode file (.h5)")

@@ -1,0 +1,270 @@
+"""The runner for any Robot: the simulated arm driven directly and from another process over TCP,
+and every safe-stop case (NaN, exception, late observation, SIGTERM, server killed, runner killed)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from visuomotor.data.episodes import EpisodeDataset
+from visuomotor.envs import make_task_env
+from visuomotor.envs.sim_robot import SimRobot
+from visuomotor.evaluation.rollout import rollout
+from visuomotor.policies.runner import load_policy_folder
+from visuomotor.runtime.robot_runner import RobotRunConfig, check_robot, load_robot_factory, run_robot
+from visuomotor.runtime.socket_robot import SocketRobot
+from visuomotor.runtime.step_log import StepLogWriter, read_step_log
+
+STEPS = 20
+FAST = RobotRunConfig(episodes=2, max_steps=STEPS, realtime=False, prompt=False)
+
+
+def _episodes(path: Path) -> list:
+    with EpisodeDataset(path) as ds:
+        return [ds.load(i) for i in range(len(ds))]
+
+
+def _serve(*extra: str) -> tuple[subprocess.Popen, int]:
+    """``visuomotor serve-robot`` on a free port in another process; returns it and the port."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "visuomotor.cli", "serve-robot", "--port", "0", *extra],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    line = proc.stderr.readline()
+    match = re.search(r"on [\d.]+:(\d+)", line)
+    assert match, f"the server did not start: {line!r}"
+    return proc, int(match.group(1))
+
+
+class FaultyPolicy:
+    """The real policy, with a fault injected at step ``at`` (NaN, an exception or a signal)."""
+
+    def __init__(self, policy, at: int, fault: str) -> None:
+        self.policy, self.at, self.fault, self.t = policy, at, fault, 0
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self, seed: int) -> None:
+        self.t = 0
+        self.policy.reset(seed)
+
+    def act(self, obs):
+        self.t += 1
+        command = self.policy.act(obs)
+        if self.t == self.at:
+            if self.fault == "nan":
+                return np.full_like(command, np.nan)
+            if self.fault == "exception":
+                raise RuntimeError("the policy's GPU fell off")
+            if self.fault == "sigterm":
+                os.kill(os.getpid(), signal.SIGTERM)
+            if callable(self.fault):
+                self.fault()
+        return command
+
+
+class SlowCamera(SimRobot):
+    """The simulated arm whose camera stalls once, at step ``at``."""
+
+    def __init__(self, at: int, delay: float) -> None:
+        super().__init__()
+        self.at, self.delay, self.t = at, delay, 0
+
+    def observe(self):
+        self.t += 1
+        if self.t == self.at:
+            time.sleep(self.delay)
+        return super().observe()
+
+
+def test_the_runner_drives_the_sim_robot_as_rollout_does_and_the_socket_robot_bit_for_bit(small_policy, tmp_path):
+    robot = SimRobot(condition="trained", seed=3)
+    policy = load_policy_folder(small_policy, robot.max_joint_step)
+    try:
+        doc = run_robot(robot, policy, FAST, tmp_path / "direct", progress=False)
+    finally:
+        robot.close()
+    assert doc["complete"] and doc["episodes"] == 2 and doc["stopped"] is None
+    assert json.loads((tmp_path / "direct" / "results.json").read_text()) == doc
+    assert not list((tmp_path / "direct" / "steps").glob("*.steps"))  # each step log went into the HDF5 file
+    direct = _episodes(tmp_path / "direct" / "episodes.h5")
+    assert [e.num_samples for e in direct] == [STEPS + 1, STEPS + 1]  # max_steps, then the final observation
+
+    # Evaluation on the task is the same loop: the arm goes through the same states under rollout. Not
+    # bit for bit: the runner clamps against the float32 joints it observes, the env against its float64
+    # ones, so a clamped command differs by their rounding (<= 2.4e-7 rad at |q| <= pi) per step; over 20
+    # steps of feedback that stays far below 1e-5 rad, and a rendered pixel moves by a level or two at most.
+    env = make_task_env()
+    try:
+        for i, ep in enumerate(direct):
+            r = rollout(env, policy, 3 + i, robot.options(i), record=True)
+            assert r.episode is not None
+            np.testing.assert_allclose(r.episode.joints[: STEPS + 1], ep.joints, atol=1e-5, rtol=0)
+            pixels = np.abs(r.episode.images[: STEPS + 1].astype(int) - ep.images)
+            assert pixels.max() <= 8 and pixels.mean() < 0.01
+    finally:
+        env.close()
+
+    server, port = _serve("--robot-option", "seed=3", "--once")
+    try:
+        client = SocketRobot(port=port)
+        doc = run_robot(client, policy, FAST, tmp_path / "socket", progress=False)
+        client.close()
+        assert server.wait(timeout=30) == 0
+    finally:
+        server.kill()
+    remote = _episodes(tmp_path / "socket" / "episodes.h5")
+    for a, b in zip(direct, remote, strict=True):  # the same process boundary-free bits over TCP
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.images, b.images)
+        np.testing.assert_array_equal(a.joints, b.joints)
+    assert all(e["latency_ms"]["median"] > 0 for e in doc["per_episode"])
+
+
+@pytest.mark.parametrize("fault", ["nan", "exception", "sigterm"])
+def test_a_fault_in_the_policy_stops_the_robot_holding_its_position(small_policy, tmp_path, fault):
+    robot = SimRobot()
+    policy = FaultyPolicy(load_policy_folder(small_policy, robot.max_joint_step), at=6, fault=fault)
+    try:
+        doc = run_robot(robot, policy, FAST, tmp_path, progress=False)
+        after = robot.observe()["joints"]
+    finally:
+        robot.close()
+    expected = {"nan": "NaN", "exception": "RuntimeError: the policy's GPU fell off", "sigterm": "SIGTERM received"}
+    assert expected[fault] in doc["stopped"] and doc["complete"]
+    ep = doc["per_episode"][0]
+    assert doc["episodes"] == 1 and ep["success"] is False and ep["steps"] == (5 if fault != "sigterm" else 6)
+    # The hold commanded the joints measured at the stop: the arm stays there.
+    (recorded,) = _episodes(tmp_path / "episodes.h5")
+    assert recorded.num_samples == ep["steps"]
+    np.testing.assert_allclose(after, ep["held_at"], atol=2e-3)
+    moved = np.abs(recorded.joints[-1] - recorded.joints[0]).max()
+    assert moved > 10 * 2e-3  # the arm was moving: holding it is a real check
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the runner's handler is gone
+
+
+def test_a_late_observation_trips_the_watchdog(tmp_path, small_policy):
+    robot = SlowCamera(at=4, delay=0.3)
+    policy = load_policy_folder(small_policy, robot.max_joint_step)
+    try:
+        config = RobotRunConfig(episodes=1, max_steps=STEPS, realtime=False, watchdog=0.15, prompt=False)
+        doc = run_robot(robot, policy, config, tmp_path, progress=False)
+    finally:
+        robot.close()
+    assert "late (watchdog 0.15 s)" in doc["stopped"] and doc["per_episode"][0]["steps"] == 3
+
+
+def test_a_killed_server_stops_the_run_safely_and_says_so(small_policy, tmp_path):
+    server, port = _serve()
+    try:
+        client = SocketRobot(port=port, timeout=2.0)
+        policy = FaultyPolicy(
+            load_policy_folder(small_policy, client.max_joint_step), at=5, fault=lambda: (server.kill(), server.wait())
+        )
+        doc = run_robot(client, policy, FAST, tmp_path, progress=False)
+        client.close()
+    finally:
+        server.kill()
+    ep = doc["per_episode"][0]
+    assert "the command failed: RobotConnectionError" in doc["stopped"]
+    assert ep["held_at"] is None and "the hold command failed" in doc["stopped"]
+    (recorded,) = _episodes(tmp_path / "episodes.h5")
+    assert recorded.num_samples == 4  # the steps the robot carried out
+
+
+def test_a_killed_runner_leaves_every_finished_step_readable(small_policy, tmp_path):
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "visuomotor.cli", "run", "--robot", "visuomotor.envs.sim_robot:SimRobot",
+        "--policy", str(small_policy), "--episodes", "3", "--max-steps", "200", "--out", str(out),
+        "--no-prompt", "--quiet",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)  # real time: 10 steps per second
+    log = out / "steps" / "episode_0.steps"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 5 * 12_300):
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    steps = read_step_log(log)
+    assert len(steps.times) >= 5 and np.all(np.diff(steps.times) > 0.05)  # paced by the control period
+    assert steps.images.shape[1:] == (64, 64, 3) and np.all(np.isfinite(steps.commands))
+    with EpisodeDataset(out / "episodes.h5") as ds:  # whole, with no finished episode yet
+        assert len(ds) == 0
+
+
+def test_the_step_log_drops_a_torn_record_and_refuses_a_corrupt_one(tmp_path):
+    path = tmp_path / "e.steps"
+    with StepLogWriter(path, (4, 4, 3), 2) as log:
+        for t in range(3):
+            log.append(np.full((4, 4, 3), t, np.uint8), np.array([t, -t]), np.array([0.5, 0.25]), 0.1 * t, 1e-3, "HOME")
+    steps = read_step_log(path)
+    assert len(steps.times) == 3 and not steps.torn and steps.states == ["HOME"] * 3
+    np.testing.assert_array_equal(steps.images[2], np.full((4, 4, 3), 2))
+    data = path.read_bytes()
+    path.write_bytes(data[:-7])  # killed while writing the last record
+    steps = read_step_log(path)
+    assert len(steps.times) == 2 and steps.torn
+    raw = bytearray(data)
+    raw[data.index(b"\n") + 20] ^= 0xFF  # a changed byte in the first record
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="step 0 is corrupt"):
+        read_step_log(path)
+    path.write_bytes(b"not a log\n")
+    with pytest.raises(ValueError, match="not a visuomotor step log"):
+        read_step_log(path)
+
+
+def test_robot_factories_and_the_protocol_are_checked_by_name():
+    assert load_robot_factory("visuomotor.envs.sim_robot:SimRobot") is SimRobot
+    with pytest.raises(ValueError, match="expected MODULE:FACTORY"):
+        load_robot_factory("visuomotor.envs.sim_robot")
+    with pytest.raises(ValueError, match=r"cannot import 'no_such_lab\.arm'"):
+        load_robot_factory("no_such_lab.arm:make")
+    with pytest.raises(ValueError, match="no callable 'Nope'"):
+        load_robot_factory("visuomotor.envs.sim_robot:Nope")
+    with pytest.raises(TypeError, match="lacks command, control_period"):
+        check_robot(type("HalfRobot", (), {"observe": lambda self: None})())
+
+
+def test_a_robot_with_no_usable_bounds_is_refused_before_it_moves():
+    class Broken:
+        control_period, max_joint_step = 0.1, 0.05
+        joint_limits = (np.zeros(3), np.ones(3))
+
+        def observe(self):
+            raise AssertionError("never observed")
+
+        command = observe
+
+    for attr, value, message in [
+        ("control_period", 0.0, "control_period must be a positive"),
+        ("max_joint_step", float("nan"), "max_joint_step must be a positive"),
+        ("joint_limits", (np.ones(3), np.zeros(3)), "lower < upper"),
+    ]:
+        robot = Broken()
+        setattr(robot, attr, value)
+        with pytest.raises(ValueError, match=message):
+            check_robot(robot)
+
+
+def test_run_robot_needs_an_out_folder_and_a_real_factory(small_policy, capsys):
+    from visuomotor.cli import main
+
+    assert main(["run", "--robot", "visuomotor.envs.sim_robot:SimRobot", "--policy", str(small_policy)]) == 2
+    assert "run --robot needs --out DIR" in capsys.readouterr().err
+    args = ["run", "--robot", "my_lab.arm:make", "--policy", str(small_policy), "--out", "/tmp/never"]
+    assert main(args) == 2
+    assert "cannot import 'my_lab.arm'" in capsys.readouterr().err
