@@ -151,6 +151,34 @@ def cmd_run_robot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from visuomotor.envs.task_graph import TaskGraph
+    from visuomotor.runtime.record import RecordConfig, record
+    from visuomotor.runtime.teleop import make_device
+
+    config = RecordConfig(
+        out=args.out,
+        task_graph=args.task_graph,
+        speed=args.speed,
+        max_steps=args.max_steps,
+        realtime=not args.no_realtime,
+        overwrite=args.overwrite,
+    )
+    graph = TaskGraph.from_file(args.task_graph)
+    robot = _make_robot(args)
+    try:
+        doc = record(robot, make_device(args.teleop, len(robot.joint_limits[0])), graph, config)
+    finally:
+        close = getattr(robot, "close", None)
+        if callable(close):
+            close()
+    print(f"{doc['saved']} demos saved to {doc['out']} ({doc['discarded']} discarded)")
+    if doc["stopped"]:
+        print(f"visuomotor record: the robot was stopped safely: {doc['stopped']}", file=sys.stderr)
+        return EXIT_STOPPED
+    return 0
+
+
 def cmd_serve_robot(args: argparse.Namespace) -> int:
     from visuomotor.runtime.socket_robot import serve_robot
 
@@ -428,6 +456,18 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--no-realtime", action="store_true", help="do not wait for the control period (a simulator)")
     rr.add_argument("--no-prompt", action="store_true", help="do not ask for a reset between episodes")
     r.set_defaults(func=cmd_run)
+
+    rc = sub.add_parser("record", help="teleoperated demonstrations, units marked with a key (docs/robot.md)")
+    rc.add_argument("--robot", metavar="MODULE:FACTORY", required=True)
+    rc.add_argument("--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append")
+    rc.add_argument("--teleop", required=True, help="keyboard, gamepad, spacemouse or scripted:FILE.json")
+    rc.add_argument("--task-graph", required=True, help="the task graph (JSON): its units are what the keys end")
+    rc.add_argument("--out", required=True, help="the HDF5 episode file")
+    rc.add_argument("--speed", type=float, default=0.5, help="full deflection = this share of the step bound")
+    rc.add_argument("--max-steps", type=int, default=2000, help="discard a demo longer than this")
+    rc.add_argument("--no-realtime", action="store_true", help="do not wait for the control period")
+    rc.add_argument("--overwrite", action="store_true", help="replace an existing file (kept until the end)")
+    rc.set_defaults(func=cmd_record)
 
     sv = sub.add_parser("serve-robot", help="serve a Robot over TCP for run --robot on another process or machine")
     sv.add_argument("--robot", metavar="MODULE:FACTORY", default="visuomotor.envs.sim_robot:SimRobot")

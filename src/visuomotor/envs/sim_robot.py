@@ -2,7 +2,8 @@
 
 ``run --robot visuomotor.envs.sim_robot:SimRobot --robot-option condition=heldout``: episode ``i``
 resets the task with seed ``seed + i`` at the condition's ``i``-th start position (cycling), as
-``run --task compound-push`` does; ``success()`` is the task's (block in the goal, arm at home).
+``run --task compound-push`` does, or always at ``position`` (``--robot-option position=[0,0.04]``);
+``success()`` is the task's (block in the goal, arm at home).
 """
 
 from __future__ import annotations
@@ -18,11 +19,21 @@ from visuomotor.envs.names import CONDITIONS
 class SimRobot:
     """compound-push behind the robot protocol only: ``observe``, ``command`` and the hooks."""
 
-    def __init__(self, condition: str = "trained", seed: int = 0, image_size: int = 64) -> None:
+    def __init__(
+        self,
+        condition: str = "trained",
+        seed: int = 0,
+        image_size: int = 64,
+        position: tuple[float, float] | list[float] | None = None,
+    ) -> None:
         if condition not in CONDITIONS:
             raise ValueError(f"SimRobot: condition must be one of {list(CONDITIONS)}, got {condition!r}")
         self.condition, self.seed = condition, int(seed)
-        self.positions = condition_positions(condition)
+        if position is not None and len(position) != 2:
+            raise ValueError(f"SimRobot: position is the block's start [x, y] in metres, got {position!r}")
+        self.positions = (
+            condition_positions(condition) if position is None else [(float(position[0]), float(position[1]))]
+        )
         self.env = CompoundPushEnv(image_size=int(image_size))
         self.env.reset(seed=self.seed, options=self.options(0))
 
