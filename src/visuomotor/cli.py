@@ -113,6 +113,12 @@ def _make_robot(args: argparse.Namespace) -> Any:
     return check_robot(robot)
 
 
+def _close(robot: Any) -> None:
+    close = getattr(robot, "close", None)  # the optional hook: a robot without one has nothing to release
+    if callable(close):
+        close()
+
+
 def cmd_run_robot(args: argparse.Namespace) -> int:
     from visuomotor.policies.runner import load_policy_folder
     from visuomotor.runtime.robot_runner import RobotRunConfig, run_robot
@@ -133,9 +139,7 @@ def cmd_run_robot(args: argparse.Namespace) -> int:
         policy = load_policy_folder(args.policy, float(robot.max_joint_step))
         doc = run_robot(robot, policy, config, args.out, progress=not args.quiet)
     finally:
-        close = getattr(robot, "close", None)
-        if callable(close):
-            close()
+        _close(robot)
     if args.json:
         _write_json(args.json, doc)
     rate = doc["success_rate"]
@@ -169,9 +173,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     try:
         doc = record(robot, make_device(args.teleop, len(robot.joint_limits[0])), graph, config)
     finally:
-        close = getattr(robot, "close", None)
-        if callable(close):
-            close()
+        _close(robot)
     print(f"{doc['saved']} demos saved to {doc['out']} ({doc['discarded']} discarded)")
     if doc["stopped"]:
         print(f"visuomotor record: the robot was stopped safely: {doc['stopped']}", file=sys.stderr)
@@ -186,9 +188,7 @@ def cmd_serve_robot(args: argparse.Namespace) -> int:
     try:
         serve_robot(robot, args.host, args.port, realtime=args.realtime, once=args.once)
     finally:
-        close = getattr(robot, "close", None)
-        if callable(close):
-            close()
+        _close(robot)
     return 0
 
 
