@@ -427,3 +427,39 @@ def test_encoder_folders_from_before_an_option_was_removed(small_encoder, tmp_pa
         else:
             with pytest.raises(CheckpointError, match=r"readout_window.*lab-v23"):
                 load_encoder(folder)
+
+
+def test_each_point_draws_its_template_where_it_is_and_learns_from_it():
+    """The sprite decoder: a point's template lands at the point's position (within the Gaussian's
+    sampling), moves with it, and the reconstruction's gradient reaches the point's coordinates."""
+    enc = SpatialAutoencoder(
+        SpatialAEConfig(image_size=32, channels=(8, 2), kernels=(3, 3), strides=(1, 1), decoded_size=16)
+    )
+    assert enc.sprites is not None
+    with torch.no_grad():
+        enc.decoder.weight.zero_()
+        enc.decoder.bias.zero_()
+        assert torch.equal(enc.sprites.weight, torch.zeros_like(enc.sprites.weight))  # starts as the paper's
+        enc.sprites.weight[0, 0, 3, 3] = 1.0  # point 0 draws a dot; point 1 nothing
+    grid = torch.linspace(-1, 1, 16)
+    for x, y in ((-0.6, 0.2), (0.47, -0.73)):
+        points = torch.tensor([[[x, y], [0.0, 0.0]]], requires_grad=True)
+        image = enc.decode(points)[0]
+        row, col = divmod(int(image.argmax()), 16)
+        assert abs(float(grid[col]) - x) <= 1 / 15 and abs(float(grid[row]) - y) <= 1 / 15  # the nearest cell
+        image[row, col + 1].backward()  # more brightness to the right: the point must move right
+        assert points.grad[0, 0, 0] > 0 and torch.equal(points.grad[0, 1], torch.zeros(2))
+    assert SpatialAutoencoder(SpatialAEConfig(sprite_kernel=0)).sprites is None
+    with pytest.raises(ValueError, match="sprite_kernel must be 0 or odd"):
+        SpatialAEConfig(sprite_kernel=4)
+
+
+def test_encoder_folders_from_before_the_point_templates_load_with_the_linear_decoder(tmp_path):
+    from visuomotor.encoders import load_encoder
+
+    enc = SpatialAutoencoder(SpatialAEConfig(sprite_kernel=0))
+    folder = tmp_path / "old"
+    config = {k: v for k, v in vars(enc.config).items() if k not in ("sprite_kernel", "sprite_sigma")}
+    save_checkpoint(folder, "encoder", "spatial", config, enc.state_dict(), {})
+    loaded = load_encoder(folder)
+    assert isinstance(loaded, SpatialAutoencoder) and loaded.sprites is None and loaded.config.sprite_kernel == 0

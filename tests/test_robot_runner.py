@@ -268,3 +268,23 @@ def test_run_robot_needs_an_out_folder_and_a_real_factory(small_policy, capsys):
     args = ["run", "--robot", "my_lab.arm:make", "--policy", str(small_policy), "--out", "/tmp/never"]
     assert main(args) == 2
     assert "cannot import 'my_lab.arm'" in capsys.readouterr().err
+
+
+def test_an_episode_ends_once_the_state_machine_has_settled_back_in_its_start_state():
+    from visuomotor.envs.task_graph import COMPOUND_PUSH_GRAPH
+    from visuomotor.policies.runner import units_from_states
+    from visuomotor.runtime.robot_runner import _decoded_done
+
+    class Decoded:  # the decoded states of a policy's episode, as AttractorPolicy keeps them
+        def __init__(self, states):
+            self.states = states
+
+        def units(self, total_steps):
+            return units_from_states(self.states, COMPOUND_PUSH_GRAPH, "HOME")
+
+    out_and_back = ["HOME"] * 3 + ["undefined"] * 4 + ["READY"] * 2 + ["undefined"] * 3
+    for k, done in ((0, False), (4, False), (5, True), (9, True)):
+        assert _decoded_done(Decoded(out_and_back + ["HOME"] * k), "HOME", 5) is done, k
+    assert not _decoded_done(Decoded(["HOME"] * 20), "HOME", 5)  # still at the start: no unit yet
+    with pytest.raises(ValueError, match="settle_steps must be >= 1"):
+        RobotRunConfig(settle_steps=0)

@@ -130,6 +130,7 @@ def cmd_run_robot(args: argparse.Namespace) -> int:
     config = RobotRunConfig(
         episodes=args.episodes,
         max_steps=args.max_steps,
+        settle_steps=args.settle_steps,
         realtime=not args.no_realtime,
         watchdog=args.watchdog,
         prompt=not args.no_prompt,
@@ -239,6 +240,7 @@ def cmd_train_encoder(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         seed=args.seed,
         smoothness=not args.no_smoothness,
+        sprites=not args.linear_decoder,
         lr=args.lr,
         val_share=args.val_share,
         features=args.features,
@@ -422,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--policy",
         required=True,
-        help="'expert', a policy checkpoint folder, or several joined by commas (an ensemble: the mean command)",
+        help="'expert' (the scripted expert) or a policy checkpoint folder",
     )
     r.add_argument("--task", choices=sorted(TASKS), default="compound-push")
     r.add_argument("--condition", choices=CONDITIONS, default="trained")
@@ -452,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rr.add_argument("--out", help="run folder: episodes.h5, results.json, live step logs")
     rr.add_argument("--max-steps", type=int, default=300, help="end an episode not back in its start state by then")
+    rr.add_argument("--settle-steps", type=int, default=5, help="steps back in the start state before an episode ends")
     rr.add_argument("--watchdog", type=float, default=1.0, help="stop the robot when an observation takes longer (s)")
     rr.add_argument("--no-realtime", action="store_true", help="do not wait for the control period (a simulator)")
     rr.add_argument("--no-prompt", action="store_true", help="do not ask for a reset between episodes")
@@ -483,6 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("--model", choices=("cae", "spatial"), default="spatial")
     te.add_argument("--out", required=True, help="checkpoint and run folder")
     te.add_argument("--no-smoothness", action="store_true", help="spatial: drop the smoothness penalty g_slow")
+    te.add_argument(
+        "--linear-decoder", action="store_true", help="spatial: the paper's linear decoder alone, no point templates"
+    )
     te.add_argument("--epochs", type=int, default=10)
     te.add_argument("--image-size", type=int, default=64)
     te.add_argument("--seed", type=int, default=0)

@@ -28,6 +28,8 @@ ENCODERS: dict[str, tuple[type, Callable[[Any], ImageEncoder]]] = {
 
 #: Spatial-encoder options removed after lab-v23, with the value a folder written before stores for them.
 RETIRED_SPATIAL_FIELDS = {"readout_window": 0, "readout_sharpness": 1.0, "consistency": 0.0}
+#: Spatial-encoder options added later, with the value that means what a folder written before did.
+INTRODUCED_SPATIAL_FIELDS = {"sprite_kernel": 0}
 
 
 def build_encoder(kind: str, config: dict[str, Any] | Any) -> ImageEncoder:
@@ -48,6 +50,8 @@ def load_encoder(folder: str | Path) -> ImageEncoder:
     config = doc["config"]
     if kind == "spatial":
         config = retire_fields(config, RETIRED_SPATIAL_FIELDS, str(folder / "config.json"))
+        if isinstance(config, dict):
+            config = {**INTRODUCED_SPATIAL_FIELDS, **config}
     try:
         with torch.device("meta"):  # the configuration's checks, with nothing allocated
             build_encoder(kind, config)

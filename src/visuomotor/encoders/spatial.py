@@ -3,7 +3,8 @@
 Convolutions -> a spatial softmax per channel with a learnable temperature,
 ``s_cij = exp(a_cij / alpha) / sum_ij exp(a_cij / alpha)``, and its expectation
 ``f_c = (sum_ij s_cij x_ij, sum_ij s_cij y_ij)``: one 2-D feature point per channel -> one linear layer
-decoding a downsampled grayscale image. Loss: reconstruction plus the smoothness penalty
+decoding a downsampled grayscale image, plus (our addition, ``sprite_kernel > 0``) a learned small
+template per point drawn at the point's position. Loss: reconstruction plus the smoothness penalty
 ``g_slow = ||(f_{t+1} - f_t) - (f_t - f_{t-1})||^2`` on consecutive frames.
 
 Coordinates are in [-1, 1]: x across the image (left to right), y down the image (top to bottom).
@@ -115,6 +116,14 @@ class SpatialAEConfig:
     temperature: float = 0.1
     presence_radius: float = 0.15
     batch_norm: bool = True
+    #: Side (cells of the decoded image) of the template each point draws at its position; 0 = the
+    #: paper's linear decoder alone. **(design choice, docs/encoders.md)** A linear map of coordinates
+    #: cannot move a blob across the image, so nothing rewarded a point for sitting on the block: on an
+    #: Intel Xeon 0-6 of 16 points passed the presence criterion, varying with seed and kernels; with
+    #: the templates a point on the block redraws it wherever it is.
+    sprite_kernel: int = 7
+    #: Width (image units of [-1, 1]) of the Gaussian each point's template is drawn with.
+    sprite_sigma: float = 0.1
 
     def __post_init__(self) -> None:
         self.channels = tuple(int(c) for c in self.channels)
@@ -126,6 +135,10 @@ class SpatialAEConfig:
             raise ValueError(f"SpatialAEConfig.smoothness must be >= 0, got {self.smoothness}")
         if not 4 <= self.decoded_size <= self.image_size:
             raise ValueError(f"SpatialAEConfig.decoded_size must lie in [4, image_size], got {self.decoded_size}")
+        if self.sprite_kernel < 0 or (self.sprite_kernel and self.sprite_kernel % 2 == 0):
+            raise ValueError(f"SpatialAEConfig.sprite_kernel must be 0 or odd, got {self.sprite_kernel}")
+        if not 0 < self.sprite_sigma < float("inf"):
+            raise ValueError(f"SpatialAEConfig.sprite_sigma must be a positive number, got {self.sprite_sigma}")
 
     @property
     def points(self) -> int:
@@ -205,6 +218,12 @@ class SpatialAutoencoder(ImageEncoder):
         self.map_size = size
         self.softmax = SpatialSoftmax(size, size, config.temperature)
         self.decoder = nn.Linear(2 * config.points, config.decoded_size**2)
+        self.sprites: nn.Conv2d | None = None
+        if config.sprite_kernel > 0:
+            k = config.sprite_kernel
+            self.sprites = nn.Conv2d(config.points, 1, k, padding=k // 2, bias=False)
+            nn.init.zeros_(self.sprites.weight)  # training starts from the paper's decoder
+            self.register_buffer("decoded_grid", torch.linspace(-1, 1, config.decoded_size), persistent=False)
         self.register_buffer("kept", torch.ones(config.points))
 
     def points_and_distribution(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -317,8 +336,16 @@ class SpatialAutoencoder(ImageEncoder):
         self.decoder.bias.copy_(self.target(self.preprocess(images)).mean(0).flatten())
 
     def decode(self, points: torch.Tensor) -> torch.Tensor:
+        """Grayscale ``[B, S, S]`` of points ``[B, C, 2]``: the linear decoder (Finn et al. 2016) plus,
+        with ``sprite_kernel``, each point's template convolved with a Gaussian at its position."""
         s = self.config.decoded_size
-        return self.decoder(points.flatten(1)).view(-1, s, s)
+        image = self.decoder(points.flatten(1)).view(-1, s, s)
+        if self.sprites is None:
+            return image
+        g, inv = self.decoded_grid, 0.5 / self.config.sprite_sigma**2
+        gx = torch.exp(-((g - points[..., 0:1]) ** 2) * inv)  # [B, C, S], separable in x and y
+        gy = torch.exp(-((g - points[..., 1:2]) ** 2) * inv)
+        return image + self.sprites(gy[..., :, None] * gx[..., None, :])[:, 0]
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """Reconstruction MSE + ``smoothness * g_slow`` over windows of ``batch["window"]`` frames."""

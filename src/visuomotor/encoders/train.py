@@ -61,6 +61,9 @@ class EncoderTrainConfig:
     overwrite: bool = False
     #: Train on the file's first ``max_demos`` demos only (0 = all of them).
     max_demos: int = 0
+    #: Spatial encoder: each point also draws a learned template at its position (``SpatialAEConfig.
+    #: sprite_kernel``); off (``--linear-decoder``) = the paper's linear decoder alone.
+    sprites: bool = True
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -87,6 +90,7 @@ class EncoderTrainConfig:
             "image_size": self.image_size,
             "channels": (32, 32, self.points),
             "smoothness": weight,
+            **({} if self.sprites else {"sprite_kernel": 0}),
         }
 
 

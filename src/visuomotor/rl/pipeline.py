@@ -431,8 +431,10 @@ def train_stage3_encoder(
                 smoothness=smoothness,
                 epochs=n_epochs,
                 seed=seed,
-                # The documented RL figures (docs/rl.md) were measured without colour jitter.
+                # The documented RL figures (docs/rl.md) were measured without colour jitter and with
+                # the paper's linear decoder alone.
                 colour_jitter=0.0,
+                sprites=False,
                 min_presence=RL_MIN_PRESENCE,
                 points=RL_POINTS,
             ),

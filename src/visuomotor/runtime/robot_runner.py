@@ -11,8 +11,8 @@ once (a hold), calls ``stop()`` when the robot has it, and commands nothing more
 unsafe command, an exception in the policy or the robot, a late observation, SIGINT / SIGTERM.
 
 An episode ends when the policy's decoded state machine is back in its start state after at least one
-unit, or after ``max_steps``. Each step goes to a live step log as it happens
-(:mod:`visuomotor.runtime.step_log`); a finished episode goes to ``OUT/episodes.h5`` (the crash-safe
+unit and has stayed there ``settle_steps`` steps, or after ``max_steps``. Each step goes to a live step
+log as it happens (:mod:`visuomotor.runtime.step_log`); a finished episode goes to ``OUT/episodes.h5`` (the crash-safe
 episode writer) and ``OUT/results.json`` is rewritten after each.
 """
 
@@ -46,6 +46,9 @@ class RobotRunConfig:
     episodes: int = 1
     #: An episode that has not come back to the start state by then ends here.
     max_steps: int = 300
+    #: Steps the decoded state must stay in the start state before the episode ends: the hidden state
+    #: reaches its attractor a step or two before the arm settles on the posture.
+    settle_steps: int = 5
     #: Wait for each tick of the robot's control period (off: as fast as the robot answers, for a
     #: simulated robot).
     realtime: bool = True
@@ -59,6 +62,8 @@ class RobotRunConfig:
             raise ValueError(f"RobotRunConfig.episodes must be >= 1, got {self.episodes}")
         if self.max_steps < 1:
             raise ValueError(f"RobotRunConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.settle_steps < 1:
+            raise ValueError(f"RobotRunConfig.settle_steps must be >= 1, got {self.settle_steps}")
         if not 0 < self.watchdog < float("inf"):
             raise ValueError(f"RobotRunConfig.watchdog must be a positive number of seconds, got {self.watchdog}")
 
@@ -205,10 +210,10 @@ def safe_stop(robot: Robot, last_joints: np.ndarray | None, observe: bool) -> tu
     return held, error
 
 
-def _decoded_done(policy: Policy, start: str | None) -> bool:
-    """Back in the start state after at least one unit (the state machine's episode)."""
+def _decoded_done(policy: Policy, start: str | None, settle: int) -> bool:
+    """Back in the start state after at least one unit, and there for the last ``settle`` steps."""
     states = getattr(policy, "states", None)
-    if start is None or not states or states[-1] != start:
+    if start is None or not states or len(states) < settle or any(s != start for s in states[-settle:]):
         return False
     return len(policy.units(len(states))) >= 1
 
@@ -276,7 +281,7 @@ def run_robot_episode(
                 stopped, fresh = f"the command failed: {type(exc).__name__}: {exc}", False
                 images.pop(), joints.pop(), commands.pop()
                 break
-            if _decoded_done(policy, start):
+            if _decoded_done(policy, start, config.settle_steps):
                 break
             next_tick += period
             now = time.monotonic()
