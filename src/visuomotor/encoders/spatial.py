@@ -200,6 +200,7 @@ class SpatialAutoencoder(ImageEncoder):
     """``x [B, 3, H, W] -> points [B, C, 2] -> grayscale [B, S, S]``; features = kept points' (x, y)."""
 
     kept: torch.Tensor
+    decoded_grid: torch.Tensor
 
     kind = "spatial"
 
