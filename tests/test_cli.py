@@ -177,3 +177,24 @@ def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_en
             subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
             == "True"
         )
+
+
+def test_every_command_and_flag_the_readme_lists_exists(capsys):
+    """The README's command table is what users copy: each of its commands answers --help with every
+    flag the row names."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    rows = [line.split("`")[1] for line in readme.splitlines() if line.startswith("| `visuomotor ")]
+    assert len(rows) >= 12
+    for row in rows:
+        command = row.split()[1]
+        with pytest.raises(SystemExit) as exit_:
+            main([command, "--help"])
+        assert exit_.value.code == 0
+        offered = set(re.findall(r"--[a-z0-9-]+", capsys.readouterr().out))
+        assert set(re.findall(r"--[a-z0-9-]+", row)) <= offered, (
+            command,
+            set(re.findall(r"--[a-z0-9-]+", row)) - offered,
+        )
