@@ -26,6 +26,7 @@ def task_env():
     e.close()
 
 
+@pytest.mark.slow  # ~23 s; the per-condition test stays in make test
 def test_expert_succeeds_on_every_grid_position(task_env):
     failures = []
     task = task_env.unwrapped.task

@@ -117,6 +117,7 @@ def test_policy_checkpoint_round_trip_and_refuses_other_formats(tmp_path):
     assert (old / "policy" / "config.json").is_file()
 
 
+@pytest.mark.slow  # ~35 s; the GPS stage test stays in make test
 def test_held_out_positions_place_the_object_where_no_condition_is(tmp_path):
     from visuomotor.rl.run import config_for_env, evaluate_unseen, initial_controller
     from visuomotor.rl.state import StateBuilder

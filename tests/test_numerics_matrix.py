@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).parents[1] / "scripts" / "numerics_matrix.py"
 
 # Writes what the child process saw: PyTorch's kernel level, its thread pool and oneDNN's ISA cap.
@@ -13,6 +15,7 @@ PROBE = (
 )
 
 
+@pytest.mark.slow  # ~35 s; a developer tool, its settings test stays in make test
 def test_matrix_runs_the_command_under_each_setting_and_collects_its_figures(tmp_path):
     out = tmp_path / "m"
     cmd = [sys.executable, str(SCRIPT), "--out", str(out), "--settings", "native,portable", "--seeds", "0,3"]

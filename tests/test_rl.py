@@ -449,6 +449,7 @@ def test_candidate_score_is_the_sharpest_moving_kept_point():
     assert candidate_score({"points": rows[3:]}) == 0.0
 
 
+@pytest.mark.slow  # ~45 s; the vision pipeline test keeps stage 3 in make test
 def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small_dataset, tmp_path):
     """Stage 3 with K candidates: each trains a few epochs under its own seed, the best-scored one
     resumes to the full epochs and is the encoder, bit for bit the same as that seed's uninterrupted
