@@ -50,8 +50,7 @@ def load_encoder(folder: str | Path) -> ImageEncoder:
     config = doc["config"]
     if kind == "spatial":
         config = retire_fields(config, RETIRED_SPATIAL_FIELDS, str(folder / "config.json"))
-        if isinstance(config, dict):
-            config = {**INTRODUCED_SPATIAL_FIELDS, **config}
+        config = {**INTRODUCED_SPATIAL_FIELDS, **config}
     try:
         with torch.device("meta"):  # the configuration's checks, with nothing allocated
             build_encoder(kind, config)

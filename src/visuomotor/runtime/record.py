@@ -21,7 +21,14 @@ import numpy as np
 from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.robot import Robot, clamp_command
-from visuomotor.runtime.robot_runner import check_observation, check_robot, prepare_episode, safe_stop, stop_signals
+from visuomotor.runtime.robot_runner import (
+    check_observation,
+    check_robot,
+    prepare_episode,
+    robot_episode,
+    safe_stop,
+    stop_signals,
+)
 from visuomotor.runtime.teleop import TeleopDevice
 
 
@@ -94,16 +101,8 @@ class _Demo:
             )
         last = self.units[-1]
         units = [*self.units[:-1], UnitSegment(last.name, last.from_state, last.to_state, last.t_start, last.t_end + 1)]
-        t = len(self.commands) + 1
-        return Episode(
-            images=np.stack([*self.images, final["image"]]),
-            joints=np.stack([*self.joints, final["joints"]]).astype(np.float32),
-            actions=np.stack([*self.commands, self.commands[-1]]).astype(np.float32),
-            states=np.zeros((t, 0)),
-            seed=index,
-            reset_options={"demo": index, "teleoperated": True},
-            units=units,
-        )
+        options = {"demo": index, "teleoperated": True}
+        return robot_episode(self.images, self.joints, self.commands, final, options, index, units)
 
 
 def record(robot: Robot, device: TeleopDevice, graph: TaskGraph, config: RecordConfig) -> dict[str, Any]:

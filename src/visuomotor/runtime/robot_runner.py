@@ -326,6 +326,31 @@ def _last_state(policy: Policy) -> str:
     return str(states[-1]) if states else ""
 
 
+def robot_episode(
+    images: list[np.ndarray],
+    joints: list[np.ndarray],
+    commands: list[np.ndarray],
+    final: dict[str, np.ndarray] | None,
+    reset_options: dict[str, Any],
+    seed: int,
+    units: list[UnitSegment] | None = None,
+) -> Episode:
+    """Steps of a robot in the HDF5 layout: row t = the observation before command t, plus (given
+    ``final``) one last row with the final observation and the last command repeated (a hold); no
+    simulator state (width 0)."""
+    if final is not None:
+        images, joints, commands = [*images, final["image"]], [*joints, final["joints"]], [*commands, commands[-1]]
+    return Episode(
+        images=np.stack(images),
+        joints=np.stack(joints).astype(np.float32),
+        actions=np.stack(commands).astype(np.float32),
+        states=np.zeros((len(images), 0)),
+        seed=seed,
+        reset_options=reset_options,
+        units=units,
+    )
+
+
 def _recording(
     images: list[np.ndarray],
     joints: list[np.ndarray],
@@ -334,25 +359,15 @@ def _recording(
     stopped: str | None,
     index: int,
 ) -> Episode:
-    """The episode in the HDF5 layout: row t = the observation before command t, one last row with
-    the final observation (when it can still be read) and the last command repeated (a hold)."""
+    """The episode with its final observation when it can still be read (not after a stop)."""
     final = None
     if stopped is None:
         try:
             final = check_observation(robot.observe(), len(joints[0]))
         except Exception:  # the episode is still recorded, without the final observation
             final = None
-    if final is not None:
-        images, joints, commands = [*images, final["image"]], [*joints, final["joints"]], [*commands, commands[-1]]
-    t = len(images)
-    return Episode(
-        images=np.stack(images),
-        joints=np.stack(joints).astype(np.float32),
-        actions=np.stack(commands).astype(np.float32),
-        states=np.zeros((t, 0)),  # a real robot has no simulator state
-        seed=index,
-        reset_options={"episode": index, **({"stopped": stopped} if stopped else {})},
-    )
+    options = {"episode": index, **({"stopped": stopped} if stopped else {})}
+    return robot_episode(images, joints, commands, final, options, index)
 
 
 def prepare_episode(robot: Robot, index: int, prompt: bool) -> None:
