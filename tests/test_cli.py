@@ -80,21 +80,93 @@ def test_cli_errors_are_one_clear_line(tmp_path, capsys):
         main(["collect", "--out", "x.h5", "--condition", "windy"])
 
 
-def test_train_policy_flags_default_to_the_config_and_override_it():
-    from visuomotor.cli import build_parser, policy_config
+def test_train_policy_flags_default_to_the_config_and_override_it(tmp_path):
+    from visuomotor.cli import policy_config
     from visuomotor.policies.train import PolicyTrainConfig
 
-    base = ["train-policy", "--data", "d.h5", "--encoder", "e", "--out", "o"]
-    default = policy_config(build_parser().parse_args(base))
+    base = ["--data", "d.h5", "--encoder", "e", "--out", "o"]
+    default, opts = policy_config(base)
     ref = PolicyTrainConfig(data="d.h5", encoder="e", out="o")
-    assert default == ref and default.chain and default.feature_hold == ref.feature_hold > 0
-    args = build_parser().parse_args(
-        [*base, "--no-chain", "--feature-hold", "0", "--batch-size", "32", "--constraint", "single"]
+    assert default == ref and default.chain and default.feature_hold == ref.feature_hold > 0 and not opts.resume
+    cfg, opts = policy_config(
+        [*base, "--no-chain", "--feature-hold", "0", "--batch-size", "32", "--constraint", "single", "--resume"]
     )
-    cfg = policy_config(args)
     assert not cfg.chain and cfg.feature_hold == 0 and cfg.batch_size == 32 and cfg.constraint == "single"
+    assert opts.resume and policy_config([*base, "--lambda", "0.25"])[0].lam == 0.25  # DESIGN.md's spelling
+    assert policy_config([*base, "--lambda=0.5"])[0].lam == 0.5
     with pytest.raises(SystemExit):  # an option removed with its experiment is refused, not ignored
-        build_parser().parse_args([*base, "--chain-units", "2"])
+        policy_config([*base, "--chain-units", "2"])
+    with pytest.raises(SystemExit):  # a choice outside the Literal
+        policy_config([*base, "--constraint", "double"])
+    with pytest.raises(ValueError, match="lam must be finite"):  # the config's own validation
+        policy_config([*base, "--lam", "nan"])
+
+    # --config: a JSON object of fields as the defaults, the flags over it; a run folder's config.json
+    # (its "train" section) works the same, so a run can be repeated from its folder.
+    (tmp_path / "c.json").write_text(json.dumps({"epochs": 7, "lam": 0.2, "data": "from_file.h5"}))
+    cfg, _ = policy_config(["--config", str(tmp_path / "c.json"), "--encoder", "e", "--out", "o", "--epochs", "9"])
+    assert (cfg.epochs, cfg.lam, cfg.data) == (9, 0.2, "from_file.h5")
+    (tmp_path / "run.json").write_text(json.dumps({"format_version": 1, "train": {**vars(ref), "hidden": 32}}))
+    assert policy_config(["--config", str(tmp_path / "run.json")])[0] == PolicyTrainConfig(
+        **{**vars(ref), "hidden": 32}
+    )
+    (tmp_path / "bad.json").write_text(json.dumps({"epochz": 7}))
+    with pytest.raises(ValueError, match="unknown setting 'epochz'"):
+        policy_config([*base, "--config", str(tmp_path / "bad.json")])
+
+
+def test_rl_flags_reach_every_nested_field_with_its_type_over_the_env_preset(tmp_path, capsys):
+    from visuomotor.cli import main, rl_config
+    from visuomotor.rl.run import config_for_env
+
+    base = config_for_env("Pusher-v5")
+    cfg, opts = rl_config(["--out", "o", "--init-variance", "0.3", "--learner.kl-step", "2", "--samples", "7"])
+    assert cfg.init_variance == 0.3 and cfg.learner.kl_step == 2.0 and isinstance(cfg.learner.kl_step, float)
+    assert cfg.samples == 7 and cfg.costs.tip_object == base.costs.tip_object != 1.0  # the preset stays
+    assert cfg.kp == base.kp and opts.image_rollouts == 10
+    # --set FIELD=VALUE (kept for scripts) is the dotted flag; a boolean is never silently False.
+    cfg, _ = rl_config(["--out", "o", "--set", "costs.target_ramp=quadratic", "--set", "gps=yes"])
+    assert cfg.costs.target_ramp == "quadratic" and cfg.gps
+    assert not rl_config(["--out", "o", "--gps", "--set", "gps=Off"])[0].gps
+    with pytest.raises(ValueError, match="not a boolean"):
+        rl_config(["--out", "o", "--set", "gps=maybe"])
+    with pytest.raises(ValueError, match="unknown setting"):
+        rl_config(["--out", "o", "--set", "costs.nope=1"])
+    for bad in (["--samples", "many"], ["--costs.target-ramp", "linear"], ["--learner.nope", "1"]):
+        with pytest.raises(SystemExit):
+            rl_config(["--out", "o", *bad])
+    assert rl_config(["--env", "Reacher-v5", "--out", "o"])[0] == config_for_env("Reacher-v5", out="o")
+    (tmp_path / "r.json").write_text(json.dumps({"env": "Reacher-v5", "learner": {"kl_step": 0.5}}))
+    cfg, _ = rl_config(["--config", str(tmp_path / "r.json"), "--out", "o"])
+    assert cfg.env == "Reacher-v5" and cfg.learner.kl_step == 0.5 and cfg.kp == config_for_env("Reacher-v5").kp
+    assert main(["rl", "--env", "Reacher-v5", "--out", "unused", "--set", "learner=1"]) == 2
+    assert "a group of settings" in capsys.readouterr().err
+
+
+def test_generated_help_lists_every_field_with_its_doc_and_default(capsys):
+    """Each generated command's --help names every field of its config, with a doc line and a default."""
+    import dataclasses
+
+    from visuomotor.cli import main
+    from visuomotor.encoders.train import EncoderTrainConfig
+    from visuomotor.policies.train import PolicyTrainConfig
+    from visuomotor.rl.config import RLConfig
+    from visuomotor.runtime.collect import CollectConfig
+
+    for command, cls in (
+        ("collect", CollectConfig),
+        ("train-encoder", EncoderTrainConfig),
+        ("train-policy", PolicyTrainConfig),
+        ("rl", RLConfig),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            main([command, "--help"])
+        assert exit_.value.code == 0
+        text = capsys.readouterr().out
+        for f in dataclasses.fields(cls):
+            flag = "--" + f.name.replace("_", "-")
+            assert flag in text, (command, flag)
+        assert "--config" in text and "(default: " in text and "(required)" in text
 
 
 def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):
@@ -156,16 +228,17 @@ def test_run_keeps_every_finished_episode_when_interrupted_or_when_its_video_fai
 
 
 def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_env():
-    """``visuomotor --help`` imports neither torch, numpy, MuJoCo nor Gymnasium (it answers at once); the
-    environment is registered as soon as Gymnasium is imported, in either order."""
+    """``visuomotor --help`` imports neither torch, numpy, MuJoCo, Gymnasium nor the CLI generator (it
+    answers at once; the generated commands' own --help import their configs); the environment is
+    registered as soon as Gymnasium is imported, in either order."""
     import subprocess
     import sys
 
-    heavy = ("torch", "numpy", "mujoco", "gymnasium")
+    heavy = ("torch", "numpy", "mujoco", "gymnasium", "tyro")
     code = (
-        "import sys\nfrom visuomotor.cli import build_parser\n"
-        "for sub in ('', 'run', 'train-policy', 'rl', 'demo'):\n"
-        "    try:\n        build_parser().parse_args([sub, '--help'] if sub else ['--help'])\n"
+        "import sys\nfrom visuomotor.cli import main\n"
+        "for sub in ('', 'run', 'demo'):\n"
+        "    try:\n        main([sub, '--help'] if sub else ['--help'])\n"
         "    except SystemExit:\n        pass\n"
         f"print([m for m in {heavy!r} if m in sys.modules])"
     )

@@ -414,28 +414,6 @@ def test_cost_time_profiles_and_the_pusher_target_ramp():
     assert np.all(d.lx[:-1] == 0) and np.any(d.lx[-1] != 0)
 
 
-def test_rl_set_overrides_fields_with_their_types_and_refuses_unknown_ones(capsys):
-    from visuomotor.cli import main
-    from visuomotor.rl.run import apply_overrides, config_for_env
-
-    base = config_for_env("Pusher-v5")
-    cfg = apply_overrides(base, ["init_variance=0.3", "learner.kl_step=2", "costs.target_ramp=quadratic", "samples=7"])
-    assert cfg.init_variance == 0.3 and cfg.learner.kl_step == 2.0 and isinstance(cfg.learner.kl_step, float)
-    assert cfg.costs.target_ramp == "quadratic" and cfg.samples == 7
-    assert cfg.costs.tip_object == base.costs.tip_object  # the rest stays the environment's default
-    with pytest.raises(ValueError, match="unknown setting"):
-        apply_overrides(base, ["costs.nope=1"])
-    with pytest.raises(ValueError, match="not of type int"):
-        apply_overrides(base, ["samples=many"])
-    assert apply_overrides(base, ["gps=yes"]).gps and not apply_overrides(base, ["gps=Off"]).gps
-    with pytest.raises(ValueError, match="not of type bool"):  # never silently False
-        apply_overrides(base, ["gps=maybe"])
-    with pytest.raises(ValueError, match="target_ramp"):  # validated like a new config
-        apply_overrides(base, ["costs.target_ramp=linear"])
-    assert main(["rl", "--env", "Reacher-v5", "--out", "unused", "--set", "learner=1"]) == 2
-    assert "unknown setting" in capsys.readouterr().err
-
-
 def test_candidate_score_is_the_sharpest_moving_kept_point():
     from visuomotor.rl.pipeline import candidate_score
 

@@ -14,7 +14,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -36,18 +36,30 @@ WINDOW = 3
 class EncoderTrainConfig:
     """Everything ``train-encoder`` needs; saved as the run's ``config.json``."""
 
+    #: The episode file (.h5) whose images it trains on.
     data: str
+    #: The checkpoint and run folder.
     out: str
-    model: str = "spatial"
+    #: ``spatial``: the deep spatial autoencoder (Finn et al. 2016); ``cae``: the convolutional
+    #: autoencoder of Kase et al. 2019.
+    model: Literal["cae", "spatial"] = "spatial"
     epochs: int = 10
+    #: Images are resized to this many pixels square.
     image_size: int = 64
     seed: int = 0
+    #: Spatial: the smoothness penalty g_slow on the feature points' acceleration (METHODS B1);
+    #: ``--no-smoothness`` drops it.
     smoothness: bool = True
     smoothness_weight: float = 1.0
+    #: Windows of three consecutive frames per batch (the smoothness term needs three).
     batch_windows: int = 21
+    #: Adam's learning rate.
     lr: float = 3e-3
+    #: Share of the demos (whole demos) held out for validation.
     val_share: float = 0.1
+    #: CAE: the bottleneck size.
     features: int = 20
+    #: Spatial: feature points (the last convolution's channels).
     points: int = 16
     #: Feature-point selection (:class:`~visuomotor.encoders.keypoints.SelectionConfig`): least presence.
     min_presence: float = 0.5

@@ -3,11 +3,15 @@ MuJoCo or Gymnasium, so ``visuomotor --help`` answers at once."""
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 ENV_ID = "visuomotor/CompoundPush-v0"
 #: Task names of the command line and the Gymnasium ids they stand for.
+Task = Literal["compound-push"]
 TASKS: dict[str, str] = {"compound-push": ENV_ID}
 #: Evaluation conditions of ``compound-push`` (DESIGN.md).
-CONDITIONS: tuple[str, ...] = ("trained", "heldout", "distractor", "disturbed")
+Condition = Literal["trained", "heldout", "distractor", "disturbed"]
+CONDITIONS: tuple[str, ...] = get_args(Condition)
 #: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra
 #: object, the table colour, or both — to tell which of the two a policy is sensitive to.
 DISTRACTOR_PARTS: tuple[str, ...] = ("both", "object", "table")

@@ -22,12 +22,13 @@ from and is pulled back to: the authors' earlier single-attractor method), ``con
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, Literal, cast, get_args
 
 import torch
 from torch import nn
 
-CONSTRAINTS = ("multi", "single", "none")
+Constraint = Literal["multi", "single", "none"]
+CONSTRAINTS: tuple[str, ...] = get_args(Constraint)
 
 
 @dataclass

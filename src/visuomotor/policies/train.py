@@ -15,7 +15,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -25,7 +25,13 @@ from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.encoders.train import split_demos
 from visuomotor.envs.task_graph import TaskGraph
-from visuomotor.policies.attractor_lstm import CONSTRAINTS, AttractorLSTM, AttractorLSTMConfig, boundary_states
+from visuomotor.policies.attractor_lstm import (
+    CONSTRAINTS,
+    AttractorLSTM,
+    AttractorLSTMConfig,
+    Constraint,
+    boundary_states,
+)
 from visuomotor.training.checkpoint import file_sha256, save_checkpoint
 from visuomotor.training.loop import TrainConfig, fit, one_torch_thread
 
@@ -39,9 +45,15 @@ class PolicyTrainConfig:
     data: str
     encoder: str
     out: str
-    constraint: str = "multi"
+    #: The unit-boundary constraint (METHODS A4): ``multi``, one attractor per state between
+    #: units; ``single``, one for them all (the paper's baseline); ``none``.
+    constraint: Constraint = "multi"
+    #: Train on whole demos, no segmentation and no constraint (the paper's whole-episode baseline).
     whole_episodes: bool = False
+    #: Whole demos with the state carried across units and the constraint at each boundary; off: each
+    #: unit its own sequence, started from its initial state.
     chain: bool = True
+    #: Drop the steps where the demonstrator holds still (:func:`drop_holds`: they teach the network to stall).
     drop_holds: bool = True
     #: Rows of rest appended to every demo's last unit: copies of its final row, the arm at rest where the
     #: demo ended (HOME, the block in the goal). Without them the network never sees the arm *stay* at
@@ -51,18 +63,22 @@ class PolicyTrainConfig:
     #: the posture the demos start from (the start state's, e.g. HOME: the median first row of the demos
     #: that begin there). A demo ends on the first step that counts as success, at the edge of HOME's
     #: tolerance, so ``"last"`` teaches the policy to stop at that edge.
-    rest_posture: str = "start"
+    rest_posture: Literal["last", "start"] = "start"
     #: The constraint's weight (the model's own default, so there is one number).
     lam: float = AttractorLSTMConfig.lam
+    #: LSTM hidden units.
     hidden: int = 64
     epochs: int = 300
+    #: Sequences per batch.
     batch_size: int = 8
+    #: Adam's learning rate at the start of the schedule.
     lr: float = 6e-3
-    lr_schedule: str = "cosine"
+    #: ``cosine``: the rate decays to 2% of ``lr`` over the epochs; ``constant``.
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
     #: ``"last"``: keep the final epoch's weights (the cosine schedule ends at 2% of the rate); ``"best"``:
     #: the epoch with the lowest validation loss. The validation loss is measured with the measured image
     #: features and did not predict closed-loop success.
-    keep: str = "last"
+    keep: Literal["last", "best"] = "last"
     #: Replace a finished policy already in ``out`` (otherwise refused, so nothing is lost by accident).
     overwrite: bool = False
     #: A task graph JSON file to train with instead of the data file's own (its units are checked against it).
@@ -70,6 +86,7 @@ class PolicyTrainConfig:
     #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
     snapshot_every: int = 0
     seed: int = 0
+    #: Share of the demos (whole demos) held out for the validation loss.
     val_share: float = 0.1
     #: Training only: noise (std, normalised units) on the fed-back joint inputs, so the network learns
     #: to steer back from states off the demonstrations.
@@ -78,6 +95,7 @@ class PolicyTrainConfig:
     #: last value for the next ``feature_hold_steps`` steps (the targets stay measured). See
     #: :func:`hold_spans`; 0 = off.
     feature_hold: float = 0.1
+    #: How many steps a feature hold lasts: uniform between these two.
     feature_hold_steps: tuple[int, int] = (5, 20)
 
     def __post_init__(self) -> None:

@@ -1,29 +1,31 @@
 """The typed settings of ``visuomotor rl`` (METHODS B2): the run, its cost weights and the GPS policy.
 
 :class:`RLConfig` holds them all (the learner's own, :class:`~visuomotor.rl.learner.LearnerConfig`,
-nested); ``rl --set GROUP.FIELD=VALUE`` reaches every field.
+nested); ``rl --GROUP.FIELD VALUE`` reaches every field.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-from visuomotor.rl.costs import RAMPS
+from visuomotor.rl.costs import RAMPS, Ramp
 from visuomotor.rl.learner import LearnerConfig
-from visuomotor.rl.tasks import STATES
+from visuomotor.rl.tasks import STATES, State
 
 
 @dataclass
 class PolicyConfig:
     """The global policy and its S-step (defaults: a state policy of the size the GPS code uses)."""
 
+    #: Hidden units per layer and hidden layers of the policy network.
     hidden: int = 64
     layers: int = 2
     #: Adam steps per S-step, minibatches of ``batch`` (state, target) pairs drawn from all conditions.
     steps: int = 400
     #: Adam steps of the first S-step, from the random network to the controllers the stage starts from.
     first_steps: int = 2000
+    #: (state, target) pairs per minibatch; Adam's learning rate.
     batch: int = 128
     lr: float = 1e-3
     #: The time ``t / T`` as an extra input (design choice, module docstring).
@@ -31,7 +33,7 @@ class PolicyConfig:
     #: Whose rollouts the iterations after the first sample: ``"policy"`` (on-policy MDGPS) or
     #: ``"controllers"`` (off-policy: each condition's linear-Gaussian controller, which the KL bound
     #: keeps near the policy).
-    sampling: str = "policy"
+    sampling: Literal["policy", "controllers"] = "policy"
 
     def __post_init__(self) -> None:
         if min(self.hidden, self.layers, self.steps, self.first_steps, self.batch) < 1 or not self.lr > 0:
@@ -53,18 +55,22 @@ class CostWeights:
     """Weights of the cost terms (``0.5 l2 d^2 + 0.5 l1 log(alpha + d^2)`` each, distances in metres;
     feature points in the encoder's [-1, 1] units)."""
 
+    #: Oracle: fingertip to object, object to goal; vision/blind: fingertip to the push end, feature
+    #: points to the goal image's (their [-1, 1] units); the torque term on the actions.
     tip_object: float = 1.0
     object_goal: float = 10.0
     tip_target: float = 1.0
     features: float = 1.0
     torque: float = 1e-2
+    #: The squared and log terms' weights and the log term's offset (``alpha``).
     l2: float = 1.0
     l1: float = 1.0
     alpha: float = 1e-4
+    #: The last step's weight relative to the others.
     final_weight: float = 5.0
     #: Time profile of the vision and blind costs' target terms (tip to the push end, feature points to
     #: the goal image's): ``constant``, ``quadratic`` or ``final`` (:func:`costs.time_weights`).
-    target_ramp: str = "constant"
+    target_ramp: Ramp = "constant"
 
     def __post_init__(self) -> None:
         _check_choices(self, target_ramp=RAMPS)
@@ -72,15 +78,29 @@ class CostWeights:
 
 @dataclass
 class RLConfig:
-    env: str = "Pusher-v5"
-    state: str = "oracle"
+    """Everything ``rl`` needs (METHODS B2); the environment's preset (``configs/rl/<env>.json``) sets
+    what differs for it."""
+
+    #: The Gymnasium task.
+    env: Literal["Pusher-v5", "Reacher-v5"] = "Pusher-v5"
+    #: The controllers' state: the simulator's object positions (``oracle``), the spatial encoder's
+    #: feature points (``vision``, the four-stage pipeline) or the robot's own joints only (``blind``).
+    state: State = "oracle"
+    #: The run folder.
     out: str = "runs/rl"
+    #: Learner iterations (stage 4 for vision; stage 1 takes --stage1-iterations).
     iterations: int = 10
+    #: Rollouts per condition and iteration.
     samples: int = 5
+    #: Training conditions (object or target positions) with a controller each.
     initial_conditions: int = 4
     seed: int = 0
+    #: Noise-free rollouts per condition that measure the final distance.
     test_rollouts: int = 10
+    #: Every rollout moves the object (Reacher: the target) uniformly within this many metres.
     perturbation: float = 0.02
+    #: The initial controller: a PD law along a scripted joint path (Pusher: behind the object, then through
+    #: it), gains ``kp`` on the joint error and ``kd`` on the joint velocity, action variance ``init_variance``.
     init_variance: float = 0.1
     kp: float = 2.0
     kd: float = 0.5
@@ -90,28 +110,30 @@ class RLConfig:
     #: learner's controllers (for ``vision``, stage 4's) a last stage of ``gps_iterations`` trains one
     #: neural-network policy over the conditions from them.
     gps: bool = False
+    #: Iterations of the GPS stage.
     gps_iterations: int = 10
     #: The GPS stage's first KL step multiplier per condition: ``"reset"`` (1: its bound is to the
     #: linearised policy, another reference than the learner's) or ``"inherit"`` (the learner's last).
-    gps_step: str = "reset"
+    gps_step: Literal["reset", "inherit"] = "reset"
     #: What the GPS stage starts from besides the controllers: ``"none"``, or ``"previous"``, the previous
     #: stage's last rollouts per condition (``samples.safetensors``: its dynamics priors' trajectories) for
     #: its own priors and its first S-step (more states to imitate on, no extra trial; docs/gps.md).
-    gps_samples: str = "previous"
+    gps_samples: Literal["none", "previous"] = "previous"
+    #: The GPS policy.
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     #: Which controller a stage returns per condition: ``"last"`` (the final update, never sampled) or
     #: ``"best"`` (of the controllers the stage sampled, the one whose rollouts had the lowest mean
     #: cost; the learner's own measurement, like a best checkpoint by validation loss).
-    keep: str = "last"
+    keep: Literal["last", "best"] = "last"
     #: Stage 4's dynamics prior before its first iteration: ``"none"`` (its own samples only) or
     #: ``"images"``, seeded with the stage-2 image rollouts replayed as vision states
     #: (:func:`pipeline.stage2_trajectories`; no extra trial).
-    vision_prior: str = "none"
+    vision_prior: Literal["none", "images"] = "none"
     #: Stage 4's KL step multiplier per condition at its first iteration: ``"reset"`` (1, as a new
     #: learner) or ``"inherit"``, the multiplier stage 1 ended with on that condition (its start is stage
     #: 1's controller re-expressed, so the step that the predictions on it earned carries over; the
     #: multiplier still adapts from there within ``[min_step_mult, max_step_mult]``).
-    vision_step: str = "reset"
+    vision_step: Literal["reset", "inherit"] = "reset"
     #: Rollouts per condition and iteration of the vision pipeline's stage 4 (0: ``samples``, as stage 1).
     #: More samples per update steady the step adaptation and the kept controller's choice, both measured
     #: on the samples' mean cost under the 2 cm perturbation.
@@ -122,6 +144,7 @@ class RLConfig:
     #: encoder, from the run's seed. Candidate ``k`` has seed ``seed + 1000 k`` (candidate 0 is the
     #: single encoder's own run, so where it is chosen the encoder is the same as with 1).
     encoder_candidates: int = 1
+    #: Epochs of each candidate encoder before the choice.
     encoder_candidate_epochs: int = 3
 
     def __post_init__(self) -> None:
@@ -164,43 +187,4 @@ def config_for_env(env: str, **overrides: Any) -> RLConfig:
 
     preset = load_preset("rl", env) if env in preset_names("rl") else {}
     kw = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
-    return RLConfig(env=env, **kw)
-
-
-#: The nested settings of :class:`RLConfig` that ``--set GROUP.FIELD=VALUE`` reaches.
-GROUPS = ("learner", "costs", "policy")
-
-
-def apply_overrides(config: RLConfig, pairs: list[str]) -> RLConfig:
-    """``config`` with ``FIELD=VALUE`` settings applied (``rl --set``): a field of :class:`RLConfig`
-    (``init_variance``), of its :class:`LearnerConfig` (``learner.kl_step``), of its
-    :class:`CostWeights` (``costs.tip_object``) or of its GPS :class:`PolicyConfig` (``policy.hidden``);
-    each value is converted to the field's type and the result is validated as a new config would be."""
-    top = asdict(config)
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--set takes FIELD=VALUE, got {pair!r}")
-        group, _, name = key.rpartition(".")
-        if group not in ("", *GROUPS):
-            raise ValueError(
-                f"unknown setting {key!r}: use a field of RLConfig, learner.FIELD, costs.FIELD or policy.FIELD"
-            )
-        target = top if not group else top[group]
-        if name not in target or (not group and name in GROUPS):
-            known = sorted(k for k in target if k not in GROUPS)
-            raise ValueError(f"unknown setting {key!r}; {group or 'RLConfig'} has {known}")
-        current = target[name]
-        try:
-            target[name] = _parse_bool(raw) if isinstance(current, bool) else type(current)(raw)
-        except ValueError as err:
-            raise ValueError(f"--set {key}: {raw!r} is not of type {type(current).__name__}") from err
-    return RLConfig(**top)
-
-
-def _parse_bool(raw: str) -> bool:
-    """``true/false``, ``yes/no``, ``on/off``, ``1/0`` (any case); anything else is an error, never False."""
-    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
-    if raw.lower() not in value:
-        raise ValueError(f"{raw!r} is not a boolean")
-    return value[raw.lower()]
+    return RLConfig(**{**kw, "env": env})

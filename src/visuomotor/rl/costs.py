@@ -12,6 +12,7 @@ The distance term of the guided-policy-search code is
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -36,7 +37,8 @@ class Derivatives:
         return Derivatives(*(getattr(self, k) + getattr(other, k) for k in ("l", "lx", "lu", "lxx", "luu", "lux")))
 
 
-RAMPS = ("constant", "quadratic", "final")
+Ramp = Literal["constant", "quadratic", "final"]
+RAMPS: tuple[str, ...] = get_args(Ramp)
 
 
 def time_weights(T: int, final_weight: float, ramp: str = "constant") -> np.ndarray:

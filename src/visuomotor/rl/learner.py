@@ -49,11 +49,16 @@ def one_thread() -> Iterator[None]:
 class LearnerConfig:
     """Settings of the learner (defaults follow the guided-policy-search code's where it has them)."""
 
+    #: The KL bound per iteration before its multiplier (METHODS B2: ``KL(p_new || p_old) <= eps``).
     kl_step: float = 1.0
+    #: The bounds of the step multiplier that :func:`adapt_step` adapts.
     min_step_mult: float = 0.01
     max_step_mult: float = 10.0
+    #: Weight of the GMM prior in the dynamics fit (its pseudo-count scale).
     prior_strength: float = 1.0
+    #: Rollouts per condition the dynamics prior keeps (the most recent).
     prior_max_samples: int = 20
+    #: The GMM prior's most clusters, and the fewest points per cluster it allows.
     gmm_clusters: int = 20
     gmm_min_points: int = 40
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -229,7 +229,7 @@ def _r2(y: np.ndarray, pred: np.ndarray) -> float:
 def run_rl(
     config: RLConfig,
     encoder_dir: str | None = None,
-    encoder_kind: str = "spatial",
+    encoder_kind: Literal["cae", "spatial"] = "spatial",
     smoothness: bool = True,
     image_rollouts: int = 10,
     encoder_epochs: int = 10,
@@ -262,7 +262,7 @@ def run_rl(
 def _run_rl(
     config: RLConfig,
     encoder_dir: str | None,
-    encoder_kind: str,
+    encoder_kind: Literal["cae", "spatial"],
     smoothness: bool,
     image_rollouts: int,
     encoder_epochs: int,
@@ -407,7 +407,7 @@ def train_stage3_encoder(
     config: RLConfig,
     images: Path,
     enc_dir: Path,
-    encoder_kind: str,
+    encoder_kind: Literal["cae", "spatial"],
     smoothness: bool,
     epochs: int,
     progress: bool,

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from visuomotor.rl.checkpoints import load_controllers, load_samples, save_controllers, save_samples
-from visuomotor.rl.config import GROUPS, CostWeights, RLConfig, apply_overrides, config_for_env
+from visuomotor.rl.config import CostWeights, RLConfig, config_for_env
 from visuomotor.rl.controller import Actor, LinearGaussianController
 from visuomotor.rl.costs import SumCost
 from visuomotor.rl.learner import ConditionState, new_condition_state, update_condition
@@ -290,11 +290,9 @@ def _plots(out: Path, doc: dict[str, Any]) -> None:
 
 # Moved to their own modules (config, rollout, task_cost, checkpoints); still importable from here.
 __all__ = [
-    "GROUPS",
     "PUSH_HEIGHT",
     "CostWeights",
     "RLConfig",
-    "apply_overrides",
     "config_for_env",
     "disc_offset",
     "evaluate",

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from visuomotor.encoders.keypoints import KalmanFilter
-from visuomotor.rl.tasks import STATES, GymTask
+from visuomotor.rl.tasks import STATES, GymTask, State
 
 
 class StateBuilder:
@@ -18,7 +18,7 @@ class StateBuilder:
     point) with a constant-velocity Kalman filter: the state holds the filtered positions and velocities.
     """
 
-    def __init__(self, task: GymTask, kind: str, encoder: Any | None = None) -> None:
+    def __init__(self, task: GymTask, kind: State, encoder: Any | None = None) -> None:
         if kind not in STATES:
             raise ValueError(f"unknown state {kind!r}; choose one of {list(STATES)}")
         if kind == "vision" and encoder is None:

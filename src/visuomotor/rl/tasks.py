@@ -17,13 +17,14 @@ State vectors (``--state``), every part in SI units:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, Literal, cast, get_args
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-STATES = ("oracle", "vision", "blind")
+State = Literal["oracle", "vision", "blind"]
+STATES: tuple[str, ...] = get_args(State)
 
 #: Top-down cameras that frame arm, object and goal (the defaults are too far: the object is ~2 px).
 CAMERAS: dict[str, dict[str, Any]] = {

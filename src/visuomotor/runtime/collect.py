@@ -6,17 +6,19 @@ import time
 from collections.abc import Generator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from tqdm import tqdm
 
 from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs.names import Condition, Task
 from visuomotor.evaluation.rollout import rollout
 from visuomotor.runtime.workers import worker_pool
 
-POSITION_SETS = ("grid", "heldout")
+PositionSet = Literal["grid", "heldout"]
+POSITION_SETS: tuple[str, ...] = get_args(PositionSet)
 
 
 @dataclass
@@ -27,9 +29,11 @@ class CollectConfig:
     random extra object (the distractor condition's scenes, new objects every episode) the same way."""
 
     out: str
-    task: str = "compound-push"
-    condition: str = "trained"
-    positions: str = "grid"
+    task: Task = "compound-push"
+    #: The evaluation condition whose scenes are recorded (DESIGN.md).
+    condition: Condition = "trained"
+    #: Start positions: the 5 x 5 training grid or the held-out positions between its points.
+    positions: PositionSet = "grid"
     demos_per_position: int = 3
     recover_share: float = 0.2
     distractor_share: float = 0.0

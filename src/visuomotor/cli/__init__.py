@@ -44,23 +44,14 @@ def _position(text: str) -> tuple[float, float]:
     return x, y
 
 
-def cmd_collect(args: argparse.Namespace) -> int:
+def cmd_collect(argv: Sequence[str]) -> int:
+    from visuomotor.cli import typed
     from visuomotor.runtime.collect import CollectConfig, collect
 
-    config = CollectConfig(
-        out=args.out,
-        task=args.task,
-        condition=args.condition,
-        positions=args.positions,
-        demos_per_position=args.demos_per_position,
-        recover_share=args.recover_share,
-        distractor_share=args.distractor_share,
-        max_pushes=args.max_pushes,
-        image_size=args.image_size,
-        seed=args.seed,
-        overwrite=args.overwrite,
+    config, opts = typed.parse(
+        CollectConfig, typed.CollectOptions, argv, prog="visuomotor collect", description=HELP["collect"]
     )
-    result = collect(config, progress=not args.quiet, workers=args.workers)
+    result = collect(config, progress=not opts.quiet, workers=opts.workers)
     print(f"wrote {result['demos']} demos ({result['steps']} steps) to {result['out']} in {result['seconds']:.1f} s")
     if result["failed"]:
         print(f"warning: the expert failed on seeds {result['failed']}; those episodes were not kept", file=sys.stderr)
@@ -229,27 +220,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_train_encoder(args: argparse.Namespace) -> int:
+def cmd_train_encoder(argv: Sequence[str]) -> int:
+    from visuomotor.cli import typed
     from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 
-    config = EncoderTrainConfig(
-        data=args.data,
-        out=args.out,
-        model=args.model,
-        epochs=args.epochs,
-        image_size=args.image_size,
-        seed=args.seed,
-        smoothness=not args.no_smoothness,
-        sprites=not args.linear_decoder,
-        lr=args.lr,
-        val_share=args.val_share,
-        features=args.features,
-        points=args.points,
-        colour_jitter=args.colour_jitter,
-        max_demos=args.max_demos,
-        overwrite=args.overwrite,
+    config, opts = typed.parse(
+        EncoderTrainConfig,
+        typed.EncoderOptions,
+        argv,
+        prog="visuomotor train-encoder",
+        description=HELP["train-encoder"],
+        aliases=typed.ALIASES["train-encoder"],
     )
-    result = train_encoder(config, resume=args.resume, progress=not args.quiet)
+    result = train_encoder(config, resume=opts.resume, progress=not opts.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
     print(
         f"{config.model} encoder -> {result['out']}: best epoch {result['best_epoch']}, val loss "
@@ -268,28 +251,26 @@ def cmd_evaluate_encoder(args: argparse.Namespace) -> int:
     return 0
 
 
-def policy_config(args: argparse.Namespace) -> Any:
-    """The :class:`PolicyTrainConfig` of ``train-policy``'s flags; a flag left out keeps the config's default."""
+def policy_config(argv: Sequence[str]) -> tuple[Any, Any]:
+    """``train-policy``'s :class:`PolicyTrainConfig` and options from its command line."""
+    from visuomotor.cli import typed
     from visuomotor.policies.train import PolicyTrainConfig
 
-    knobs: tuple[str, ...] = ("constraint", "chain", "batch_size", "lam", "hidden", "epochs", "lr", "seed")
-    knobs += ("input_noise", "feature_hold", "rest_steps", "snapshot_every", "rest_posture", "task_graph")
-    given = {k: getattr(args, k) for k in knobs if getattr(args, k) is not None}
-    return PolicyTrainConfig(
-        data=args.data,
-        encoder=args.encoder,
-        out=args.out,
-        whole_episodes=args.whole_episodes,
-        overwrite=args.overwrite,
-        **given,
+    return typed.parse(
+        PolicyTrainConfig,
+        typed.PolicyOptions,
+        argv,
+        prog="visuomotor train-policy",
+        description=HELP["train-policy"],
+        aliases=typed.ALIASES["train-policy"],
     )
 
 
-def cmd_train_policy(args: argparse.Namespace) -> int:
+def cmd_train_policy(argv: Sequence[str]) -> int:
     from visuomotor.policies.train import train_policy
 
-    config = policy_config(args)
-    r = train_policy(config, resume=args.resume, progress=not args.quiet)
+    config, opts = policy_config(argv)
+    r = train_policy(config, resume=opts.resume, progress=not opts.quiet)
     print(
         f"policy ({config.effective_constraint}) -> {r['out']}: best epoch {r['best_epoch']}, val loss "
         f"{r['best_val_loss']:.4f}, decoding threshold {r['decoding']['threshold']:.3f}, {r['seconds']:.0f} s"
@@ -340,71 +321,82 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_rl(args: argparse.Namespace) -> int:
-    from visuomotor.rl.pipeline import JSON_KEYS, run_rl
-    from visuomotor.rl.run import apply_overrides, config_for_env
+def _peek(argv: Sequence[str], flag: str) -> str | None:
+    """The value of the last ``flag VALUE`` / ``flag=VALUE`` in ``argv`` (``None`` when absent)."""
+    value = None
+    for i, tok in enumerate(argv):
+        if tok == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif tok.startswith(flag + "="):
+            value = tok.partition("=")[2]
+    return value
 
-    config = config_for_env(
-        args.env,
-        state=args.state,
-        out=args.out,
-        iterations=args.iterations,
-        samples=args.samples,
-        initial_conditions=args.initial_conditions,
-        seed=args.seed,
-        gps=args.gps or None,
+
+def rl_config(argv: Sequence[str]) -> tuple[Any, Any]:
+    """``rl``'s :class:`RLConfig` (the ``--env``'s preset under the flags) and options."""
+    from visuomotor.cli import typed
+    from visuomotor.configs import load_preset, preset_names
+    from visuomotor.rl.config import RLConfig
+
+    env = _peek(argv, "--env")
+    if env is None and _peek(argv, typed.CONFIG_FLAG) is not None:
+        env = typed.load_config_file(str(_peek(argv, typed.CONFIG_FLAG)), RLConfig).get("env")
+    env = env if env is not None else RLConfig.env
+    preset = load_preset("rl", env) if env in preset_names("rl") else {}
+    return typed.parse(
+        RLConfig,
+        typed.RLOptions,
+        argv,
+        prog="visuomotor rl",
+        description=HELP["rl"],
+        defaults={**preset, "env": env, "out": typed.tyro.MISSING},
+        set_flag=True,
     )
-    config = apply_overrides(config, args.set or [])
+
+
+def cmd_rl(argv: Sequence[str]) -> int:
+    from visuomotor.rl.pipeline import JSON_KEYS, run_rl
+
+    config, opts = rl_config(argv)
     doc = run_rl(
         config,
-        encoder_dir=args.encoder,
-        video=args.video,
-        progress=not args.quiet,
-        oracle_iterations=args.stage1_iterations,
-        image_rollouts=args.image_rollouts,
+        encoder_dir=opts.encoder,
+        video=opts.video,
+        progress=not opts.quiet,
+        oracle_iterations=opts.stage1_iterations,
+        image_rollouts=opts.image_rollouts,
     )
     d = doc["final_distance_cm"]
     print(
-        f"rl {args.env} {args.state}: final distance {d['mean']:.2f} +- {d['std']:.2f} cm over "
+        f"rl {config.env} {config.state}: final distance {d['mean']:.2f} +- {d['std']:.2f} cm over "
         f"{config.test_rollouts} test rollouts x {config.initial_conditions} conditions, "
-        f"{doc['trials_per_condition']} trials per condition -> {args.out}"
+        f"{doc['trials_per_condition']} trials per condition -> {config.out}"
     )
     if doc.get("unseen", {}).get("positions"):
         u = doc["unseen"]
         who = "the policy" if doc.get("gps") else "the nearest condition's controller"
         print(f"  held-out object positions ({who}): {u['mean_cm']:.2f} +- {u['std_cm']:.2f} cm")
-    if args.json:
-        _write_json(args.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
+    if opts.json:
+        _write_json(opts.json, {**{k: doc[k] for k in JSON_KEYS}, **doc})
     return 0
+
+
+#: The commands whose flags are generated from their typed configs (cli/typed.py), with their help.
+HELP = {
+    "collect": "record expert demonstrations into an HDF5 episode file",
+    "train-encoder": "train an image encoder (CAE or spatial autoencoder)",
+    "train-policy": "train the multiple-attractor LSTM on unit-labelled demos",
+    "rl": "trajectory-centric RL (linear-Gaussian controllers, GMM-prior dynamics, LQR)",
+}
+TYPED = {"collect": cmd_collect, "train-encoder": cmd_train_encoder, "train-policy": cmd_train_policy, "rl": cmd_rl}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="visuomotor", description=__doc__)
     p.add_argument("--version", action="version", version=_version())
     sub = p.add_subparsers(dest="command", required=True)
-
-    c = sub.add_parser("collect", help="record expert demonstrations into an HDF5 episode file")
-    c.add_argument("--task", choices=sorted(TASKS), default="compound-push")
-    c.add_argument("--out", required=True, help="output .h5 file")
-    c.add_argument("--condition", choices=CONDITIONS, default="trained")
-    c.add_argument("--positions", choices=("grid", "heldout"), default="grid")
-    c.add_argument("--demos-per-position", type=int, default=3)
-    c.add_argument("--recover-share", type=float, default=0.2, help="share of the file that is disturbed episodes")
-    c.add_argument(
-        "--distractor-share", type=float, default=0.0, help="share of the file that is episodes with a distractor"
-    )
-    c.add_argument("--max-pushes", type=int, default=None, help="keep start positions needing at most N pushes")
-    c.add_argument("--image-size", type=int, default=64)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    c.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="record in N processes (the expert alone; the same file as one process writes)",
-    )
-    c.add_argument("--quiet", action="store_true", help="no progress bar")
-    c.set_defaults(func=cmd_collect)
+    for name, text in HELP.items():  # generated from their typed configs (cli/typed.py): listed here
+        sub.add_parser(name, help=text, add_help=False)
 
     i = sub.add_parser("inspect", help="summary and video of an episode file")
     i.add_argument("file")
@@ -481,33 +473,6 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--once", action="store_true", help="exit when the first client disconnects")
     sv.set_defaults(func=cmd_serve_robot)
 
-    te = sub.add_parser("train-encoder", help="train an image encoder (CAE or spatial autoencoder)")
-    te.add_argument("--data", required=True, help="episode file (.h5)")
-    te.add_argument("--model", choices=("cae", "spatial"), default="spatial")
-    te.add_argument("--out", required=True, help="checkpoint and run folder")
-    te.add_argument("--no-smoothness", action="store_true", help="spatial: drop the smoothness penalty g_slow")
-    te.add_argument(
-        "--linear-decoder", action="store_true", help="spatial: the paper's linear decoder alone, no point templates"
-    )
-    te.add_argument("--epochs", type=int, default=10)
-    te.add_argument("--image-size", type=int, default=64)
-    te.add_argument("--seed", type=int, default=0)
-    te.add_argument("--lr", type=float, default=3e-3)
-    te.add_argument("--val-share", type=float, default=0.1, help="share of demos held out for validation")
-    te.add_argument("--features", type=int, default=20, help="cae: bottleneck size")
-    te.add_argument("--points", type=int, default=16, help="spatial: feature points (last conv channels)")
-    te.add_argument(
-        "--colour-jitter",
-        type=float,
-        default=0.1,
-        help="augment: a random offset per colour channel and window, up to this share of the range (0: off)",
-    )
-    te.add_argument("--max-demos", type=int, default=0, help="train on the file's first N demos only (0: all)")
-    te.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
-    te.add_argument("--overwrite", action="store_true", help="replace a finished checkpoint in --out")
-    te.add_argument("--quiet", action="store_true", help="no progress bar")
-    te.set_defaults(func=cmd_train_encoder)
-
     ee = sub.add_parser("evaluate-encoder", help="how well an encoder's features locate the block")
     ee.add_argument("--encoder", required=True, help="encoder checkpoint folder")
     ee.add_argument("--data", required=True, help="test episode file (positions the encoder never saw)")
@@ -516,95 +481,11 @@ def build_parser() -> argparse.ArgumentParser:
     ee.add_argument("--video", help="write a video with the kept feature points drawn")
     ee.set_defaults(func=cmd_evaluate_encoder)
 
-    tp = sub.add_parser("train-policy", help="train the multiple-attractor LSTM on unit-labelled demos")
-    tp.add_argument("--data", required=True, help="episode file with unit labels")
-    tp.add_argument("--encoder", required=True, help="encoder checkpoint folder (copied into the policy)")
-    tp.add_argument("--out", required=True, help="policy checkpoint and run folder")
-    # Training knobs default to None here: PolicyTrainConfig holds the defaults (one place).
-    tp.add_argument("--constraint", choices=("multi", "single", "none"), help="default: multi")
-    tp.add_argument("--whole-episodes", action="store_true", help="train on whole demos (no segmentation)")
-    tp.add_argument(
-        "--chain",
-        action=argparse.BooleanOptionalAction,
-        help="whole demos with the state carried across units and the constraint at each boundary (the "
-        "default); --no-chain: each unit its own sequence, started from its initial state",
-    )
-    tp.add_argument("--batch-size", type=int)
-    tp.add_argument("--lambda", dest="lam", type=float, help="weight of the attractor constraint")
-    tp.add_argument("--hidden", type=int)
-    tp.add_argument("--epochs", type=int)
-    tp.add_argument("--lr", type=float)
-    tp.add_argument("--seed", type=int)
-    tp.add_argument("--input-noise", type=float, help="training: noise (std) on the joint inputs, normalised units")
-    tp.add_argument(
-        "--rest-posture",
-        choices=("last", "start"),
-        help="where the rows of rest hold the arm: the demo's last posture or the start posture (HOME)",
-    )
-    tp.add_argument(
-        "--rest-steps",
-        type=int,
-        help="training: rows of rest (the demo's final row repeated) appended to every demo's last unit",
-    )
-    tp.add_argument(
-        "--snapshot-every",
-        type=int,
-        help="also save the weights every N epochs as OUT/train_state/epoch_NNNN.safetensors (0 = none)",
-    )
-    tp.add_argument(
-        "--feature-hold",
-        type=float,
-        help="training: chance per step that the image-feature inputs freeze for 5-20 steps (0 = off)",
-    )
-    tp.add_argument("--task-graph", help="train with this task graph (a JSON file) instead of the data file's own")
-    tp.add_argument("--resume", action="store_true")
-    tp.add_argument("--overwrite", action="store_true", help="replace a finished checkpoint in --out")
-    tp.add_argument("--quiet", action="store_true", help="no progress bar")
-    tp.set_defaults(func=cmd_train_policy)
-
     an = sub.add_parser("analyze", help="hidden-state PCA and attractor figures of a policy")
     an.add_argument("--policy", required=True)
     an.add_argument("--data", required=True)
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_analyze)
-
-    rl = sub.add_parser("rl", help="trajectory-centric RL (linear-Gaussian controllers, GMM-prior dynamics, LQR)")
-    rl.add_argument("--env", choices=("Pusher-v5", "Reacher-v5"), default="Pusher-v5")
-    rl.add_argument("--state", choices=("oracle", "vision", "blind"), default="oracle")
-    rl.add_argument("--encoder", default=None, help="encoder folder for --state vision (else the pipeline trains one)")
-    rl.add_argument("--out", required=True, help="run folder")
-    rl.add_argument("--iterations", type=int, default=10)
-    rl.add_argument(
-        "--samples",
-        type=int,
-        default=5,
-        help="rollouts per condition and iteration (Pusher's vision stage 4 takes --set vision_samples, default 8; "
-        "vision_samples=0 follows --samples)",
-    )
-    rl.add_argument("--initial-conditions", type=int, default=4)
-    rl.add_argument("--seed", type=int, default=0)
-    rl.add_argument("--json", default=None, help="write final distance, trials and cost curve here")
-    rl.add_argument("--video", default=None, help="video of the final controllers (.mp4 or .gif)")
-    rl.add_argument(
-        "--stage1-iterations", type=int, default=None, help="vision: iterations of stage 1 (default: --iterations)"
-    )
-    rl.add_argument("--image-rollouts", type=int, default=10, help="vision: stage-2 rollouts with images per condition")
-    rl.add_argument(
-        "--set",
-        action="append",
-        metavar="FIELD=VALUE",
-        help="change a setting of the run: an RLConfig field (init_variance=0.3), learner.FIELD or costs.FIELD; "
-        "repeatable",
-    )
-    rl.add_argument(
-        "--gps",
-        action="store_true",
-        help="guided policy search after the controllers (vision: as stage 5): one neural-network policy over "
-        "the conditions for --set gps_iterations (default 10), tested on the conditions and on held-out "
-        "object positions (docs/gps.md)",
-    )
-    rl.add_argument("--quiet", action="store_true", help="no progress bar")
-    rl.set_defaults(func=cmd_rl)
 
     d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
     d.add_argument("--out", default=None, help="run folder (default runs/demo, or runs/demo_rl for spatial-rl)")
@@ -634,18 +515,19 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)  # before any torch import: --help answers at once
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in TYPED:
+        command, run = argv[0], lambda: TYPED[command](argv[1:])
+    else:
+        args = build_parser().parse_args(argv)  # before any torch import: --help answers at once
+        command, run = args.command, lambda: args.func(args)
     from visuomotor.training.loop import NonFiniteLossError
 
     try:
-        return int(args.func(args) or 0)
+        return int(run() or 0)
     except (ValueError, OSError, IndexError, NonFiniteLossError) as exc:
         from visuomotor.data.episodes import DatasetError
 
         kind = "dataset error" if isinstance(exc, DatasetError) else "error"
-        print(f"visuomotor {args.command}: {kind}: {exc}", file=sys.stderr)
+        print(f"visuomotor {command}: {kind}: {exc}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
