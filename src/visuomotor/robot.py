@@ -7,13 +7,54 @@ maximum change per step relative to the measured joints, so a learned policy can
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
 
 class UnsafeCommandError(ValueError):
     """A command that must not reach a robot (NaN, infinite, or of the wrong shape)."""
+
+
+@dataclass(frozen=True)
+class CommandSpace:
+    """How a robot takes the next proprioceptive state that a policy predicts (``joints [J]``).
+
+    ``joint_position``: the command is that state itself, absolute joint targets (the robot clamps them,
+    :func:`clamp_command`). ``cartesian_delta`` (e.g. Fetch): the command is the displacement of the
+    proprioceptive entries ``delta_dims`` divided by ``scale`` (metres per unit command), followed by the
+    entries ``absolute_dims`` as predicted (a gripper command), all clipped to ``[low, high]``.
+    """
+
+    kind: Literal["joint_position", "cartesian_delta"] = "joint_position"
+    delta_dims: tuple[int, ...] = ()
+    scale: float = 1.0
+    absolute_dims: tuple[int, ...] = ()
+    low: float = -1.0
+    high: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind == "cartesian_delta" and (not self.delta_dims or not 0 < self.scale < float("inf")):
+            raise ValueError(f"CommandSpace: cartesian_delta needs delta_dims and a positive scale, got {self}")
+
+    def step_bounds(self, joints: int, max_step: float) -> np.ndarray:
+        """The largest change per step of each proprioceptive entry that a command can ask for."""
+        if self.kind == "joint_position":
+            return np.full(joints, float(max_step))
+        bound = np.full(joints, np.inf)
+        bound[list(self.delta_dims)] = self.scale * max(abs(self.low), abs(self.high))
+        return bound
+
+    def command(self, target: np.ndarray, current: np.ndarray) -> np.ndarray:
+        """The robot's command for reaching ``target`` from ``current`` (both ``[J]``)."""
+        t, c = np.asarray(target, dtype=np.float64), np.asarray(current, dtype=np.float64)
+        if t.shape != c.shape or not (np.all(np.isfinite(t)) and np.all(np.isfinite(c))):
+            raise UnsafeCommandError(f"command target {t.tolist()} from {c.tolist()}: not finite or wrong shape")
+        if self.kind == "joint_position":
+            return t
+        d, a = list(self.delta_dims), list(self.absolute_dims)
+        return np.clip(np.concatenate([(t[d] - c[d]) / self.scale, t[a]]), self.low, self.high)
 
 
 @runtime_checkable

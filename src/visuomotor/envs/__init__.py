@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, TASKS
+from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, FETCH_PICK_PLACE_ID, TASKS
 
 if TYPE_CHECKING:
     from visuomotor.envs.compound_push import CompoundPushEnv, condition_positions
@@ -37,7 +37,7 @@ def __getattr__(name: str) -> Any:
 
 
 def register_envs() -> None:
-    """Register ``visuomotor/CompoundPush-v0`` (idempotent)."""
+    """Register ``visuomotor/CompoundPush-v0`` and ``visuomotor/FetchPickAndPlace-v0`` (idempotent)."""
     import gymnasium as gym
 
     from visuomotor.envs.geometry import DEFAULT_TASK
@@ -47,6 +47,14 @@ def register_envs() -> None:
             id=ENV_ID,
             entry_point="visuomotor.envs.compound_push:CompoundPushEnv",
             max_episode_steps=DEFAULT_TASK.time_limit,
+        )
+    if FETCH_PICK_PLACE_ID not in gym.registry:
+        from visuomotor.envs.fetch import FETCH
+
+        gym.register(
+            id=FETCH_PICK_PLACE_ID,
+            entry_point="visuomotor.envs.fetch:FetchPickPlaceEnv",
+            max_episode_steps=FETCH.time_limit,
         )
 
 
@@ -60,6 +68,28 @@ def make_task_env(task: str = "compound-push", image_size: int = 64) -> Any:
     return gym.make(TASKS[task], image_size=image_size)
 
 
+def make_expert(task: str, env: Any) -> Any:
+    """The scripted demonstrator of ``task`` for its (unwrapped) environment ``env``."""
+    if task == "fetch-pick-place":
+        from visuomotor.envs.fetch_expert import FetchExpert
+
+        return FetchExpert(env)
+    from visuomotor.envs.expert import ScriptedExpert
+
+    return ScriptedExpert(env)
+
+
+def task_geometry(task: str) -> Any:
+    """The numbers of ``task`` (start positions, control rate): ``TaskGeometry`` or ``FetchGeometry``."""
+    if task == "fetch-pick-place":
+        from visuomotor.envs.fetch import FETCH
+
+        return FETCH
+    from visuomotor.envs.geometry import DEFAULT_TASK
+
+    return DEFAULT_TASK
+
+
 __all__ = [
     "COMPOUND_PUSH_GRAPH",
     "CONDITIONS",
@@ -67,6 +97,7 @@ __all__ = [
     "DEFAULT_TASK",
     "DISTRACTOR_PARTS",
     "ENV_ID",
+    "FETCH_PICK_PLACE_ID",
     "JOINT_NAMES",
     "TASKS",
     "ArmGeometry",
@@ -75,6 +106,8 @@ __all__ = [
     "TaskGraph",
     "Unit",
     "condition_positions",
+    "make_expert",
     "make_task_env",
     "register_envs",
+    "task_geometry",
 ]

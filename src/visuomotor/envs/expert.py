@@ -16,7 +16,7 @@ import numpy as np
 
 from visuomotor.envs.compound_push import CompoundPushEnv
 from visuomotor.envs.kinematics import forward_kinematics, inverse_kinematics
-from visuomotor.envs.task_graph import Unit, UnitSegment
+from visuomotor.envs.task_graph import UnitLabels, UnitSegment
 
 
 class ExpertPlanningError(RuntimeError):
@@ -89,11 +89,7 @@ class ScriptedExpert:
 
     def _begin(self, state: str, align: bool) -> None:
         """Plan afresh from attractor ``state`` and the arm's measured joints, no unit open."""
-        self.state = state
-        self.segments: list[UnitSegment] = []
-        self._open: tuple[Unit, int] | None = None
-        self.done = False
-        self._t = 0
+        self.labels = UnitLabels(self.env.task_graph, state)
         self._q_cmd = self.env.joints()
         self._queue: list[np.ndarray] = []
         self._phases: list[Phase] = []
@@ -102,7 +98,7 @@ class ScriptedExpert:
 
     @property
     def current_unit(self) -> str | None:
-        return self._open[0].name if self._open else None
+        return self.labels.current
 
     def act(self, observation: dict | None = None) -> np.ndarray:
         """Next absolute joint targets ``[5]``; the observation is unused (the expert reads the simulator)."""
@@ -111,39 +107,27 @@ class ScriptedExpert:
             if self._phases:
                 self._queue = self._phases.pop(0)()
                 continue
-            self._close_unit()
-            if self.done:
+            self.labels.close_unit()
+            if self.labels.done:
                 self._queue = [self._q_cmd.copy()]
                 break
             self._start_next_unit()
         q = self._queue.pop(0)
         self._q_cmd = q
-        self._t += 1
+        self.labels.t += 1
         return q.astype(np.float32)
 
     def units(self, total_steps: int) -> list[UnitSegment]:
         """The labelled units so far, the open one closed at ``total_steps`` (t_end exclusive)."""
-        segments = list(self.segments)
-        if self._open:
-            unit, t0 = self._open
-            segments.append(UnitSegment(unit.name, unit.from_state, unit.to_state, t0, total_steps))
-        return segments
+        return self.labels.units(total_steps)
 
     # ------------------------------------------------------------------ the state machine
-    def _close_unit(self) -> None:
-        if self._open:
-            unit, t0 = self._open
-            self.segments.append(UnitSegment(unit.name, unit.from_state, unit.to_state, t0, self._t))
-            self._open = None
-            self.state = unit.to_state
-            self.done = unit.name == "finish"
-
     def _start_next_unit(self) -> None:
         env, task = self.env, self.env.task
         bx, by = env.block_pose()[:2]
-        if self.state == "HOME":
+        if self.labels.state == "HOME":
             name = "approach" if task.on_line(bx) else "approach_relocate"
-        elif self.state == "AT_BLOCK":
+        elif self.labels.state == "AT_BLOCK":
             name = "relocate"
         elif task.in_goal(bx, by):
             name = "finish"
@@ -151,7 +135,7 @@ class ScriptedExpert:
             name = "recover"
         else:
             name = "push"
-        self._open = (env.task_graph.unit(name), self._t)
+        self.labels.open_unit(name)
         self._aborted = False
         self._phases = getattr(self, f"_plan_{name}")()
         if self._align:

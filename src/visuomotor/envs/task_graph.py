@@ -156,3 +156,41 @@ COMPOUND_PUSH_GRAPH = TaskGraph(
     start_state="HOME",
     final_state="HOME",
 )
+
+
+class UnitLabels:
+    """A demonstrator's record of the units it runs: the closed segments, the open unit, the state it is in.
+
+    ``step()`` counts a command; ``open_unit(name)`` starts a unit of ``graph`` at the current step,
+    ``close_unit()`` ends it there (the state becomes its ``to_state``; ``done`` once in the final state).
+    """
+
+    def __init__(self, graph: TaskGraph, state: str) -> None:
+        self.graph, self.state = graph, state
+        self.segments: list[UnitSegment] = []
+        self._open: tuple[Unit, int] | None = None
+        self.done = False
+        self.t = 0
+
+    @property
+    def current(self) -> str | None:
+        return self._open[0].name if self._open else None
+
+    def open_unit(self, name: str) -> None:
+        self._open = (self.graph.unit(name), self.t)
+
+    def close_unit(self) -> None:
+        if self._open:
+            unit, t0 = self._open
+            self.segments.append(UnitSegment(unit.name, unit.from_state, unit.to_state, t0, self.t))
+            self._open = None
+            self.state = unit.to_state
+            self.done = unit.to_state == self.graph.final_state
+
+    def units(self, total_steps: int) -> list[UnitSegment]:
+        """The labelled units so far, the open one closed at ``total_steps`` (t_end exclusive)."""
+        segments = list(self.segments)
+        if self._open:
+            unit, t0 = self._open
+            segments.append(UnitSegment(unit.name, unit.from_state, unit.to_state, t0, total_steps))
+        return segments

@@ -13,8 +13,15 @@ from typing import Any
 from tqdm import tqdm
 
 from visuomotor.data.video import annotate, write_video
-from visuomotor.envs import CONDITIONS, DISTRACTOR_PARTS, TASKS, condition_positions, make_task_env
-from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs import (
+    CONDITIONS,
+    DISTRACTOR_PARTS,
+    TASKS,
+    condition_positions,
+    make_expert,
+    make_task_env,
+    task_geometry,
+)
 from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
 from visuomotor.policies.base import Policy
@@ -43,6 +50,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
+        if self.task != "compound-push" and (self.min_pushes or self.max_pushes):
+            raise ValueError(f"RunConfig.min_pushes / max_pushes: compound-push's, not {self.task!r}'s")
         if self.condition not in CONDITIONS:
             raise ValueError(f"RunConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
         if self.distractor_parts not in DISTRACTOR_PARTS:
@@ -65,7 +74,7 @@ class RunConfig:
         """The start positions episodes cycle through."""
         if self.position is not None:
             return [self.position]
-        positions = condition_positions(self.condition)
+        positions = condition_positions(self.condition, task_geometry(self.task))
         if self.min_pushes is not None:
             positions = [p for p in positions if DEFAULT_TASK.pushes_needed(p[1]) >= self.min_pushes]
         if self.max_pushes is not None:
@@ -81,15 +90,20 @@ class RunConfig:
         return options
 
 
-def load_policy(spec: str, env: Any) -> Policy:
-    """``"expert"`` gives the scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
+def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
+    """``"expert"`` gives the task's scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
     if spec == "expert":
-        return ScriptedExpert(env.unwrapped)
-    from visuomotor.policies.runner import load_policy_folder
+        return make_expert(task, env.unwrapped)
+    from visuomotor.policies.runner import CommandedPolicy, load_policy_folder
 
     if not Path(spec).is_dir():
         raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
-    return load_policy_folder(spec, env.unwrapped.max_joint_step)
+    base = env.unwrapped
+    space = getattr(base, "command_space", None)
+    if space is None or space.kind == "joint_position":
+        return load_policy_folder(spec, base.max_joint_step)
+    bounds = space.step_bounds(base.observation_space["joints"].shape[0], 1.0)
+    return CommandedPolicy(load_policy_folder(spec, bounds), space)
 
 
 def run_episodes(
@@ -103,7 +117,7 @@ def run_episodes(
     env = make_task_env(config.task, image_size=config.image_size)
     results: list[EpisodeResult] = []
     try:
-        policy = load_policy(config.policy, env)
+        policy = load_policy(config.policy, env, config.task)
         bar = tqdm(range(config.episodes), desc=f"run {config.condition}", unit="ep", disable=not progress)
         for i in bar:
             r = rollout(

@@ -19,7 +19,7 @@ from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
-from visuomotor.robot import UnsafeCommandError
+from visuomotor.robot import CommandSpace, UnsafeCommandError
 from visuomotor.training.checkpoint import (
     CheckpointError,
     build_and_load,
@@ -91,7 +91,7 @@ class AttractorPolicy:
         model: AttractorLSTM,
         graph: TaskGraph,
         decoder: AttractorDecoder,
-        max_step: float,
+        max_step: float | np.ndarray,
         stop_factor: float = 3.0,
     ) -> None:
         self.encoder, self.model, self.graph, self.decoder = encoder.eval(), model.eval(), graph, decoder
@@ -119,12 +119,21 @@ class AttractorPolicy:
         command = self.model.denormalise_joints(pred[0, self.model.config.feature_dim :]).numpy()
         if not np.all(np.isfinite(command)):
             raise UnsafeCommandError(f"the policy predicted a non-finite command {command.tolist()}; robot stopped")
-        jump = float(np.max(np.abs(command - joints[0].numpy())))
-        if jump > self.stop_factor * self.max_step:
-            raise UnsafeCommandError(
-                f"the policy asked for a {jump:.3f} rad step (limit {self.stop_factor} x "
-                f"{self.max_step} rad); robot stopped"
-            )
+        if np.ndim(self.max_step) == 0:
+            jump = float(np.max(np.abs(command - joints[0].numpy())))
+            if jump > self.stop_factor * self.max_step:
+                raise UnsafeCommandError(
+                    f"the policy asked for a {jump:.3f} rad step (limit {self.stop_factor} x "
+                    f"{self.max_step} rad); robot stopped"
+                )
+        else:  # one bound per entry (a Cartesian robot: metres for the gripper, none for the fingers)
+            ratio = np.abs(command - joints[0].numpy()) / self.max_step
+            if np.any(ratio > self.stop_factor):
+                bound = np.asarray(self.max_step).tolist()
+                raise UnsafeCommandError(
+                    f"the policy asked for {float(np.max(ratio)):.2f} x its step bound {bound} "
+                    f"(limit {self.stop_factor}); robot stopped"
+                )
         state = torch.cat(self.hc, dim=1)[0].numpy()
         name, dist = self.decoder(state)
         self.states.append(name)
@@ -140,7 +149,29 @@ class AttractorPolicy:
         return collapse_states(self.states)
 
 
-def load_policy_folder(folder: str | Path, max_step: float) -> AttractorPolicy:
+class CommandedPolicy:
+    """A policy that predicts the next proprioceptive state, commanding a robot through its
+    :class:`~visuomotor.robot.CommandSpace` (e.g. Cartesian displacements); the rest is the policy's."""
+
+    def __init__(self, policy: AttractorPolicy, space: CommandSpace) -> None:
+        self.policy, self.space = policy, space
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        target = self.policy.act(observation)
+        return self.space.command(target, observation["joints"]).astype(np.float32)
+
+    def units(self, total_steps: int) -> list[UnitSegment]:
+        return self.policy.units(total_steps)
+
+    @property
+    def states(self) -> list[str]:
+        return self.policy.states
+
+
+def load_policy_folder(folder: str | Path, max_step: float | np.ndarray) -> AttractorPolicy:
     """Load a policy folder (``config.json``, ``model.safetensors``, ``encoder/``) without unpickling."""
     folder = Path(folder)
     doc = read_checkpoint_config(folder, "policy")

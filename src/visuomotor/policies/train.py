@@ -332,7 +332,8 @@ def rest_at_end(
     rest_action = final["actions"][-1:]
     if posture is not None:
         rows["joints"] = posture[None].to(demo["joints"].dtype)
-        rest_action = posture[None].numpy().astype(demo["actions"].dtype)
+        if demo["actions"].shape[1] == posture.shape[0]:  # joint targets: the posture is the command
+            rest_action = posture[None].numpy().astype(demo["actions"].dtype)
     out = dict(demo)
     for key, row in rows.items():
         out[key] = torch.cat([demo[key], row.expand(steps, -1)])

@@ -11,9 +11,8 @@ from typing import Any, Literal, get_args
 from tqdm import tqdm
 
 from visuomotor.data.episodes import Episode, EpisodeWriter
-from visuomotor.envs import CONDITIONS, DEFAULT_TASK, make_task_env
-from visuomotor.envs.expert import ScriptedExpert
-from visuomotor.envs.names import Condition, Task
+from visuomotor.envs import CONDITIONS, make_expert, make_task_env, task_geometry
+from visuomotor.envs.names import TASKS, Condition, Task
 from visuomotor.evaluation.rollout import rollout
 from visuomotor.runtime.workers import worker_pool
 
@@ -43,8 +42,10 @@ class CollectConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
-        if self.task != "compound-push":
-            raise ValueError(f"CollectConfig.task: unknown task {self.task!r}; available: ['compound-push']")
+        if self.task not in TASKS:
+            raise ValueError(f"CollectConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
+        if self.max_pushes is not None and self.task != "compound-push":
+            raise ValueError("CollectConfig.max_pushes applies to compound-push only")
         if self.condition not in CONDITIONS:
             raise ValueError(f"CollectConfig.condition must be one of {list(CONDITIONS)}, got {self.condition!r}")
         if self.positions not in POSITION_SETS:
@@ -65,7 +66,7 @@ class CollectConfig:
 
     def plan(self) -> list[dict[str, Any]]:
         """Every episode to record: ``{"seed", "options"}``; episode i uses seed ``seed + i``."""
-        task = DEFAULT_TASK
+        task = task_geometry(self.task)
         base = task.heldout_positions() if self.positions == "heldout" else task.grid_positions()
         if self.max_pushes is not None:
             base = [p for p in base if task.pushes_needed(p[1]) <= self.max_pushes]
@@ -93,7 +94,7 @@ def _expert_chunk(task: str, image_size: int, items: list[dict[str, Any]]) -> li
     successful episode, or ``None`` for a failed one, in plan order."""
     env = make_task_env(task, image_size=image_size)
     try:
-        expert = ScriptedExpert(env.unwrapped)
+        expert = make_expert(task, env.unwrapped)
         results = (rollout(env, expert, item["seed"], item["options"], record=True) for item in items)
         return [r.episode if r.success else None for r in results]
     finally:
@@ -128,7 +129,7 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
     plan = config.plan()
     env = make_task_env(config.task, image_size=config.image_size)
     base = env.unwrapped
-    expert = ScriptedExpert(base)
+    expert = make_expert(config.task, base)
     parallel = workers > 1
     if parallel:  # the workers render; this process only writes
         env.close()

@@ -1,0 +1,315 @@
+"""Gymnasium-Robotics' FetchPickAndPlace (its MuJoCo model, dynamics and success test) as a compound task.
+
+The wrapper adds what the project's contract asks of a task (DESIGN.md): a fixed close camera with shadows
+and reflections off, ``{"image", "joints"}`` observations (``joints``: the gripper's position in the table
+frame, its finger opening in metres and the last finger command), the conditions, and ``info`` with
+``block_pose``, ``attractor``, ``in_goal`` and ``is_success``. The action is Fetch's own: a Cartesian gripper
+displacement (1 = 5 cm) and a finger command, each in [-1, 1]; :data:`COMMAND_SPACE` says so to a policy
+that predicts the next ``joints``.
+
+The task graph: HOME -approach-> ABOVE_BLOCK -grasp-> GRASPED -transport-> AT_GOAL -place-> PLACED
+-retreat-> HOME, and ``regrasp`` GRASPED -> ABOVE_BLOCK when the lifted gripper holds no block (a missed
+grasp, or the disturbed condition's block pulled out of the fingers as they lift it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from visuomotor.envs.task_graph import TaskGraph, Unit
+from visuomotor.robot import CommandSpace
+
+FETCH_GRAPH = TaskGraph(
+    name="fetch-pick-place",
+    states=("HOME", "ABOVE_BLOCK", "GRASPED", "AT_GOAL", "PLACED"),
+    units=(
+        Unit("approach", "HOME", "ABOVE_BLOCK", "open fingers over the block"),
+        Unit("grasp", "ABOVE_BLOCK", "GRASPED", "down, close, lift"),
+        Unit("transport", "GRASPED", "AT_GOAL", "the block between the fingers"),
+        Unit("regrasp", "GRASPED", "ABOVE_BLOCK", "no block between the fingers: back over it"),
+        Unit("place", "AT_GOAL", "PLACED", "down, open, up"),
+        Unit("retreat", "PLACED", "HOME", "back to the start posture"),
+    ),
+    start_state="HOME",
+    final_state="HOME",
+)
+
+
+@dataclass(frozen=True)
+class FetchGeometry:
+    """The task's numbers (table frame: origin under the gripper's start, x away from the robot's base, y to
+    its left, metres); they define success for every Fetch figure."""
+
+    #: Block start grid (x, y): 3 x 3 positions 5 cm apart; held out: the 4 cell centres.
+    grid_x: tuple[float, ...] = (-0.05, 0.0, 0.05)
+    grid_y: tuple[float, ...] = (-0.15, -0.10, -0.05)
+    #: The goal on the table (Gymnasium-Robotics' success test: the block within 5 cm of it).
+    goal: tuple[float, float] = (0.0, 0.12)
+    distance_threshold: float = 0.05
+    #: Carry height of the gripper above the block's resting centre, and "at" tolerances.
+    lift: float = 0.10
+    tolerance: float = 0.015
+    #: Finger opening (sum of both finger joints, m) above which the gripper counts as open.
+    open_width: float = 0.06
+    #: 25 control steps/s (20 substeps of 2 ms); the time limit in steps.
+    time_limit: int = 250
+    #: Disturbed: the block leaves the fingers once, dropped this far (m) from them.
+    drop: tuple[float, float] = (0.03, 0.06)
+
+    def grid_positions(self) -> list[tuple[float, float]]:
+        return [(x, y) for y in self.grid_y for x in self.grid_x]
+
+    def heldout_positions(self) -> list[tuple[float, float]]:
+        xs = [(a + b) / 2 for a, b in zip(self.grid_x, self.grid_x[1:], strict=False)]
+        ys = [(a + b) / 2 for a, b in zip(self.grid_y, self.grid_y[1:], strict=False)]
+        return [(x, y) for y in ys for x in xs]
+
+    @property
+    def control_hz(self) -> float:
+        return 25.0
+
+
+FETCH = FetchGeometry()
+#: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
+#: finger command as predicted (``joints[4]``).
+COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
+#: The camera: beside the table, looking down at 55 degrees; the block spans about 4 pixels at 64x64.
+CAMERA = {"distance": 0.85, "azimuth": 90.0, "elevation": -55.0, "lookat": np.array([1.30, 0.75, 0.42])}
+
+
+def _joint_dims(model: Any, joint_id: int, free: int, ball: int) -> int:
+    kind = int(model.jnt_type[joint_id])
+    return free if kind == int(mujoco.mjtJoint.mjJNT_FREE) else ball if kind == int(mujoco.mjtJoint.mjJNT_BALL) else 1
+
+
+def _joint(model: Any, name: str) -> int:
+    joint_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name))
+    if joint_id < 0:
+        raise KeyError(f"no joint {name!r} in the model")
+    return joint_id
+
+
+def _import_robotics() -> Any:
+    """``gymnasium_robotics``, imported without its notice about the Adroit tasks on stderr (not used here)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium_robotics
+    return gymnasium_robotics
+
+
+def patch_joint_helpers() -> None:
+    """Make Gymnasium-Robotics 1.4.2's joint helpers work with MuJoCo 4: they test ``model.jnt_type[i] in
+    (mjJNT_HINGE, mjJNT_SLIDE)``, which a numpy integer no longer satisfies there, so every Fetch env fails
+    at creation. The replacements compare plain integers and index the same slices."""
+    _import_robotics()
+    from gymnasium_robotics.utils import mujoco_utils
+
+    def set_joint_qpos(model: Any, data: Any, name: str, value: Any) -> None:
+        j = _joint(model, name)
+        a = model.jnt_qposadr[j]
+        data.qpos[a : a + _joint_dims(model, j, 7, 4)] = value
+
+    def get_joint_qpos(model: Any, data: Any, name: str) -> np.ndarray:
+        j = _joint(model, name)
+        a = model.jnt_qposadr[j]
+        return np.array(data.qpos[a : a + _joint_dims(model, j, 7, 4)])
+
+    def set_joint_qvel(model: Any, data: Any, name: str, value: Any) -> None:
+        j = _joint(model, name)
+        a = model.jnt_dofadr[j]
+        data.qvel[a : a + _joint_dims(model, j, 6, 3)] = value
+
+    def get_joint_qvel(model: Any, data: Any, name: str) -> np.ndarray:
+        j = _joint(model, name)
+        a = model.jnt_dofadr[j]
+        return np.array(data.qvel[a : a + _joint_dims(model, j, 6, 3)])
+
+    for f in (set_joint_qpos, get_joint_qpos, set_joint_qvel, get_joint_qvel):
+        setattr(mujoco_utils, f.__name__, f)
+
+
+class FetchPickPlaceEnv(gym.Env):
+    """FetchPickAndPlace with the project's observations, conditions and info (module docstring)."""
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 25}  # noqa: RUF012 (gymnasium's)
+
+    def __init__(self, image_size: int = 64, geometry: FetchGeometry = FETCH) -> None:
+        patch_joint_helpers()
+        from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
+
+        self.task = geometry
+        self.command_space = COMMAND_SPACE
+        self.task_graph = FETCH_GRAPH
+        self.image_size = image_size
+        self.fetch = MujocoFetchPickAndPlaceEnv(
+            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
+        )
+        self.fetch.target_in_the_air = False  # the goal on the table: placing is a unit of its own
+        model = self.fetch.model
+        model.light_castshadow[:] = 0
+        model.mat_reflectance[:] = 0
+        self._mat_rgba = model.mat_rgba.copy()
+        self.origin = np.array(self.fetch.initial_gripper_xpos[:3], dtype=np.float64)
+        self.block_z = float(self.fetch.height_offset)
+        self.home = np.array([0.0, 0.0, self.origin[2] - self.block_z])
+        self.action_space = self.fetch.action_space
+        self.observation_space = gym.spaces.Dict(
+            {
+                "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
+                "joints": gym.spaces.Box(-np.inf, np.inf, (5,), np.float32),
+            }
+        )
+        self._drop_done = True
+        self._clamped = False
+        self._fingers = -1.0
+        self.condition = "trained"
+        self.position = (0.0, 0.0)
+
+    # ------------------------------------------------------------------ the robot's view
+    def gripper(self) -> np.ndarray:
+        """The grip site in the table frame (z above the resting block's centre), metres."""
+        d = self.fetch.data
+        site = mujoco.mj_name2id(self.fetch.model, mujoco.mjtObj.mjOBJ_SITE, "robot0:grip")
+        p = np.array(d.site_xpos[site])
+        return np.array([p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.block_z])
+
+    def finger_width(self) -> float:
+        m, d = self.fetch.model, self.fetch.data
+        return float(
+            sum(
+                d.qpos[m.jnt_qposadr[_joint(m, n)]]
+                for n in ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
+            )
+        )
+
+    def block_pose(self) -> np.ndarray:
+        """The block's centre in the table frame and its quaternion ``[7]``."""
+        m, d = self.fetch.model, self.fetch.data
+        a = m.jnt_qposadr[_joint(m, "object0:joint")]
+        q = np.array(d.qpos[a : a + 7])
+        q[:3] -= [self.origin[0], self.origin[1], self.block_z]
+        return q
+
+    def goal(self) -> np.ndarray:
+        return np.array([self.task.goal[0], self.task.goal[1], 0.0])
+
+    def holding(self) -> bool:
+        """The block between the closed fingers."""
+        near = np.linalg.norm(self.block_pose()[:3] - self.gripper()) < 0.02
+        return bool(near and self.finger_width() < self.task.open_width)
+
+    def attractor(self) -> str | None:
+        """The state of the task graph the gripper is in (its pose and fingers), or ``None`` between them."""
+        g, tol, lift = self.gripper(), self.task.tolerance, self.task.lift
+        opened = self.finger_width() >= self.task.open_width
+        block, goal = self.block_pose()[:3], self.goal()
+        if np.linalg.norm(g - self.home) < 2 * tol:  # the fingers start closed: any opening
+            return "HOME"
+        if abs(g[2] - lift) < tol:
+            over_goal = np.linalg.norm(g[:2] - goal[:2]) < tol
+            if over_goal:
+                return "PLACED" if opened else "AT_GOAL"
+            if opened and np.linalg.norm(g[:2] - block[:2]) < tol:
+                return "ABOVE_BLOCK"
+            if not opened:
+                return "GRASPED"
+        return None
+
+    def in_goal(self) -> bool:
+        return bool(np.linalg.norm(self.block_pose()[:3] - self.goal()) < self.task.distance_threshold)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        joints = np.append(self.gripper(), [self.finger_width(), self._fingers]).astype(np.float32)
+        return {"image": np.ascontiguousarray(self.fetch.render()), "joints": joints}
+
+    def _info(self) -> dict[str, Any]:
+        home = np.linalg.norm(self.gripper() - self.home) < 2 * self.task.tolerance
+        return {
+            "block_pose": self.block_pose(),
+            "attractor": self.attractor(),
+            "in_goal": self.in_goal(),
+            "is_success": bool(self.in_goal() and home),
+            "position": self.position,
+            "clamped": self._clamped,
+        }
+
+    # ------------------------------------------------------------------ gymnasium
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        self.condition = options.get("condition", "trained")
+        rng = np.random.default_rng([0 if seed is None else int(seed), 31337])
+        position = options.get("position")
+        if position is None:
+            pool = self.task.heldout_positions() if self.condition == "heldout" else self.task.grid_positions()
+            position = pool[int(rng.integers(len(pool)))]
+        self.position = (float(position[0]), float(position[1]))
+        self.fetch.reset(seed=seed)
+        m, d = self.fetch.model, self.fetch.data
+        a = m.jnt_qposadr[_joint(m, "object0:joint")]
+        d.qpos[a : a + 3] = [self.origin[0] + self.position[0], self.origin[1] + self.position[1], self.block_z]
+        d.qpos[a + 3 : a + 7] = [1.0, 0.0, 0.0, 0.0]
+        self.fetch.goal = np.array(
+            [self.origin[0] + self.task.goal[0], self.origin[1] + self.task.goal[1], self.block_z]
+        )
+        self.fetch._render_callback()  # the goal marker where the goal now is
+        m.mat_rgba[:] = self._mat_rgba
+        if self.condition == "distractor":  # the table and the floor in other colours
+            for name in ("table_mat", "floor_mat"):
+                m.mat_rgba[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, name), :3] = rng.uniform(0.3, 1.0, 3)
+        self._drop_done = self.condition != "disturbed"
+        self._drop_rng = rng
+        mujoco.mj_forward(m, d)
+        self._clamped = False
+        self._fingers = -1.0  # the fingers start closed
+        return self._obs(), self._info()
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (4,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"FetchPickPlaceEnv.step: a finite action of shape (4,), got {action}")
+        clipped = np.clip(action, -1.0, 1.0)
+        self._clamped = bool(np.any(clipped != action))
+        self.fetch.step(clipped)
+        self._fingers = float(clipped[3])
+        if not self._drop_done and self.holding() and self.gripper()[2] > 0.04:
+            self._drop_block()
+        info = self._info()
+        return self._obs(), float(info["is_success"]), bool(info["is_success"]), False, info
+
+    def _drop_block(self) -> None:
+        """Disturbed: pull the lifted block out of the fingers and put it on the table beside them."""
+        self._drop_done = True
+        m, d = self.fetch.model, self.fetch.data
+        g = self.gripper()
+        angle = self._drop_rng.uniform(0, 2 * np.pi)
+        r = self._drop_rng.uniform(*self.task.drop)
+        x = np.clip(g[0] + r * np.cos(angle), -0.12, 0.12)
+        y = np.clip(g[1] + r * np.sin(angle), -0.2, 0.0)
+        a = m.jnt_qposadr[_joint(m, "object0:joint")]
+        d.qpos[a : a + 7] = [self.origin[0] + x, self.origin[1] + y, self.block_z, 1.0, 0.0, 0.0, 0.0]
+        d.qvel[m.jnt_dofadr[_joint(m, "object0:joint")] :][:6] = 0.0
+        mujoco.mj_forward(m, d)
+
+    def get_state(self) -> np.ndarray:
+        """The simulator's state (MuJoCo's integration state): with the seed and options, enough to re-render."""
+        m, d = self.fetch.model, self.fetch.data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, state, spec)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        m, d = self.fetch.model, self.fetch.data
+        mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+
+    def close(self) -> None:
+        self.fetch.close()

@@ -1,0 +1,100 @@
+"""fetch-pick-place: Gymnasium-Robotics' FetchPickAndPlace wrapped to the project's task contract."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from visuomotor.cli import main
+from visuomotor.data.episodes import EpisodeDataset
+from visuomotor.envs import make_task_env
+from visuomotor.envs.fetch import FETCH, FETCH_GRAPH
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_task_env("fetch-pick-place")
+    yield e
+    e.close()
+
+
+def test_the_env_keeps_the_contract_and_is_reproducible(env):
+    obs, info = env.reset(seed=3, options={"condition": "trained", "position": (0.05, -0.10)})
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
+    assert obs["joints"].shape == (5,) and obs["joints"].dtype == np.float32
+    assert {"block_pose", "attractor", "in_goal", "is_success", "position", "clamped"} <= set(info)
+    # The block where asked (table frame), resting on the table; the gripper at HOME with open fingers.
+    np.testing.assert_allclose(info["block_pose"][:2], (0.05, -0.10), atol=1e-6)
+    assert info["attractor"] == "HOME" and not info["in_goal"] and not info["is_success"]
+    frames = []
+    for _ in range(2):
+        env.reset(seed=3, options={"condition": "distractor"})
+        steps = [env.step(np.array([0.5, -0.2, 0.1, 1.0], np.float32)) for _ in range(5)]
+        frames.append(np.stack([s[0]["image"] for s in steps]))
+    np.testing.assert_array_equal(frames[0], frames[1])  # same seed, same options: the same frames
+    _, _, _, _, info = env.step(np.array([3.0, 0.0, 0.0, 0.0]))
+    assert info["clamped"]  # Fetch's action is in [-1, 1]: anything beyond is clamped and reported
+    with pytest.raises(ValueError, match="finite action"):
+        env.step(np.array([np.nan, 0.0, 0.0, 0.0]))
+    # get_state / set_state round trip: the same observation after restoring
+    env.reset(seed=0)
+    state = env.unwrapped.get_state()
+    first = env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"]
+    env.unwrapped.set_state(state)
+    np.testing.assert_array_equal(env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"], first)
+
+
+def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
+    """``collect --task fetch-pick-place``: every demo succeeds, its units tile it and follow the task
+    graph; a disturbed demo (the block pulled from the fingers as they lift) has the regrasp loop."""
+    out = tmp_path / "fetch.h5"
+    args = ["collect", "--task", "fetch-pick-place", "--out", str(out), "--demos-per-position", "1"]
+    assert main([*args, "--recover-share", "0.1", "--quiet"]) == 0
+    with EpisodeDataset(out) as ds:
+        assert len(ds) == len(FETCH.grid_positions()) + 1 and ds.task_graph == FETCH_GRAPH
+        names = []
+        for demo in ds:
+            units = demo.units
+            assert units is not None and units[0].t_start == 0 and units[-1].t_end == demo.num_samples
+            assert all(a.t_end == b.t_start and a.to_state == b.from_state for a, b in itertools.pairwise(units))
+            names.append([u.name for u in units])
+    assert names[0] == ["approach", "grasp", "transport", "place", "retreat"]
+    assert names[-1] == ["approach", "grasp", "regrasp", "grasp", "transport", "place", "retreat"]
+    # The expert through `run`: the same episodes succeed in closed loop.
+    doc_path = tmp_path / "run.json"
+    argv = ["run", "--policy", "expert", "--task", "fetch-pick-place", "--episodes", "2", "--quiet"]
+    assert main([*argv, "--condition", "heldout", "--json", str(doc_path)]) == 0
+    assert json.loads(doc_path.read_text())["success_rate"] == 1.0
+
+    # Part A's commands on it, at a tiny size: the LSTM predicts the next gripper position and finger
+    # command, which the env's command space turns into Fetch's displacement action.
+    enc, pol = tmp_path / "enc", tmp_path / "pol"
+    assert main(["train-encoder", "--data", str(out), "--out", str(enc), "--epochs", "1", "--quiet"]) == 0
+    args = ["train-policy", "--data", str(out), "--encoder", str(enc), "--out", str(pol), "--epochs", "2"]
+    assert main([*args, "--quiet"]) == 0
+    argv = ["run", "--policy", str(pol), "--task", "fetch-pick-place", "--episodes", "1", "--quiet"]
+    assert main([*argv, "--json", str(doc_path)]) == 0
+    episode = json.loads(doc_path.read_text())["per_episode"][0]
+    assert episode["steps"] == FETCH.time_limit or episode["success"]  # ran to its end: no stop, no error
+
+
+def test_the_command_space_turns_a_predicted_state_into_fetchs_action():
+    import numpy as np
+
+    from visuomotor.envs.fetch import COMMAND_SPACE
+    from visuomotor.robot import CommandSpace, UnsafeCommandError
+
+    current = np.array([0.0, 0.0, 0.10, 0.08, 1.0])
+    target = np.array([0.01, -0.2, 0.10, 0.05, -1.0])
+    # 1 cm of x is 0.2 of Fetch's 5 cm unit; 20 cm of y is clipped to the full -1; z stays; the finger
+    # command passes as predicted (the finger opening itself is observed, not commanded).
+    np.testing.assert_allclose(COMMAND_SPACE.command(target, current), [0.2, -1.0, 0.0, -1.0])
+    bounds = COMMAND_SPACE.step_bounds(5, 1.0)
+    assert bounds[:3].tolist() == [0.05] * 3 and np.isinf(bounds[3:]).all()
+    joint = CommandSpace()  # joint targets: the target itself (the robot clamps it)
+    assert np.array_equal(joint.command(target, current), target)
+    with pytest.raises(UnsafeCommandError):
+        COMMAND_SPACE.command(np.full(5, np.nan), current)
+    with pytest.raises(ValueError, match="delta_dims"):
+        CommandSpace("cartesian_delta")
