@@ -49,10 +49,10 @@ def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
     """``collect --task fetch-pick-place``: every demo succeeds, its units tile it and follow the task
     graph; a disturbed demo (the block pulled from the fingers as they lift) has the regrasp loop."""
     out = tmp_path / "fetch.h5"
-    args = ["collect", "--task", "fetch-pick-place", "--out", str(out), "--demos-per-position", "1"]
-    assert main([*args, "--recover-share", "0.1", "--quiet"]) == 0
+    args = ["collect", "--task", "fetch-pick-place", "--out", str(out), "--positions", "heldout"]
+    assert main([*args, "--demos-per-position", "1", "--recover-share", "0.2", "--quiet"]) == 0
     with EpisodeDataset(out) as ds:
-        assert len(ds) == len(FETCH.grid_positions()) + 1 and ds.task_graph == FETCH_GRAPH
+        assert len(ds) == len(FETCH.heldout_positions()) + 1 and ds.task_graph == FETCH_GRAPH
         names = []
         for demo in ds:
             units = demo.units
@@ -63,8 +63,8 @@ def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
     assert names[-1] == ["approach", "grasp", "regrasp", "grasp", "transport", "place", "retreat"]
     # The expert through `run`: the same episodes succeed in closed loop.
     doc_path = tmp_path / "run.json"
-    argv = ["run", "--policy", "expert", "--task", "fetch-pick-place", "--episodes", "2", "--quiet"]
-    assert main([*argv, "--condition", "heldout", "--json", str(doc_path)]) == 0
+    argv = ["run", "--policy", "expert", "--task", "fetch-pick-place", "--episodes", "1", "--quiet"]
+    assert main([*argv, "--condition", "distractor", "--json", str(doc_path)]) == 0
     assert json.loads(doc_path.read_text())["success_rate"] == 1.0
 
     # Part A's commands on it, at a tiny size: the LSTM predicts the next gripper position and finger

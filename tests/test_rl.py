@@ -296,21 +296,14 @@ def test_vision_pipeline_stages_and_trial_count(tmp_path):
         shutil.copyfile(out / "images.h5", folder / "images.h5")
         return folder
 
-    # Stage 4 with its dynamics prior seeded by the stage-2 rollouts: the same trials, the prior seeded.
-    seeded = stages_1_to_3(tmp_path / "p")
-    args[args.index(str(out))] = str(seeded)
-    assert main([*args, "--set", "test_rollouts=2", "--set", "vision_prior=images", "--quiet"]) == 0
-    res = json.loads((seeded / "vision" / "results.json").read_text())
-    assert (
-        res["prior_trajectories"] == [3]
-        and json.loads((seeded / "results.json").read_text())["trials_per_condition"] == doc["trials_per_condition"]
-    )
-    # Stage 4 starting from the KL step multiplier stage 1 ended with (a new learner starts at 1), with
-    # its own number of samples per iteration: 2 iterations x 3 samples instead of 2 x 5.
+    # Stage 4 again on the same stages 1-3 with the three options of its start: its dynamics prior seeded
+    # by the stage-2 rollouts (no trial more), the KL step multiplier stage 1 ended with (a new learner
+    # starts at 1), and its own samples per iteration: 2 iterations x 3 samples instead of 2 x 5.
     inherited = stages_1_to_3(tmp_path / "s")
-    args[args.index(str(seeded))] = str(inherited)
-    sets = ["--set", "test_rollouts=2", "--set", "vision_step=inherit", "--set", "vision_samples=3"]
+    args[args.index(str(out))] = str(inherited)
+    sets = ["--test-rollouts", "2", "--vision-prior", "images", "--vision-step", "inherit", "--vision-samples", "3"]
     assert main([*args, *sets, "--quiet"]) == 0
+    assert json.loads((inherited / "vision" / "results.json").read_text())["prior_trajectories"] == [3]
     assert json.loads((inherited / "results.json").read_text())["trials_per_condition"] == 10 + 3 + 1 + 6
     stage1 = json.loads((inherited / "oracle" / "results.json").read_text())["history"]
     first = json.loads((inherited / "vision" / "results.json").read_text())["history"][0][0]

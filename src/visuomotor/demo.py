@@ -177,17 +177,19 @@ def _evaluate_condition(config: DemoConfig, pol_dir: str, condition: str, progre
     return doc
 
 
-def evaluate_conditions(config: DemoConfig, pol_dir: str, progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Run every condition's episodes, ``config.workers`` conditions at a time in fresh processes (each
+def evaluate_conditions(
+    config: DemoConfig, pol_dir: str, progress: bool = True, conditions: tuple[str, ...] = CONDITIONS
+) -> dict[str, dict[str, Any]]:
+    """Run each condition's episodes, ``config.workers`` conditions at a time in fresh processes (each
     with its own renderer and one PyTorch thread, so the outcome does not depend on the number of
-    workers); ``run --json`` documents by condition, in ``CONDITIONS`` order."""
+    workers); ``run --json`` documents by condition, in ``conditions``' order."""
     if config.workers <= 1:
         with one_torch_thread():
-            return {c: _evaluate_condition(config, pol_dir, c, progress) for c in CONDITIONS}
+            return {c: _evaluate_condition(config, pol_dir, c, progress) for c in conditions}
     with worker_pool(config.workers) as pool:
-        futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in CONDITIONS}
+        futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in conditions}
         docs = {}
-        for c in CONDITIONS:
+        for c in conditions:
             docs[c] = futures[c].result()
             if progress:
                 print(f"run {c}: {docs[c]['success_rate']:.0%} of {docs[c]['episodes']} episodes", flush=True)
