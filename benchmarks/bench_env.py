@@ -4,7 +4,9 @@ Run: ``.venv/bin/python benchmarks/bench_env.py`` (or ``make bench``). Prints a 
 ``benchmarks/results/env.json``. Baselines measured in the same run: the bare MuJoCo physics of one
 control step (50 substeps, no rendering) and a bare ``mujoco.Renderer`` frame of the same scene, so the
 environment's own overhead is visible as a ratio. Targets on the 2-core reference machine: >= 400
-steps/s at 64x64 and the default dataset in under 2 minutes.
+steps/s at 64x64 and the default dataset in under 2 minutes. ``fetch-pick-place`` (Gymnasium-Robotics'
+FetchPickAndPlace under the project's wrapper) the same way: its control step (20 substeps) against its
+bare physics and a bare frame of its camera.
 """
 
 from __future__ import annotations
@@ -80,6 +82,58 @@ def bench_steps(image_size: int, n: int) -> dict[str, float]:
     }
 
 
+def bench_fetch(image_size: int, n: int) -> dict[str, float]:
+    import mujoco
+
+    from visuomotor.envs.fetch import CAMERA, FetchPickPlaceEnv
+    from visuomotor.envs.fetch_expert import FetchExpert
+
+    env = FetchPickPlaceEnv(image_size=image_size)
+    obs, _ = env.reset(seed=0, options={"condition": "trained"})
+    expert = FetchExpert(env, seed=0)
+    model, data = env.fetch.model, env.fetch.data
+
+    def env_steps(k: int) -> None:
+        nonlocal obs
+        for _ in range(k):
+            obs, _, term, trunc, _ = env.step(expert.act(obs))
+            if term or trunc:
+                obs, _ = env.reset(seed=0, options={"condition": "trained"})
+                expert.reset(0)
+
+    def physics_only(k: int) -> None:
+        for _ in range(k):
+            mujoco.mj_step(model, data, nstep=env.fetch.n_substeps)
+
+    env_rate = _median_rate(env_steps, n)
+    physics_rate = _median_rate(physics_only, n)
+    snapshot = env.get_state()
+    env.close()  # one renderer per process at a time
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.distance, camera.azimuth, camera.elevation = CAMERA["distance"], CAMERA["azimuth"], CAMERA["elevation"]
+    camera.lookat[:] = CAMERA["lookat"]
+    mujoco.mj_setState(model, data, snapshot, mujoco.mjtState.mjSTATE_INTEGRATION)
+    renderer = make_renderer(model, image_size, image_size)
+
+    def render_only(k: int) -> None:
+        for _ in range(k):
+            renderer.update_scene(data, camera=camera)
+            renderer.render()
+
+    render_rate = _median_rate(render_only, n)
+    renderer.close()
+    bare = 1.0 / (1.0 / physics_rate + 1.0 / render_rate)
+    return {
+        "image_size": image_size,
+        "env_steps_per_s": env_rate,
+        "bare_physics_steps_per_s": physics_rate,
+        "bare_render_frames_per_s": render_rate,
+        "bare_physics_plus_render_per_s": bare,
+        "env_over_bare": env_rate / bare,
+    }
+
+
 def bench_collect() -> dict[str, float]:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "default.h5"
@@ -96,15 +150,17 @@ def main() -> None:
     p.add_argument("--no-collect", action="store_true")
     args = p.parse_args()
     rows = [bench_steps(s, args.steps) for s in (64, 128)]
-    print("| image | env steps/s | bare physics steps/s | bare render frames/s | bare physics+render /s | env / bare |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for r in rows:
+    fetch = [bench_fetch(s, args.steps // 3) for s in (64, 128)]
+    head = ("task", "image", "env steps/s", "bare physics steps/s", "bare render frames/s", "bare physics+render /s")
+    print("| " + " | ".join(head) + " | env / bare |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for task, r in [*(("compound-push", r) for r in rows), *(("fetch-pick-place", r) for r in fetch)]:
         print(
-            f"| {r['image_size']}x{r['image_size']} | {r['env_steps_per_s']:.0f} | {r['bare_physics_steps_per_s']:.0f} "
-            f"| {r['bare_render_frames_per_s']:.0f} | {r['bare_physics_plus_render_per_s']:.0f} "
-            f"| {r['env_over_bare']:.2f} |"
+            f"| {task} | {r['image_size']}x{r['image_size']} | {r['env_steps_per_s']:.0f} "
+            f"| {r['bare_physics_steps_per_s']:.0f} | {r['bare_render_frames_per_s']:.0f} "
+            f"| {r['bare_physics_plus_render_per_s']:.0f} | {r['env_over_bare']:.2f} |"
         )
-    doc: dict = {"machine": platform.processor() or platform.machine(), "steps": rows}
+    doc: dict = {"machine": platform.processor() or platform.machine(), "steps": rows, "fetch_pick_place": fetch}
     if not args.no_collect:
         c = bench_collect()
         doc["collect_default"] = c
