@@ -113,6 +113,9 @@ def test_train_policy_flags_default_to_the_config_and_override_it(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"epochz": 7}))
     with pytest.raises(ValueError, match="unknown setting 'epochz'"):
         policy_config([*base, "--config", str(tmp_path / "bad.json")])
+    (tmp_path / "bad.json").write_text(json.dumps({"whole_episodes": "yes"}))
+    with pytest.raises(ValueError, match="'whole_episodes' must be bool"):  # a JSON type, not a truthy string
+        policy_config([*base, "--config", str(tmp_path / "bad.json")])
 
 
 def test_rl_flags_reach_every_nested_field_with_its_type_over_the_env_preset(tmp_path, capsys):

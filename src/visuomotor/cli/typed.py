@@ -104,6 +104,9 @@ def _merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _check_keys(cls: type, values: Mapping[str, Any], where: str, prefix: str = "") -> None:
+    """Every key a field of ``cls`` (groups recursively), every scalar of its field's type."""
+    from visuomotor.configs import check_fields
+
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     for key, value in values.items():
@@ -112,6 +115,7 @@ def _check_keys(cls: type, values: Mapping[str, Any], where: str, prefix: str = 
         kind = hints[key]
         if dataclasses.is_dataclass(kind) and isinstance(value, Mapping):
             _check_keys(typing.cast(type, kind), value, where, prefix + key + ".")
+    check_fields(cls, dict(values), where)
 
 
 def load_config_file(path: str, cls: type) -> dict[str, Any]:
