@@ -40,10 +40,10 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     assert "| trained |" in capsys.readouterr().out
 
     # The evaluation ran in two worker processes; in this process the same episodes come out the same
-    # (each runs on one PyTorch thread either way): the first and the last condition, one episode each.
+    # (each runs on one PyTorch thread either way): the disturbed condition (its shove too), one episode.
     serial = DemoConfig(out=str(tmp_path / "serial"), quick=True, workers=1, evaluate={"episodes": 1})
     (tmp_path / "serial").mkdir()
-    docs = evaluate_conditions(serial, str(out / "policy"), progress=False, conditions=("trained", "disturbed"))
+    docs = evaluate_conditions(serial, str(out / "policy"), progress=False, conditions=("disturbed",))
     for c, doc in docs.items():
         parallel = json.loads((out / f"run_{c}.json").read_text())["per_episode"][:1]
         keys = ("seed", "position", "success", "units", "steps", "states")

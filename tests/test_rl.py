@@ -257,6 +257,7 @@ def test_keep_best_returns_the_sampled_controller_with_the_lowest_cost(tmp_path)
         config_for_env("Reacher-v5", keep="first")
 
 
+@pytest.mark.slow  # ~30 s; make test keeps the GPS stage test and test_recorded_steps_give_the_live_states
 def test_vision_pipeline_stages_and_trial_count(tmp_path):
     """Stages 1-4 on Reacher at a tiny size: every stage writes its folder, trials count every rollout,
     and a rerun reuses the stages instead of training again."""
@@ -420,7 +421,7 @@ def test_candidate_score_is_the_sharpest_moving_kept_point():
     assert candidate_score({"points": rows[3:]}) == 0.0
 
 
-@pytest.mark.slow  # ~45 s; the vision pipeline test keeps stage 3 in make test
+@pytest.mark.slow  # ~45 s; the vision pipeline test (also slow) covers stage 3 at a smaller size
 def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small_dataset, tmp_path):
     """Stage 3 with K candidates: each trains a few epochs under its own seed, the best-scored one
     resumes to the full epochs and is the encoder, bit for bit the same as that seed's uninterrupted
@@ -464,7 +465,7 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
         RLConfig(encoder_candidates=0)
 
 
-@pytest.mark.slow  # 5-7 minutes; make test keeps the smaller real vision pipeline and GPS stage tests
+@pytest.mark.slow  # 5-7 minutes; make test keeps the GPS stage test; test-all the smaller vision pipeline
 def test_rl_demo_quick_end_to_end(tmp_path):
     """``demo --pipeline spatial-rl --quick``: every state kind on Pusher, the results in the documented
     form, every rollout counted, the report's table and the vision video."""

@@ -106,7 +106,8 @@ def test_existing_run_needs_resume(tmp_path):
         fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
 
 
-@pytest.mark.parametrize("model", ["spatial", "cae"])
+# The CAE goes through the same loop and checkpoint code: make test keeps the spatial one (make test-all both).
+@pytest.mark.parametrize("model", ["spatial", pytest.param("cae", marks=pytest.mark.slow)])
 def test_resume_equals_uninterrupted_and_checkpoint_round_trip(small_dataset, tmp_path, model):
     def cfg(out, epochs, **kw):
         return EncoderTrainConfig(
