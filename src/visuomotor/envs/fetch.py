@@ -111,25 +111,25 @@ def patch_joint_helpers() -> None:
     _import_robotics()
     from gymnasium_robotics.utils import mujoco_utils
 
-    def set_joint_qpos(model: Any, data: Any, name: str, value: Any) -> None:
+    def qpos(model: Any, name: str) -> slice:
         j = _joint(model, name)
-        a = model.jnt_qposadr[j]
-        data.qpos[a : a + _joint_dims(model, j, 7, 4)] = value
+        return slice(model.jnt_qposadr[j], model.jnt_qposadr[j] + _joint_dims(model, j, 7, 4))
+
+    def qvel(model: Any, name: str) -> slice:
+        j = _joint(model, name)
+        return slice(model.jnt_dofadr[j], model.jnt_dofadr[j] + _joint_dims(model, j, 6, 3))
+
+    def set_joint_qpos(model: Any, data: Any, name: str, value: Any) -> None:
+        data.qpos[qpos(model, name)] = value
 
     def get_joint_qpos(model: Any, data: Any, name: str) -> np.ndarray:
-        j = _joint(model, name)
-        a = model.jnt_qposadr[j]
-        return np.array(data.qpos[a : a + _joint_dims(model, j, 7, 4)])
+        return np.array(data.qpos[qpos(model, name)])
 
     def set_joint_qvel(model: Any, data: Any, name: str, value: Any) -> None:
-        j = _joint(model, name)
-        a = model.jnt_dofadr[j]
-        data.qvel[a : a + _joint_dims(model, j, 6, 3)] = value
+        data.qvel[qvel(model, name)] = value
 
     def get_joint_qvel(model: Any, data: Any, name: str) -> np.ndarray:
-        j = _joint(model, name)
-        a = model.jnt_dofadr[j]
-        return np.array(data.qvel[a : a + _joint_dims(model, j, 6, 3)])
+        return np.array(data.qvel[qvel(model, name)])
 
     for f in (set_joint_qpos, get_joint_qpos, set_joint_qvel, get_joint_qvel):
         setattr(mujoco_utils, f.__name__, f)
@@ -156,6 +156,12 @@ class FetchPickPlaceEnv(gym.Env):
         model.light_castshadow[:] = 0
         model.mat_reflectance[:] = 0
         self._mat_rgba = model.mat_rgba.copy()
+        # Looked up once: every step reads the grip site, the fingers and the block.
+        self._grip_site = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "robot0:grip"))
+        fingers = ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
+        self._finger_adr = [int(model.jnt_qposadr[_joint(model, n)]) for n in fingers]
+        self._block_qpos = int(model.jnt_qposadr[_joint(model, "object0:joint")])
+        self._block_qvel = int(model.jnt_dofadr[_joint(model, "object0:joint")])
         self.origin = np.array(self.fetch.initial_gripper_xpos[:3], dtype=np.float64)
         self.block_z = float(self.fetch.height_offset)
         self.home = np.array([0.0, 0.0, self.origin[2] - self.block_z])
@@ -175,25 +181,16 @@ class FetchPickPlaceEnv(gym.Env):
     # ------------------------------------------------------------------ the robot's view
     def gripper(self) -> np.ndarray:
         """The grip site in the table frame (z above the resting block's centre), metres."""
-        d = self.fetch.data
-        site = mujoco.mj_name2id(self.fetch.model, mujoco.mjtObj.mjOBJ_SITE, "robot0:grip")
-        p = np.array(d.site_xpos[site])
+        p = np.array(self.fetch.data.site_xpos[self._grip_site])
         return np.array([p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.block_z])
 
     def finger_width(self) -> float:
-        m, d = self.fetch.model, self.fetch.data
-        return float(
-            sum(
-                d.qpos[m.jnt_qposadr[_joint(m, n)]]
-                for n in ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
-            )
-        )
+        return float(sum(self.fetch.data.qpos[a] for a in self._finger_adr))
 
     def block_pose(self) -> np.ndarray:
         """The block's centre in the table frame and its quaternion ``[7]``."""
-        m, d = self.fetch.model, self.fetch.data
-        a = m.jnt_qposadr[_joint(m, "object0:joint")]
-        q = np.array(d.qpos[a : a + 7])
+        a = self._block_qpos
+        q = np.array(self.fetch.data.qpos[a : a + 7])
         q[:3] -= [self.origin[0], self.origin[1], self.block_z]
         return q
 
@@ -253,7 +250,7 @@ class FetchPickPlaceEnv(gym.Env):
         self.position = (float(position[0]), float(position[1]))
         self.fetch.reset(seed=seed)
         m, d = self.fetch.model, self.fetch.data
-        a = m.jnt_qposadr[_joint(m, "object0:joint")]
+        a = self._block_qpos
         d.qpos[a : a + 3] = [self.origin[0] + self.position[0], self.origin[1] + self.position[1], self.block_z]
         d.qpos[a + 3 : a + 7] = [1.0, 0.0, 0.0, 0.0]
         self.fetch.goal = np.array(
@@ -293,9 +290,9 @@ class FetchPickPlaceEnv(gym.Env):
         r = self._drop_rng.uniform(*self.task.drop)
         x = np.clip(g[0] + r * np.cos(angle), -0.12, 0.12)
         y = np.clip(g[1] + r * np.sin(angle), -0.2, 0.0)
-        a = m.jnt_qposadr[_joint(m, "object0:joint")]
+        a = self._block_qpos
         d.qpos[a : a + 7] = [self.origin[0] + x, self.origin[1] + y, self.block_z, 1.0, 0.0, 0.0, 0.0]
-        d.qvel[m.jnt_dofadr[_joint(m, "object0:joint")] :][:6] = 0.0
+        d.qvel[self._block_qvel : self._block_qvel + 6] = 0.0
         mujoco.mj_forward(m, d)
 
     def get_state(self) -> np.ndarray:
