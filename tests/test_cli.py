@@ -151,25 +151,71 @@ def test_generated_help_lists_every_field_with_its_doc_and_default(capsys):
     import dataclasses
 
     from visuomotor.cli import main
+    from visuomotor.demo import SECTIONS, DemoConfig
     from visuomotor.encoders.train import EncoderTrainConfig
+    from visuomotor.evaluation.run import RunConfig
     from visuomotor.policies.train import PolicyTrainConfig
     from visuomotor.rl.config import RLConfig
     from visuomotor.runtime.collect import CollectConfig
+    from visuomotor.runtime.robot_runner import RobotRunConfig
 
-    for command, cls in (
-        ("collect", CollectConfig),
-        ("train-encoder", EncoderTrainConfig),
-        ("train-policy", PolicyTrainConfig),
-        ("rl", RLConfig),
+    for command, classes, required in (
+        ("collect", (CollectConfig,), True),
+        ("train-encoder", (EncoderTrainConfig,), True),
+        ("train-policy", (PolicyTrainConfig,), True),
+        ("rl", (RLConfig,), True),
+        ("run", (RunConfig, RobotRunConfig), True),
+        ("demo", (DemoConfig,), False),
     ):
         with pytest.raises(SystemExit) as exit_:
             main([command, "--help"])
         assert exit_.value.code == 0
         text = capsys.readouterr().out
-        for f in dataclasses.fields(cls):
+        for f in (f for cls in classes for f in dataclasses.fields(cls)):
             flag = "--" + f.name.replace("_", "-")
+            if command == "demo" and f.name in SECTIONS:  # a preset's sections: --preset FILE or --config FILE
+                assert flag + " " not in text, (command, flag)
+                continue
             assert flag in text, (command, flag)
-        assert "--config" in text and "(default: " in text and "(required)" in text
+        assert "--config" in text and "(default: " in text and ("(required)" in text) == required
+
+
+def test_run_flags_come_from_its_configs_and_keep_the_documented_spellings(tmp_path):
+    """``run``'s flags are RunConfig's and RobotRunConfig's (one default each), ``--position X,Y`` as
+    DESIGN.md spells it, ``--robot-option`` repeatable, ``--config`` a JSON object of RunConfig's fields."""
+    from visuomotor.cli.flags import RUN_ALIASES, RunOptions
+    from visuomotor.cli.typed import parse
+    from visuomotor.evaluation.run import RunConfig
+    from visuomotor.runtime.robot_runner import RobotRunConfig
+
+    def run(*argv: str):
+        return parse(RunConfig, RunOptions, argv, prog="run", description="", aliases=RUN_ALIASES)
+
+    config, opts = run("--policy", "expert")
+    assert config == RunConfig(policy="expert") and opts.robot_config(100) == RobotRunConfig(episodes=100)
+    for spelling in (["--position", "0.02,-0.04"], ["--position=0.02,-0.04"], ["--position", "0.02", "-0.04"]):
+        assert run("--policy", "p", *spelling)[0].position == (0.02, -0.04)
+    config, opts = run(
+        "--policy", "p", "--episodes", "3", "--robot", "m:f", "--robot-option", "a=1", "--robot-option", "b=x",
+        "--max-steps", "7", "--no-realtime", "--no-prompt", "--out", "o",
+    )  # fmt: skip
+    assert opts.robot_option == ("a=1", "b=x") and opts.out == "o"
+    assert opts.robot_config(config.episodes) == RobotRunConfig(episodes=3, max_steps=7, realtime=False, prompt=False)
+    (tmp_path / "c.json").write_text(json.dumps({"policy": "p", "condition": "heldout", "episodes": 4}))
+    config, _ = run("--config", str(tmp_path / "c.json"), "--episodes", "5")
+    assert (config.policy, config.condition, config.episodes) == ("p", "heldout", 5)
+    (tmp_path / "c.json").write_text(json.dumps({"policy": "p", "max_steps": 4}))
+    with pytest.raises(ValueError, match="unknown setting 'max_steps'"):
+        run("--config", str(tmp_path / "c.json"))
+
+
+def test_demo_flags_are_demo_configs_fields():
+    from visuomotor.cli.flags import DemoFlags, DemoOptions
+    from visuomotor.cli.typed import parse
+
+    flags, opts = parse(DemoFlags, DemoOptions, ["--quick", "--seed", "2", "--out", "d"], prog="demo", description="")
+    assert (flags.preset, flags.seed, flags.out, opts.pipeline) == ("quick", 2, "d", "attractor")
+    assert flags.policy == parse(DemoFlags, DemoOptions, ["--preset", "quick"], prog="demo", description="")[0].policy
 
 
 def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):
@@ -231,8 +277,9 @@ def test_run_keeps_every_finished_episode_when_interrupted_or_when_its_video_fai
 
 
 def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_env():
-    """``visuomotor --help`` imports neither torch, numpy, MuJoCo, Gymnasium nor the CLI generator (it
-    answers at once; the generated commands' own --help import their configs); the environment is
+    """``visuomotor --help`` (and the hand-written commands' --help) imports neither torch, numpy, MuJoCo,
+    Gymnasium nor the CLI generator (it answers at once; the generated commands' own --help import their
+    configs); the environment is
     registered as soon as Gymnasium is imported, in either order."""
     import subprocess
     import sys
@@ -240,7 +287,7 @@ def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_en
     heavy = ("torch", "numpy", "mujoco", "gymnasium", "tyro")
     code = (
         "import sys\nfrom visuomotor.cli import main\n"
-        "for sub in ('', 'run', 'demo'):\n"
+        "for sub in ('', 'inspect', 'record'):\n"
         "    try:\n        main([sub, '--help'] if sub else ['--help'])\n"
         "    except SystemExit:\n        pass\n"
         f"print([m for m in {heavy!r} if m in sys.modules])"

@@ -19,6 +19,7 @@ from visuomotor.configs import check_fields, load_preset
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
+from visuomotor.envs.names import Condition
 from visuomotor.evaluation.analyze import analyze
 from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
 from visuomotor.evaluation.trajectory import trajectory_rmse
@@ -41,9 +42,13 @@ class DemoConfig:
     briefly and runs 5 episodes per condition (what CI runs). ``OUT/config.json`` holds every resolved
     config."""
 
+    #: The run folder (data.h5, encoder/, policy/, results.json, report.md).
     out: str = "runs/demo"
+    #: A small but real run (what CI runs): the ``quick`` preset.
     quick: bool = False
+    #: A preset of the package (``default``, ``quick``) or a .json file of one.
     preset: str = "default"
+    #: The seed of every stage (collection, both trainings, the evaluation episodes).
     seed: int = 0
     #: Worker processes of the collection (the same file as one process writes) and of the evaluation
     #: (one PyTorch thread each; the conditions are shared among them).
@@ -106,7 +111,7 @@ class DemoConfig:
         kw = {"overwrite": True, **self.policy}
         return PolicyTrainConfig(data=data, encoder=encoder, out=out, seed=self.seed, **kw)
 
-    def run_config(self, policy: str, condition: str) -> RunConfig:
+    def run_config(self, policy: str, condition: Condition) -> RunConfig:
         return RunConfig(
             policy=policy,
             condition=condition,
@@ -167,7 +172,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     return report
 
 
-def _evaluate_condition(config: DemoConfig, pol_dir: str, condition: str, progress: bool) -> dict[str, Any]:
+def _evaluate_condition(config: DemoConfig, pol_dir: str, condition: Condition, progress: bool) -> dict[str, Any]:
     """One condition's episodes on one PyTorch thread (a worker process's job); writes ``run_C.json``."""
     torch.set_num_threads(1)
     doc = run_episodes(
@@ -178,7 +183,7 @@ def _evaluate_condition(config: DemoConfig, pol_dir: str, condition: str, progre
 
 
 def evaluate_conditions(
-    config: DemoConfig, pol_dir: str, progress: bool = True, conditions: tuple[str, ...] = CONDITIONS
+    config: DemoConfig, pol_dir: str, progress: bool = True, conditions: tuple[Condition, ...] = CONDITIONS
 ) -> dict[str, dict[str, Any]]:
     """Run each condition's episodes, ``config.workers`` conditions at a time in fresh processes (each
     with its own renderer and one PyTorch thread, so the outcome does not depend on the number of
@@ -188,7 +193,7 @@ def evaluate_conditions(
             return {c: _evaluate_condition(config, pol_dir, c, progress) for c in conditions}
     with worker_pool(config.workers) as pool:
         futures = {c: pool.submit(_evaluate_condition, config, pol_dir, c, False) for c in conditions}
-        docs = {}
+        docs: dict[str, dict[str, Any]] = {}
         for c in conditions:
             docs[c] = futures[c].result()
             if progress:

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
-
-from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, TASKS
 
 
 def _write_json(path: str, doc: Any) -> None:
@@ -34,14 +33,6 @@ def _check_writable(flag: str, path: str | None) -> None:
 
 #: ``run``'s exit status when the robot was stopped (a NaN or an over-long command) in any episode.
 EXIT_STOPPED = 3
-
-
-def _position(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected X,Y in metres, e.g. 0.02,-0.04; got {text!r}") from exc
-    return x, y
 
 
 def cmd_collect(argv: Sequence[str]) -> int:
@@ -86,21 +77,22 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def _robot_option(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON, or a string), got {text!r}")
+        raise ValueError(f"--robot-option: expected KEY=VALUE (VALUE as JSON, or a string), got {text!r}")
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:
         return key, value
 
 
-def _make_robot(args: argparse.Namespace) -> Any:
+def _make_robot(spec: str, options: Sequence[str]) -> Any:
     from visuomotor.runtime.robot_runner import check_robot, load_robot_factory
 
-    factory = load_robot_factory(args.robot)
+    keywords = dict(_robot_option(o) for o in options)
+    factory = load_robot_factory(spec)
     try:
-        robot = factory(**dict(args.robot_option or []))
+        robot = factory(**keywords)
     except TypeError as exc:
-        raise ValueError(f"--robot {args.robot}: {exc}") from exc
+        raise ValueError(f"--robot {spec}: {exc}") from exc
     return check_robot(robot)
 
 
@@ -110,36 +102,29 @@ def _close(robot: Any) -> None:
         close()
 
 
-def cmd_run_robot(args: argparse.Namespace) -> int:
+def cmd_run_robot(config: Any, opts: Any) -> int:
     from visuomotor.policies.runner import load_policy_folder
-    from visuomotor.runtime.robot_runner import RobotRunConfig, run_robot
+    from visuomotor.runtime.robot_runner import run_robot
 
-    if args.out is None:
+    if opts.out is None:
         raise ValueError("run --robot needs --out DIR (the run's episodes.h5, results.json and live step logs)")
-    if not Path(args.policy).is_dir():
-        raise FileNotFoundError(f"--policy {args.policy!r}: no such policy folder")
-    config = RobotRunConfig(
-        episodes=args.episodes,
-        max_steps=args.max_steps,
-        settle_steps=args.settle_steps,
-        realtime=not args.no_realtime,
-        watchdog=args.watchdog,
-        prompt=not args.no_prompt,
-    )
-    robot = _make_robot(args)
+    if not Path(config.policy).is_dir():
+        raise FileNotFoundError(f"--policy {config.policy!r}: no such policy folder")
+    robot_config = opts.robot_config(config.episodes)
+    robot = _make_robot(opts.robot, opts.robot_option)
     try:
-        policy = load_policy_folder(args.policy, float(robot.max_joint_step))
-        doc = run_robot(robot, policy, config, args.out, progress=not args.quiet)
+        policy = load_policy_folder(config.policy, float(robot.max_joint_step))
+        doc = run_robot(robot, policy, robot_config, opts.out, progress=not opts.quiet)
     finally:
         _close(robot)
-    if args.json:
-        _write_json(args.json, doc)
+    if opts.json:
+        _write_json(opts.json, doc)
     rate = doc["success_rate"]
     lat = doc["control_latency_ms"] or {"median": float("nan")}
     print(
-        f"{args.policy} on {args.robot}: {doc['episodes']} episodes"
+        f"{config.policy} on {opts.robot}: {doc['episodes']} episodes"
         + (f", {rate * 100:.1f}% success" if rate is not None else "")
-        + f", control step {lat['median']:.2f} ms median, {doc['overruns']} overruns -> {args.out}"
+        + f", control step {lat['median']:.2f} ms median, {doc['overruns']} overruns -> {opts.out}"
     )
     if doc["stopped"]:
         print(f"visuomotor run: the robot was stopped safely: {doc['stopped']}", file=sys.stderr)
@@ -161,7 +146,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
     )
     graph = TaskGraph.from_file(args.task_graph)
-    robot = _make_robot(args)
+    robot = _make_robot(args.robot, args.robot_option or [])
     try:
         doc = record(robot, make_device(args.teleop, len(robot.joint_limits[0])), graph, config)
     finally:
@@ -176,7 +161,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_serve_robot(args: argparse.Namespace) -> int:
     from visuomotor.runtime.socket_robot import serve_robot
 
-    robot = _make_robot(args)
+    robot = _make_robot(args.robot, args.robot_option or [])
     try:
         serve_robot(robot, args.host, args.port, realtime=args.realtime, once=args.once)
     finally:
@@ -184,26 +169,25 @@ def cmd_serve_robot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    if args.robot is not None:
-        return cmd_run_robot(args)
+def cmd_run(argv: Sequence[str]) -> int:
+    from visuomotor.cli import typed
+    from visuomotor.cli.flags import RUN_ALIASES, RunOptions
     from visuomotor.evaluation.run import RunConfig, run_episodes
 
-    config = RunConfig(
-        policy=args.policy,
-        task=args.task,
-        condition=args.condition,
-        episodes=args.episodes,
-        seed=args.seed,
-        image_size=args.image_size,
-        position=args.position,
-        min_pushes=args.min_pushes,
-        max_pushes=args.max_pushes,
-        distractor_parts=args.distractor_parts,
+    config, opts = typed.parse(
+        RunConfig,
+        RunOptions,
+        argv,
+        prog="visuomotor run",
+        description=HELP["run"],
+        defaults={"policy": typed.tyro.MISSING},
+        aliases=RUN_ALIASES,
     )
-    _check_writable("--json", args.json)
-    _check_writable("--video", args.video)
-    doc = run_episodes(config, video=args.video, progress=not args.quiet, json_path=args.json)
+    if opts.robot is not None:
+        return cmd_run_robot(config, opts)
+    _check_writable("--json", opts.json)
+    _check_writable("--video", opts.video)
+    doc = run_episodes(config, video=opts.video, progress=not opts.quiet, json_path=opts.json)
     lo, hi = doc["success_ci95"]
     print(
         f"{config.policy} on {config.condition}: {doc['success_rate'] * 100:.1f}% success over {doc['episodes']} "
@@ -290,46 +274,29 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    if args.pipeline == "spatial-rl":
+def cmd_demo(argv: Sequence[str]) -> int:
+    from visuomotor.cli import typed
+    from visuomotor.cli.flags import DemoFlags, DemoOptions
+
+    flags, opts = typed.parse(DemoFlags, DemoOptions, argv, prog="visuomotor demo", description=HELP["demo"])
+    if opts.pipeline == "spatial-rl":
         from visuomotor.rl.demo import RLDemoConfig, run_rl_demo, table
 
-        if args.preset != "default":
+        if flags.preset not in ("default", "quick"):
             raise ValueError("demo --preset applies to the attractor pipeline; spatial-rl takes RLDemoConfig's")
-        out = args.out if args.out is not None else "runs/demo_rl"
-        results = run_rl_demo(RLDemoConfig(out=out, quick=args.quick, seed=args.seed))
+        out = flags.out if typed.flag_value(argv, "--out") is not None else RLDemoConfig.out
+        results = run_rl_demo(RLDemoConfig(out=out, quick=flags.quick, seed=flags.seed))
         print(table(results))
         print(f"report: {Path(out) / 'report.md'}")
         return 0
     from visuomotor.demo import DemoConfig, run_demo, success_table
 
-    if args.out is None:
-        args.out = "runs/demo"
-
-    config = DemoConfig(
-        out=args.out,
-        quick=args.quick,
-        preset=args.preset,
-        seed=args.seed,
-        workers=args.workers,
-        overwrite=args.overwrite,
-    )
+    config = DemoConfig(**{f.name: getattr(flags, f.name) for f in dataclasses.fields(DemoConfig)})
     run_demo(config)
-    results = json.loads((Path(args.out) / "results.json").read_text())
+    results = json.loads((Path(config.out) / "results.json").read_text())
     print(success_table(results))
-    print(f"report: {Path(args.out) / 'report.md'}")
+    print(f"report: {Path(config.out) / 'report.md'}")
     return 0
-
-
-def _peek(argv: Sequence[str], flag: str) -> str | None:
-    """The value of the last ``flag VALUE`` / ``flag=VALUE`` in ``argv`` (``None`` when absent)."""
-    value = None
-    for i, tok in enumerate(argv):
-        if tok == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif tok.startswith(flag + "="):
-            value = tok.partition("=")[2]
-    return value
 
 
 def rl_config(argv: Sequence[str]) -> tuple[Any, Any]:
@@ -338,18 +305,18 @@ def rl_config(argv: Sequence[str]) -> tuple[Any, Any]:
     from visuomotor.configs import load_preset, preset_names
     from visuomotor.rl.config import RLConfig
 
-    env = _peek(argv, "--env")
-    if env is None and _peek(argv, typed.CONFIG_FLAG) is not None:
-        env = typed.load_config_file(str(_peek(argv, typed.CONFIG_FLAG)), RLConfig).get("env")
-    env = env if env is not None else RLConfig.env
-    preset = load_preset("rl", env) if env in preset_names("rl") else {}
+    def env_preset(flags: Sequence[str], from_file: Mapping[str, Any]) -> dict[str, Any]:
+        env = typed.flag_value(flags, "--env") or from_file.get("env") or RLConfig.env
+        preset = load_preset("rl", env) if env in preset_names("rl") else {}
+        return {**preset, "env": env, "out": typed.tyro.MISSING}
+
     return typed.parse(
         RLConfig,
         typed.RLOptions,
         argv,
         prog="visuomotor rl",
         description=HELP["rl"],
-        defaults={**preset, "env": env, "out": typed.tyro.MISSING},
+        defaults=env_preset,
         set_flag=True,
     )
 
@@ -387,8 +354,17 @@ HELP = {
     "train-encoder": "train an image encoder (CAE or spatial autoencoder)",
     "train-policy": "train the multiple-attractor LSTM on unit-labelled demos",
     "rl": "trajectory-centric RL (linear-Gaussian controllers, GMM-prior dynamics, LQR)",
+    "run": "closed-loop evaluation episodes (a task condition, or a robot of your own)",
+    "demo": "the whole pipeline on the built-in task, with a report",
 }
-TYPED = {"collect": cmd_collect, "train-encoder": cmd_train_encoder, "train-policy": cmd_train_policy, "rl": cmd_rl}
+TYPED = {
+    "collect": cmd_collect,
+    "train-encoder": cmd_train_encoder,
+    "train-policy": cmd_train_policy,
+    "rl": cmd_rl,
+    "run": cmd_run,
+    "demo": cmd_demo,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -412,49 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--preview", help="write one contact sheet per demo here, unit boundaries marked")
     lb.set_defaults(func=cmd_label)
 
-    r = sub.add_parser("run", help="closed-loop evaluation episodes")
-    r.add_argument(
-        "--policy",
-        required=True,
-        help="'expert' (the scripted expert) or a policy checkpoint folder",
-    )
-    r.add_argument("--task", choices=sorted(TASKS), default="compound-push")
-    r.add_argument("--condition", choices=CONDITIONS, default="trained")
-    r.add_argument("--episodes", type=int, default=100)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--image-size", type=int, default=64)
-    r.add_argument("--position", type=_position, default=None, help="fix the block start X,Y (m) for every episode")
-    r.add_argument(
-        "--min-pushes", type=int, default=None, help="only start positions that need at least N push strokes"
-    )
-    r.add_argument("--max-pushes", type=int, default=None, help="only start positions that need at most N push strokes")
-    r.add_argument(
-        "--distractor-parts",
-        choices=DISTRACTOR_PARTS,
-        default="both",
-        help="distractor condition: show only the extra object or only the table colour (a diagnostic)",
-    )
-    r.add_argument("--json", help="write the results as JSON here")
-    r.add_argument("--video", help="write a video of the first episode here")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
-    rr = r.add_argument_group("a robot of your own (docs/robot.md)")
-    rr.add_argument(
-        "--robot", metavar="MODULE:FACTORY", help="drive this Robot (e.g. my_lab.arm:make_robot) instead of --task"
-    )
-    rr.add_argument(
-        "--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append", help="keyword for the factory"
-    )
-    rr.add_argument("--out", help="run folder: episodes.h5, results.json, live step logs")
-    rr.add_argument("--max-steps", type=int, default=300, help="end an episode not back in its start state by then")
-    rr.add_argument("--settle-steps", type=int, default=5, help="steps back in the start state before an episode ends")
-    rr.add_argument("--watchdog", type=float, default=1.0, help="stop the robot when an observation takes longer (s)")
-    rr.add_argument("--no-realtime", action="store_true", help="do not wait for the control period (a simulator)")
-    rr.add_argument("--no-prompt", action="store_true", help="do not ask for a reset between episodes")
-    r.set_defaults(func=cmd_run)
-
     rc = sub.add_parser("record", help="teleoperated demonstrations, units marked with a key (docs/robot.md)")
     rc.add_argument("--robot", metavar="MODULE:FACTORY", required=True)
-    rc.add_argument("--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append")
+    rc.add_argument("--robot-option", metavar="KEY=VALUE", action="append")
     rc.add_argument("--teleop", required=True, help="keyboard, gamepad, spacemouse or scripted:FILE.json")
     rc.add_argument("--task-graph", required=True, help="the task graph (JSON): its units are what the keys end")
     rc.add_argument("--out", required=True, help="the HDF5 episode file")
@@ -466,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sv = sub.add_parser("serve-robot", help="serve a Robot over TCP for run --robot on another process or machine")
     sv.add_argument("--robot", metavar="MODULE:FACTORY", default="visuomotor.envs.sim_robot:SimRobot")
-    sv.add_argument("--robot-option", metavar="KEY=VALUE", type=_robot_option, action="append")
+    sv.add_argument("--robot-option", metavar="KEY=VALUE", action="append")
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=5555)
     sv.add_argument("--realtime", action="store_true", help="carry each command out over the control period")
@@ -487,24 +423,6 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_analyze)
 
-    d = sub.add_parser("demo", help="the whole pipeline on the built-in task, with a report")
-    d.add_argument("--out", default=None, help="run folder (default runs/demo, or runs/demo_rl for spatial-rl)")
-    d.add_argument("--pipeline", choices=("attractor", "spatial-rl"), default="attractor")
-    d.add_argument("--quick", action="store_true", help="a small but real run (CI): the quick preset")
-    d.add_argument(
-        "--preset",
-        default="default",
-        help="attractor pipeline: a preset of the package (default, quick) or a .json file of one",
-    )
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument(
-        "--workers",
-        type=int,
-        default=2,
-        help="attractor pipeline: evaluation processes, one PyTorch thread each (the results do not depend on it)",
-    )
-    d.add_argument("--overwrite", action="store_true", help="attractor pipeline: replace a finished run in --out")
-    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -33,6 +33,13 @@ class Alias:
 
     flag: str
     tokens: tuple[str, ...]
+    #: The value is split at this into the generated flag's values (``--position 0.02,-0.04``).
+    split: str | None = None
+
+
+def flag_value(argv: Sequence[str], flag: str) -> str | None:
+    """The value of the last ``flag VALUE`` or ``flag=VALUE`` in ``argv`` (``None`` when absent)."""
+    return _take_value(list(argv), flag)
 
 
 def _take_value(argv: list[str], flag: str) -> str | None:
@@ -142,21 +149,22 @@ def parse(
     *,
     prog: str,
     description: str,
-    defaults: Mapping[str, Any] | None = None,
+    defaults: Mapping[str, Any] | Callable[[Sequence[str], Mapping[str, Any]], Mapping[str, Any]] | None = None,
     aliases: Sequence[Alias] = (),
     set_flag: bool = False,
 ) -> tuple[Any, Any]:
     """Parse ``argv`` into ``(cls instance, options instance)``.
 
-    Precedence, lowest first: ``cls``'s own defaults, ``defaults`` (a preset), the ``--config`` file, the
-    flags. ``options`` is a dataclass of the command's flags that are not settings (``--resume``,
-    ``--quiet``); a field of it that names an alias or ``--set`` only documents it (it is translated first).
+    Precedence, lowest first: ``cls``'s own defaults, ``defaults`` (a preset, or a function of the flags
+    and the ``--config`` file's settings that gives one), the ``--config`` file, the flags. ``options``
+    is a dataclass of the command's flags that are not settings (``--resume``, ``--quiet``); a field of
+    it that names an alias or ``--set`` only documents it (it is translated first).
     """
     argv = list(argv)
-    values: dict[str, Any] = dict(defaults or {})
     path = _take_value(argv, CONFIG_FLAG)
-    if path is not None:
-        values = _merge(values, load_config_file(path, cls))
+    from_file = load_config_file(path, cls) if path is not None else {}
+    preset = defaults(argv, from_file) if callable(defaults) else defaults
+    values = _merge(dict(preset or {}), from_file)
     by_flag = {a.flag: a for a in aliases}
     tokens: list[str] = []
     i = 0
@@ -168,8 +176,14 @@ def parse(
             i += 1 if "=" in tok else 2
             continue
         flag, eq, value = tok.partition("=")
-        if flag in by_flag:
-            tokens += [*by_flag[flag].tokens, *([value] if eq else [])]
+        alias = by_flag.get(flag)
+        if alias is not None and alias.split is not None:
+            raw = value if eq else (argv[i + 1] if i + 1 < len(argv) else "")
+            tokens += [*alias.tokens, *raw.split(alias.split)]
+            i += 1 if eq else 2
+            continue
+        if alias is not None:
+            tokens += [*alias.tokens, *([value] if eq else [])]
         else:
             tokens.append(tok)
         i += 1

@@ -12,7 +12,8 @@ Task = Literal["compound-push", "fetch-pick-place"]
 TASKS: dict[str, str] = {"compound-push": ENV_ID, "fetch-pick-place": FETCH_PICK_PLACE_ID}
 #: Evaluation conditions of ``compound-push`` (DESIGN.md).
 Condition = Literal["trained", "heldout", "distractor", "disturbed"]
-CONDITIONS: tuple[str, ...] = get_args(Condition)
+CONDITIONS: tuple[Condition, ...] = get_args(Condition)
 #: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra
 #: object, the table colour, or both — to tell which of the two a policy is sensitive to.
-DISTRACTOR_PARTS: tuple[str, ...] = ("both", "object", "table")
+DistractorPart = Literal["both", "object", "table"]
+DISTRACTOR_PARTS: tuple[str, ...] = get_args(DistractorPart)

@@ -23,6 +23,7 @@ from visuomotor.envs import (
     task_geometry,
 )
 from visuomotor.envs.geometry import DEFAULT_TASK
+from visuomotor.envs.names import Condition, DistractorPart, Task
 from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
 from visuomotor.policies.base import Policy
 from visuomotor.training.checkpoint import atomic_write_json
@@ -32,12 +33,19 @@ from visuomotor.training.checkpoint import atomic_write_json
 class RunConfig:
     """What ``run`` evaluates; ``position`` fixes the start for every episode instead of cycling."""
 
+    #: ``expert`` (the task's scripted expert) or a policy checkpoint folder.
     policy: str = "expert"
-    task: str = "compound-push"
-    condition: str = "trained"
+    #: The task (its Gymnasium environment).
+    task: Task = "compound-push"
+    #: The condition the episodes are drawn from (DESIGN.md).
+    condition: Condition = "trained"
+    #: Episodes; episode i uses seed + i and the condition's i-th start position (cycling).
     episodes: int = 100
+    #: The first episode's seed.
     seed: int = 0
+    #: Camera image side (pixels): the policy's encoder must have been trained at it.
     image_size: int = 64
+    #: Fix the block's start X,Y (m) for every episode instead of cycling through the condition's.
     position: tuple[float, float] | None = None
     #: Keep only the condition's start positions that need at least this many push strokes (the
     #: composition test: ``--min-pushes 3`` on a policy trained with ``collect --max-pushes 2``).
@@ -45,7 +53,7 @@ class RunConfig:
     #: ... and at most this many (``demo --quick`` trains and evaluates on the one-stroke top row).
     max_pushes: int | None = None
     #: The distractor condition's parts shown (``object``, ``table`` or ``both``; a diagnostic).
-    distractor_parts: str = "both"
+    distractor_parts: DistractorPart = "both"
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
