@@ -100,6 +100,23 @@ def test_snapshots_hold_the_weights_of_their_epochs_and_leave_training_unchanged
         TrainConfig(snapshot_every=-1)
 
 
+def test_the_validation_loss_every_n_epochs_changes_no_weight_and_best_picks_among_those(tmp_path):
+    runs = {}
+    for every in (1, 3):
+        torch.manual_seed(0)
+        runs[every] = _Regression()
+        cfg = TrainConfig(epochs=7, keep="last", val_every=every)
+        runs[every].result = fit(runs[every], _batches, lambda: _batches(0), cfg, tmp_path / str(every), progress=False)
+    for x, y in zip(runs[1].state_dict().values(), runs[3].state_dict().values(), strict=True):
+        assert torch.equal(x, y)  # validation reads the model, never the training's batches or its RNG
+    history = runs[3].result["history"]
+    assert [h["epoch"] for h in history if "val/loss" in h] == [3, 6, 7] and len(history) == 7
+    measured = {h["epoch"]: h["val/loss"] for h in runs[1].result["history"] if h["epoch"] in (3, 6, 7)}
+    assert runs[3].result["best_epoch"] == min(measured, key=measured.__getitem__)
+    with pytest.raises(ValueError, match="val_every"):
+        TrainConfig(val_every=0)
+
+
 def test_existing_run_needs_resume(tmp_path):
     fit(_Regression(), _batches, lambda: _batches(0), TrainConfig(epochs=1), tmp_path, progress=False)
     with pytest.raises(FileExistsError, match="--resume"):

@@ -88,6 +88,9 @@ class PolicyTrainConfig:
     seed: int = 0
     #: Share of the demos (whole demos) held out for the validation loss.
     val_share: float = 0.1
+    #: Measure the validation loss every N epochs and at the last (an unrolled forward pass costs about
+    #: a quarter of an epoch; with ``keep="best"``: the best of the epochs measured).
+    val_every: int = 10
     #: Training only: noise (std, normalised units) on the fed-back joint inputs, so the network learns
     #: to steer back from states off the demonstrations.
     input_noise: float = 0.02
@@ -118,7 +121,14 @@ class PolicyTrainConfig:
         for name in ("input_noise", "lam"):  # NaN fails every comparison: it would switch the term off
             if not 0.0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"PolicyTrainConfig.{name} must be finite and >= 0, got {getattr(self, name)}")
-        TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed, keep=self.keep, snapshot_every=self.snapshot_every)
+        TrainConfig(
+            epochs=self.epochs,
+            lr=self.lr,
+            seed=self.seed,
+            keep=self.keep,
+            snapshot_every=self.snapshot_every,
+            val_every=self.val_every,
+        )
 
     @property
     def effective_constraint(self) -> str:
@@ -535,6 +545,7 @@ def _fit_policy(
             lr_schedule=config.lr_schedule,
             keep=config.keep,
             snapshot_every=config.snapshot_every,
+            val_every=config.val_every,
         ),
         out,
         resume=resume,
@@ -552,10 +563,10 @@ def _loss_plot(out: Path, history: list[dict[str, Any]]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    epochs = [h["epoch"] for h in history]
     for key in ("train/loss", "val/loss", "train/predict", "train/constraint"):
-        if history and key in history[0]:
-            ax.plot(epochs, [h[key] for h in history], label=key)
+        rows = [h for h in history if key in h]  # the validation loss: the epochs it was measured
+        if rows:
+            ax.plot([h["epoch"] for h in rows], [h[key] for h in rows], label=key)
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.legend(fontsize=7)

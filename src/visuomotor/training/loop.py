@@ -64,8 +64,13 @@ class TrainConfig:
     #: Also save the weights after every ``snapshot_every``-th epoch as
     #: ``train_state/epoch_NNNN.safetensors`` (candidates for a selection after training; 0: none).
     snapshot_every: int = 0
+    #: Measure the validation loss every N epochs and at the last (it does not touch the training; with
+    #: ``keep="best"`` the best of the epochs measured).
+    val_every: int = 1
 
     def __post_init__(self) -> None:
+        if self.val_every < 1:
+            raise ValueError(f"TrainConfig.val_every must be >= 1, got {self.val_every}")
         if self.snapshot_every < 0:
             raise ValueError(f"TrainConfig.snapshot_every must be >= 0, got {self.snapshot_every}")
         if self.seed < 0:
@@ -220,7 +225,8 @@ def fit(
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{rows[-1]['loss']:.4g}")
             train_m = _mean(rows)
-            val_m = evaluate(model, val_batches())
+            validated = epoch % config.val_every == 0 or epoch == config.epochs
+            val_m = evaluate(model, val_batches()) if validated else {}
             row = {
                 "epoch": epoch,
                 "seconds": time.perf_counter() - t0,
@@ -234,7 +240,7 @@ def fit(
                 f.write(json.dumps(row) + "\n")
             state["history"].append(row)
             val_loss = val_m.get("loss", train_m["loss"])
-            if val_loss < state["best_val"]:
+            if validated and val_loss < state["best_val"]:
                 state["best_val"], state["best_epoch"] = val_loss, epoch
                 save_tensors(best_path, model.state_dict())
             if config.snapshot_every and epoch % config.snapshot_every == 0:
