@@ -1,4 +1,5 @@
-"""fetch-pick-place: Gymnasium-Robotics' FetchPickAndPlace wrapped to the project's task contract."""
+"""fetch-pick-place and fetch-push: Gymnasium-Robotics' FetchPickAndPlace and FetchPush wrapped to the
+project's task contract."""
 
 import itertools
 import json
@@ -9,12 +10,12 @@ import pytest
 from visuomotor.cli import main
 from visuomotor.data.episodes import EpisodeDataset
 from visuomotor.envs import make_task_env
-from visuomotor.envs.fetch import FETCH, FETCH_GRAPH
+from visuomotor.envs.fetch import FETCH, FETCH_GRAPH, FETCH_PUSH, FETCH_PUSH_GRAPH
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = make_task_env("fetch-pick-place")
+@pytest.fixture(scope="module", params=["fetch-pick-place", "fetch-push"])
+def env(request):
+    e = make_task_env(request.param)
     yield e
     e.close()
 
@@ -45,20 +46,27 @@ def test_the_env_keeps_the_contract_and_is_reproducible(env):
     np.testing.assert_array_equal(env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"], first)
 
 
-def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
-    """``collect --task fetch-pick-place``: every demo succeeds, its units tile it and follow the task
-    graph; a disturbed demo (the block pulled from the fingers as they lift) has the regrasp loop."""
-    out = tmp_path / "fetch.h5"
-    args = ["collect", "--task", "fetch-pick-place", "--out", str(out), "--positions", "heldout"]
+def _collected_units(task, out, graph, demos):
+    """``collect --task TASK`` at the held-out positions, one demo each plus a disturbed one: every demo's
+    units tile it and follow ``graph``; their names per demo."""
+    args = ["collect", "--task", task, "--out", str(out), "--positions", "heldout"]
     assert main([*args, "--demos-per-position", "1", "--recover-share", "0.2", "--quiet"]) == 0
     with EpisodeDataset(out) as ds:
-        assert len(ds) == len(FETCH.heldout_positions()) + 1 and ds.task_graph == FETCH_GRAPH
+        assert len(ds) == demos and ds.task_graph == graph
         names = []
         for demo in ds:
             units = demo.units
             assert units is not None and units[0].t_start == 0 and units[-1].t_end == demo.num_samples
             assert all(a.t_end == b.t_start and a.to_state == b.from_state for a, b in itertools.pairwise(units))
             names.append([u.name for u in units])
+    return names
+
+
+def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
+    """``collect --task fetch-pick-place``: every demo succeeds, its units tile it and follow the task
+    graph; a disturbed demo (the block pulled from the fingers as they lift) has the regrasp loop."""
+    out = tmp_path / "fetch.h5"
+    names = _collected_units("fetch-pick-place", out, FETCH_GRAPH, len(FETCH.heldout_positions()) + 1)
     assert names[0] == ["approach", "grasp", "transport", "place", "retreat"]
     assert names[-1] == ["approach", "grasp", "regrasp", "grasp", "transport", "place", "retreat"]
     doc_path = tmp_path / "run.json"
@@ -73,6 +81,22 @@ def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
     assert main([*argv, "--json", str(doc_path)]) == 0
     episode = json.loads(doc_path.read_text())["per_episode"][0]
     assert episode["steps"] == FETCH.time_limit or episode["success"]  # ran to its end: no stop, no error
+
+
+def test_push_demos_follow_the_graph_and_the_disturbed_one_realigns(tmp_path):
+    """``collect --task fetch-push``: every demo succeeds and its units tile it; a disturbed demo (the
+    block knocked off the line during the push) goes round the realign loop; ``run --policy expert``
+    succeeds on the disturbed condition through that loop."""
+    names = _collected_units(
+        "fetch-push", tmp_path / "push.h5", FETCH_PUSH_GRAPH, len(FETCH_PUSH.heldout_positions()) + 1
+    )
+    assert names[0] == ["approach", "push", "retreat"]
+    assert names[-1] == ["approach", "push", "realign", "push", "retreat"]
+    doc = tmp_path / "run.json"
+    argv = ["run", "--policy", "expert", "--task", "fetch-push", "--condition", "disturbed", "--episodes", "2"]
+    assert main([*argv, "--quiet", "--json", str(doc)]) == 0
+    for e in json.loads(doc.read_text())["per_episode"]:
+        assert e["success"] and e["units"] == ["approach", "push", "realign", "push", "retreat"], e
 
 
 def test_the_command_space_turns_a_predicted_state_into_fetchs_action():

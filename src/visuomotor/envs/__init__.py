@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, FETCH_PICK_PLACE_ID, TASKS
+from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, FETCH_PICK_PLACE_ID, FETCH_PUSH_ID, TASKS
 
 if TYPE_CHECKING:
     from visuomotor.envs.compound_push import CompoundPushEnv, condition_positions
@@ -37,7 +37,8 @@ def __getattr__(name: str) -> Any:
 
 
 def register_envs() -> None:
-    """Register ``visuomotor/CompoundPush-v0`` and ``visuomotor/FetchPickAndPlace-v0`` (idempotent)."""
+    """Register ``visuomotor/CompoundPush-v0``, ``visuomotor/FetchPickAndPlace-v0`` and
+    ``visuomotor/FetchPush-v0`` (idempotent)."""
     import gymnasium as gym
 
     from visuomotor.envs.geometry import DEFAULT_TASK
@@ -48,14 +49,15 @@ def register_envs() -> None:
             entry_point="visuomotor.envs.compound_push:CompoundPushEnv",
             max_episode_steps=DEFAULT_TASK.time_limit,
         )
-    if FETCH_PICK_PLACE_ID not in gym.registry:
-        from visuomotor.envs.fetch import FETCH
+    for env_id, entry, geometry in (
+        (FETCH_PICK_PLACE_ID, "FetchPickPlaceEnv", "FETCH"),
+        (FETCH_PUSH_ID, "FetchPushEnv", "FETCH_PUSH"),
+    ):
+        if env_id not in gym.registry:
+            from visuomotor.envs import fetch
 
-        gym.register(
-            id=FETCH_PICK_PLACE_ID,
-            entry_point="visuomotor.envs.fetch:FetchPickPlaceEnv",
-            max_episode_steps=FETCH.time_limit,
-        )
+            limit = getattr(fetch, geometry).time_limit
+            gym.register(id=env_id, entry_point=f"visuomotor.envs.fetch:{entry}", max_episode_steps=limit)
 
 
 def make_task_env(task: str = "compound-push", image_size: int = 64) -> Any:
@@ -74,6 +76,10 @@ def make_expert(task: str, env: Any) -> Any:
         from visuomotor.envs.fetch_expert import FetchExpert
 
         return FetchExpert(env)
+    if task == "fetch-push":
+        from visuomotor.envs.fetch_expert import FetchPushExpert
+
+        return FetchPushExpert(env)
     from visuomotor.envs.expert import ScriptedExpert
 
     return ScriptedExpert(env)
@@ -81,10 +87,10 @@ def make_expert(task: str, env: Any) -> Any:
 
 def task_geometry(task: str) -> Any:
     """The numbers of ``task`` (start positions, control rate): ``TaskGeometry`` or ``FetchGeometry``."""
-    if task == "fetch-pick-place":
-        from visuomotor.envs.fetch import FETCH
+    if task in ("fetch-pick-place", "fetch-push"):
+        from visuomotor.envs.fetch import FETCH, FETCH_PUSH
 
-        return FETCH
+        return FETCH if task == "fetch-pick-place" else FETCH_PUSH
     from visuomotor.envs.geometry import DEFAULT_TASK
 
     return DEFAULT_TASK
@@ -98,6 +104,7 @@ __all__ = [
     "DISTRACTOR_PARTS",
     "ENV_ID",
     "FETCH_PICK_PLACE_ID",
+    "FETCH_PUSH_ID",
     "JOINT_NAMES",
     "TASKS",
     "ArmGeometry",

@@ -1,15 +1,19 @@
-"""Gymnasium-Robotics' FetchPickAndPlace (its MuJoCo model, dynamics and success test) as a compound task.
+"""Gymnasium-Robotics' Fetch tasks (their MuJoCo models, dynamics and success test) as compound tasks.
 
-The wrapper adds what the project's contract asks of a task (DESIGN.md): a fixed close camera with shadows
+The wrappers add what the project's contract asks of a task (DESIGN.md): a fixed close camera with shadows
 and reflections off, ``{"image", "joints"}`` observations (``joints``: the gripper's position in the table
 frame, its finger opening in metres and the last finger command), the conditions, and ``info`` with
 ``block_pose``, ``attractor``, ``in_goal`` and ``is_success``. The action is Fetch's own: a Cartesian gripper
 displacement (1 = 5 cm) and a finger command, each in [-1, 1]; :data:`COMMAND_SPACE` says so to a policy
 that predicts the next ``joints``.
 
-The task graph: HOME -approach-> ABOVE_BLOCK -grasp-> GRASPED -transport-> AT_GOAL -place-> PLACED
--retreat-> HOME, and ``regrasp`` GRASPED -> ABOVE_BLOCK when the lifted gripper holds no block (a missed
-grasp, or the disturbed condition's block pulled out of the fingers as they lift it).
+``fetch-pick-place`` (FetchPickAndPlace): HOME -approach-> ABOVE_BLOCK -grasp-> GRASPED -transport-> AT_GOAL
+-place-> PLACED -retreat-> HOME, and ``regrasp`` GRASPED -> ABOVE_BLOCK when the lifted gripper holds no
+block (a missed grasp, or the disturbed condition's block pulled out of the fingers as they lift it).
+
+``fetch-push`` (FetchPush, the fingers held closed): HOME -approach-> BEHIND_BLOCK -push-> PUSHED -retreat->
+HOME, and ``realign`` PUSHED -> BEHIND_BLOCK when the stroke ended without the block in the goal (it turned
+off the line, or the disturbed condition knocked it aside during the push).
 """
 
 from __future__ import annotations
@@ -38,6 +42,18 @@ FETCH_GRAPH = TaskGraph(
     start_state="HOME",
     final_state="HOME",
 )
+FETCH_PUSH_GRAPH = TaskGraph(
+    name="fetch-push",
+    states=("HOME", "BEHIND_BLOCK", "PUSHED"),
+    units=(
+        Unit("approach", "HOME", "BEHIND_BLOCK", "over the block, down behind it on the line to the goal"),
+        Unit("push", "BEHIND_BLOCK", "PUSHED", "along the line until the block is on the goal"),
+        Unit("realign", "PUSHED", "BEHIND_BLOCK", "the block not in the goal: up, behind it again, down"),
+        Unit("retreat", "PUSHED", "HOME", "up and back to the start posture"),
+    ),
+    start_state="HOME",
+    final_state="HOME",
+)
 
 
 @dataclass(frozen=True)
@@ -58,8 +74,14 @@ class FetchGeometry:
     open_width: float = 0.06
     #: 25 control steps/s (20 substeps of 2 ms); the time limit in steps.
     time_limit: int = 250
-    #: Disturbed: the block leaves the fingers once, dropped this far (m) from them.
+    #: Disturbed: the block is moved once this far (m): out of the lifting fingers (pick-and-place), off
+    #: the line of the push (push).
     drop: tuple[float, float] = (0.03, 0.06)
+    #: Push: the grip site's height during a push (the block's centre), how far behind the block's centre
+    #: it stands before a push and where it stops behind the goal (the block's half width and a finger).
+    push_height: float = 0.0
+    standoff: float = 0.06
+    contact: float = 0.035
 
     def grid_positions(self) -> list[tuple[float, float]]:
         return [(x, y) for y in self.grid_y for x in self.grid_x]
@@ -75,6 +97,9 @@ class FetchGeometry:
 
 
 FETCH = FetchGeometry()
+#: Push: the block starts 12-22 cm in front of the goal, on a 3 x 3 grid 5 cm apart; disturbed: knocked
+#: 6-9 cm aside, clear of the fingers.
+FETCH_PUSH = FetchGeometry(grid_y=(-0.10, -0.05, 0.0), drop=(0.06, 0.09))
 #: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
 #: finger command as predicted (``joints[4]``).
 COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
@@ -135,23 +160,18 @@ def patch_joint_helpers() -> None:
         setattr(mujoco_utils, f.__name__, f)
 
 
-class FetchPickPlaceEnv(gym.Env):
-    """FetchPickAndPlace with the project's observations, conditions and info (module docstring)."""
+class FetchTaskEnv(gym.Env):
+    """A Fetch task with the project's observations, conditions and info (module docstring); a task adds
+    its graph's states (:meth:`attractor`) and its disturbance."""
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 25}  # noqa: RUF012 (gymnasium's)
 
-    def __init__(self, image_size: int = 64, geometry: FetchGeometry = FETCH) -> None:
-        patch_joint_helpers()
-        from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
-
+    def __init__(self, fetch: Any, geometry: FetchGeometry, graph: TaskGraph, image_size: int) -> None:
         self.task = geometry
         self.command_space = COMMAND_SPACE
-        self.task_graph = FETCH_GRAPH
+        self.task_graph = graph
         self.image_size = image_size
-        self.fetch = MujocoFetchPickAndPlaceEnv(
-            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
-        )
-        self.fetch.target_in_the_air = False  # the goal on the table: placing is a unit of its own
+        self.fetch = fetch
         model = self.fetch.model
         model.light_castshadow[:] = 0
         model.mat_reflectance[:] = 0
@@ -197,27 +217,19 @@ class FetchPickPlaceEnv(gym.Env):
     def goal(self) -> np.ndarray:
         return np.array([self.task.goal[0], self.task.goal[1], 0.0])
 
-    def holding(self) -> bool:
-        """The block between the closed fingers."""
-        near = np.linalg.norm(self.block_pose()[:3] - self.gripper()) < 0.02
-        return bool(near and self.finger_width() < self.task.open_width)
+    def at_home(self) -> bool:
+        return bool(np.linalg.norm(self.gripper() - self.home) < 2 * self.task.tolerance)
 
     def attractor(self) -> str | None:
         """The state of the task graph the gripper is in (its pose and fingers), or ``None`` between them."""
-        g, tol, lift = self.gripper(), self.task.tolerance, self.task.lift
-        opened = self.finger_width() >= self.task.open_width
-        block, goal = self.block_pose()[:3], self.goal()
-        if np.linalg.norm(g - self.home) < 2 * tol:  # the fingers start closed: any opening
-            return "HOME"
-        if abs(g[2] - lift) < tol:
-            over_goal = np.linalg.norm(g[:2] - goal[:2]) < tol
-            if over_goal:
-                return "PLACED" if opened else "AT_GOAL"
-            if opened and np.linalg.norm(g[:2] - block[:2]) < tol:
-                return "ABOVE_BLOCK"
-            if not opened:
-                return "GRASPED"
-        return None
+        raise NotImplementedError
+
+    def _disturb_due(self) -> bool:
+        """The disturbed condition's moment to move the block (once per episode)."""
+        raise NotImplementedError
+
+    def _disturb(self) -> None:
+        raise NotImplementedError
 
     def in_goal(self) -> bool:
         return bool(np.linalg.norm(self.block_pose()[:3] - self.goal()) < self.task.distance_threshold)
@@ -227,7 +239,7 @@ class FetchPickPlaceEnv(gym.Env):
         return {"image": np.ascontiguousarray(self.fetch.render()), "joints": joints}
 
     def _info(self) -> dict[str, Any]:
-        home = np.linalg.norm(self.gripper() - self.home) < 2 * self.task.tolerance
+        home = self.at_home()
         return {
             "block_pose": self.block_pose(),
             "attractor": self.attractor(),
@@ -276,20 +288,15 @@ class FetchPickPlaceEnv(gym.Env):
         self._clamped = bool(np.any(clipped != action))
         self.fetch.step(clipped)
         self._fingers = float(clipped[3])
-        if not self._drop_done and self.holding() and self.gripper()[2] > 0.04:
-            self._drop_block()
+        if not self._drop_done and self._disturb_due():
+            self._drop_done = True
+            self._disturb()
         info = self._info()
         return self._obs(), float(info["is_success"]), bool(info["is_success"]), False, info
 
-    def _drop_block(self) -> None:
-        """Disturbed: pull the lifted block out of the fingers and put it on the table beside them."""
-        self._drop_done = True
+    def _place_block(self, x: float, y: float) -> None:
+        """Put the block at rest at ``(x, y)`` on the table (table frame)."""
         m, d = self.fetch.model, self.fetch.data
-        g = self.gripper()
-        angle = self._drop_rng.uniform(0, 2 * np.pi)
-        r = self._drop_rng.uniform(*self.task.drop)
-        x = np.clip(g[0] + r * np.cos(angle), -0.12, 0.12)
-        y = np.clip(g[1] + r * np.sin(angle), -0.2, 0.0)
         a = self._block_qpos
         d.qpos[a : a + 7] = [self.origin[0] + x, self.origin[1] + y, self.block_z, 1.0, 0.0, 0.0, 0.0]
         d.qvel[self._block_qvel : self._block_qvel + 6] = 0.0
@@ -310,3 +317,99 @@ class FetchPickPlaceEnv(gym.Env):
 
     def close(self) -> None:
         self.fetch.close()
+
+
+class FetchPickPlaceEnv(FetchTaskEnv):
+    """FetchPickAndPlace (``fetch-pick-place``), its goal on the table."""
+
+    def __init__(self, image_size: int = 64, geometry: FetchGeometry = FETCH) -> None:
+        patch_joint_helpers()
+        from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
+
+        fetch = MujocoFetchPickAndPlaceEnv(
+            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
+        )
+        fetch.target_in_the_air = False  # the goal on the table: placing is a unit of its own
+        super().__init__(fetch, geometry, FETCH_GRAPH, image_size)
+
+    def holding(self) -> bool:
+        """The block between the closed fingers."""
+        near = np.linalg.norm(self.block_pose()[:3] - self.gripper()) < 0.02
+        return bool(near and self.finger_width() < self.task.open_width)
+
+    def attractor(self) -> str | None:
+        g, tol, lift = self.gripper(), self.task.tolerance, self.task.lift
+        opened = self.finger_width() >= self.task.open_width
+        block, goal = self.block_pose()[:3], self.goal()
+        if np.linalg.norm(g - self.home) < 2 * tol:  # the fingers start closed: any opening
+            return "HOME"
+        if abs(g[2] - lift) < tol:
+            over_goal = np.linalg.norm(g[:2] - goal[:2]) < tol
+            if over_goal:
+                return "PLACED" if opened else "AT_GOAL"
+            if opened and np.linalg.norm(g[:2] - block[:2]) < tol:
+                return "ABOVE_BLOCK"
+            if not opened:
+                return "GRASPED"
+        return None
+
+    def _disturb_due(self) -> bool:
+        return self.holding() and self.gripper()[2] > 0.04
+
+    def _disturb(self) -> None:
+        """Pull the lifted block out of the fingers and put it on the table beside them."""
+        g = self.gripper()
+        angle = self._drop_rng.uniform(0, 2 * np.pi)
+        r = self._drop_rng.uniform(*self.task.drop)
+        self._place_block(np.clip(g[0] + r * np.cos(angle), -0.12, 0.12), np.clip(g[1] + r * np.sin(angle), -0.2, 0.0))
+
+
+class FetchPushEnv(FetchTaskEnv):
+    """FetchPush (``fetch-push``): the fingers held closed (their command is ignored), the goal on the table."""
+
+    def __init__(self, image_size: int = 64, geometry: FetchGeometry = FETCH_PUSH) -> None:
+        patch_joint_helpers()
+        from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+
+        fetch = MujocoFetchPushEnv(
+            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
+        )
+        super().__init__(fetch, geometry, FETCH_PUSH_GRAPH, image_size)
+        self._start_xy = np.zeros(2)
+
+    def push_direction(self) -> np.ndarray:
+        """The unit vector from the block to the goal on the table."""
+        d = self.goal()[:2] - self.block_pose()[:2]
+        return d / max(float(np.linalg.norm(d)), 1e-9)
+
+    def behind_block(self) -> np.ndarray:
+        """Where the grip site stands to push the block towards the goal."""
+        xy = self.block_pose()[:2] - self.task.standoff * self.push_direction()
+        return np.array([xy[0], xy[1], self.task.push_height])
+
+    def attractor(self) -> str | None:
+        g, tol = self.gripper(), self.task.tolerance
+        if np.linalg.norm(g - self.home) < 2 * tol:
+            return "HOME"
+        if abs(g[2] - self.task.push_height) < tol:
+            if np.linalg.norm(g - self.behind_block()) < tol:
+                return "BEHIND_BLOCK"
+            if np.linalg.norm(g[:2] - self.goal()[:2]) < self.task.contact + 2 * tol:
+                return "PUSHED"
+        return None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        out = super().reset(seed=seed, options=options)
+        self._start_xy = self.block_pose()[:2]
+        return out
+
+    def _disturb_due(self) -> bool:  # a push under way: the fingers low, the block 3 cm along
+        low = abs(self.gripper()[2] - self.task.push_height) < self.task.tolerance
+        return bool(low and np.linalg.norm(self.block_pose()[:2] - self._start_xy) > 0.03)
+
+    def _disturb(self) -> None:
+        """Knock the moving block sideways, off the line of the push."""
+        b, d = self.block_pose()[:2], self.push_direction()
+        side = np.array([-d[1], d[0]]) * (1.0 if self._drop_rng.uniform() < 0.5 else -1.0)
+        xy = b + self._drop_rng.uniform(*self.task.drop) * side
+        self._place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.2, 0.1)))

@@ -1,5 +1,5 @@
-"""The scripted demonstrator of ``fetch-pick-place``: waypoints per unit of :data:`FETCH_GRAPH`, followed with
-Fetch's Cartesian displacement action, noise in the waypoints and their timing so that demos differ."""
+"""The scripted demonstrators of the Fetch tasks: waypoints per unit of the task's graph, followed with Fetch's
+Cartesian displacement action, noise in the waypoints and their timing so that demos differ."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from visuomotor.envs.fetch import FetchPickPlaceEnv
+from visuomotor.envs.fetch import FetchPickPlaceEnv, FetchPushEnv, FetchTaskEnv
 from visuomotor.envs.task_graph import UnitLabels, UnitSegment
 
 #: One step of the plan: the grip site's target (table frame, m) and the finger command (+1 open, -1 close).
@@ -28,13 +28,16 @@ class FetchExpertConfig:
     hold_steps: int = 3
     #: Steps the fingers take to close on the block or to open.
     grip_steps: int = 8
+    #: Push: steps per 10 cm of a stroke (slow enough that the block slides ahead of the fingers).
+    push_steps_per_10cm: int = 16
 
 
 @dataclass
-class FetchExpert:
-    """``act()`` returns Fetch's next action ``[dx, dy, dz, fingers]``; ``units()`` labels the episode."""
+class _Waypoints:
+    """``act()`` returns Fetch's next action ``[dx, dy, dz, fingers]``; ``units()`` labels the episode. A
+    task's expert names the next unit (:meth:`_next_unit`) and plans it (``_plan_<unit>``)."""
 
-    env: FetchPickPlaceEnv
+    env: FetchTaskEnv
     seed: int = 0
     config: FetchExpertConfig = field(default_factory=FetchExpertConfig)
 
@@ -77,17 +80,50 @@ class FetchExpert:
 
     # ------------------------------------------------------------------ the state machine
     def _start_next_unit(self) -> None:
-        name = {
+        name = self._next_unit(self.labels.state)
+        self.labels.open_unit(name)
+        self._phases = getattr(self, f"_plan_{name}")()
+
+    def _next_unit(self, state: str) -> str:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ motions
+    def _move(self, goal: np.ndarray, fingers: float, noise: bool = True, per_10cm: int | None = None) -> list[Step]:
+        """A minimum-jerk path from the gripper to ``goal`` (jittered by a few mm when ``noise``)."""
+        c = self.config
+        start = self.env.gripper()
+        if noise:
+            goal = goal + np.append(self.rng.normal(0.0, c.waypoint_sigma, 2), 0.0)
+        n = max(3, round(np.linalg.norm(goal - start) / 0.1 * (per_10cm or c.steps_per_10cm)))
+        n = max(3, round(n * (1.0 + self.rng.uniform(-c.timing_spread, c.timing_spread))))
+        tau = np.arange(1, n + 1) / n
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        return [(start + si * (goal - start), fingers) for si in s]
+
+    def _grip(self, fingers: float) -> list[Step]:
+        here = self.env.gripper()
+        return [(here, fingers)] * self.config.grip_steps
+
+    def _hold(self) -> list[Step]:
+        here = self.env.gripper() if self._target is None else self._target
+        return [(here, self._fingers)] * self.config.hold_steps
+
+
+@dataclass
+class FetchExpert(_Waypoints):
+    """The expert of ``fetch-pick-place``."""
+
+    env: FetchPickPlaceEnv
+
+    def _next_unit(self, state: str) -> str:
+        return {
             "HOME": "approach",
             "ABOVE_BLOCK": "grasp",
             "GRASPED": "transport" if self.env.holding() else "regrasp",
             "AT_GOAL": "place",
             "PLACED": "retreat",
-        }[self.labels.state]
-        self.labels.open_unit(name)
-        self._phases = getattr(self, f"_plan_{name}")()
+        }[state]
 
-    # ------------------------------------------------------------------ units
     def _above_block(self) -> np.ndarray:
         b = self.env.block_pose()[:3]
         return np.array([b[0], b[1], self.env.task.lift])
@@ -129,23 +165,46 @@ class FetchExpert:
     def _plan_retreat(self) -> list[Callable[[], list[Step]]]:
         return [lambda: self._move(self.env.home.copy(), OPEN, noise=False), self._hold]
 
-    # ------------------------------------------------------------------ motions
-    def _move(self, goal: np.ndarray, fingers: float, noise: bool = True) -> list[Step]:
-        """A minimum-jerk path from the gripper to ``goal`` (jittered by a few mm when ``noise``)."""
-        c = self.config
-        start = self.env.gripper()
-        if noise:
-            goal = goal + np.append(self.rng.normal(0.0, c.waypoint_sigma, 2), 0.0)
-        n = max(3, round(np.linalg.norm(goal - start) / 0.1 * c.steps_per_10cm))
-        n = max(3, round(n * (1.0 + self.rng.uniform(-c.timing_spread, c.timing_spread))))
-        tau = np.arange(1, n + 1) / n
-        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-        return [(start + si * (goal - start), fingers) for si in s]
 
-    def _grip(self, fingers: float) -> list[Step]:
-        here = self.env.gripper()
-        return [(here, fingers)] * self.config.grip_steps
+@dataclass
+class FetchPushExpert(_Waypoints):
+    """The expert of ``fetch-push``: the fingers closed (Fetch ignores their command there), pushes slow
+    enough that the block slides ahead of them."""
 
-    def _hold(self) -> list[Step]:
-        here = self.env.gripper() if self._target is None else self._target
-        return [(here, self._fingers)] * self.config.hold_steps
+    env: FetchPushEnv
+
+    def _next_unit(self, state: str) -> str:
+        return {
+            "HOME": "approach",
+            "BEHIND_BLOCK": "push",
+            "PUSHED": "retreat" if self.env.in_goal() else "realign",
+        }[state]
+
+    def _over(self, xy: np.ndarray) -> np.ndarray:
+        return np.array([xy[0], xy[1], self.env.task.lift])
+
+    def _up(self) -> list[Step]:
+        return self._move(self._over(self.env.gripper()[:2]), CLOSE, noise=False)
+
+    def _plan_approach(self) -> list[Callable[[], list[Step]]]:
+        # Up first: the gripper starts (and a push ends) at the block's height.
+        return [
+            self._up,
+            lambda: self._move(self._over(self.env.behind_block()[:2]), CLOSE),
+            lambda: self._move(self.env.behind_block(), CLOSE, noise=False),
+            self._hold,
+        ]
+
+    def _plan_realign(self) -> list[Callable[[], list[Step]]]:
+        return self._plan_approach()
+
+    def _plan_push(self) -> list[Callable[[], list[Step]]]:
+        def stroke() -> list[Step]:
+            t = self.env.task
+            xy = self.env.goal()[:2] - t.contact * self.env.push_direction()
+            return self._move(np.array([xy[0], xy[1], t.push_height]), CLOSE, False, self.config.push_steps_per_10cm)
+
+        return [stroke, self._hold]
+
+    def _plan_retreat(self) -> list[Callable[[], list[Step]]]:
+        return [self._up, lambda: self._move(self.env.home.copy(), CLOSE, noise=False), self._hold]

@@ -7,9 +7,14 @@ from typing import Literal, get_args
 
 ENV_ID = "visuomotor/CompoundPush-v0"
 FETCH_PICK_PLACE_ID = "visuomotor/FetchPickAndPlace-v0"
+FETCH_PUSH_ID = "visuomotor/FetchPush-v0"
 #: Task names of the command line and the Gymnasium ids they stand for.
-Task = Literal["compound-push", "fetch-pick-place"]
-TASKS: dict[str, str] = {"compound-push": ENV_ID, "fetch-pick-place": FETCH_PICK_PLACE_ID}
+Task = Literal["compound-push", "fetch-pick-place", "fetch-push"]
+TASKS: dict[str, str] = {
+    "compound-push": ENV_ID,
+    "fetch-pick-place": FETCH_PICK_PLACE_ID,
+    "fetch-push": FETCH_PUSH_ID,
+}
 #: Evaluation conditions of ``compound-push`` (DESIGN.md).
 Condition = Literal["trained", "heldout", "distractor", "disturbed"]
 CONDITIONS: tuple[Condition, ...] = get_args(Condition)
