@@ -53,7 +53,8 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     )
     assert rc == 0
     doc = json.loads(run_json.read_text())
-    assert set(doc) == {"condition", "episodes", "success_rate", "success_ci95", "per_episode", "complete"}
+    keys = {"condition", "episodes", "success_rate", "success_ci95", "per_episode", "complete", "units_taken"}
+    assert set(doc) == keys
     assert doc["complete"] is True
     assert doc["condition"] == "heldout" and doc["episodes"] == 3 and doc["success_rate"] == 1.0
     assert [e["seed"] for e in doc["per_episode"]] == [4, 5, 6]
@@ -62,7 +63,8 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     held = condition_positions("heldout")
     assert [tuple(e["position"]) for e in doc["per_episode"]] == [tuple(np.round(p, 5)) for p in held[:3]]
     final = {"final_block_xy", "final_tip", "final_in_goal"}
-    assert all(set(e) == {"seed", "position", "success", "units", "steps"} | final for e in doc["per_episode"])
+    rows = {"seed", "position", "success", "units", "steps", "env_units"}
+    assert all(set(e) == rows | final for e in doc["per_episode"])
     for e in doc["per_episode"]:  # the expert succeeds: the block ends in the goal, the paddle at HOME
         assert e["final_in_goal"] and e["final_block_xy"][1] >= 0.08
         assert np.allclose(e["final_tip"], [0.0, -0.11, 0.12], atol=0.02)

@@ -95,8 +95,10 @@ def test_push_demos_follow_the_graph_and_the_disturbed_one_realigns(tmp_path):
     doc = tmp_path / "run.json"
     argv = ["run", "--policy", "expert", "--task", "fetch-push", "--condition", "disturbed", "--episodes", "2"]
     assert main([*argv, "--quiet", "--json", str(doc)]) == 0
-    for e in json.loads(doc.read_text())["per_episode"]:
-        assert e["success"] and e["units"] == ["approach", "push", "realign", "push", "retreat"], e
+    run = json.loads(doc.read_text())
+    for e in run["per_episode"]:  # the expert's labels, and the simulator's account of the states it rested in
+        assert e["success"] and e["units"] == e["env_units"] == ["approach", "push", "realign", "push", "retreat"], e
+    assert run["units_taken"]["realign"] == {"episodes": 2, "succeeded": 2}
 
 
 def test_the_command_space_turns_a_predicted_state_into_fetchs_action():

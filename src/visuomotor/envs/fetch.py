@@ -195,6 +195,7 @@ class FetchTaskEnv(gym.Env):
         self._drop_done = True
         self._clamped = False
         self._fingers = -1.0
+        self._prev_grip = np.zeros(3)
         self.condition = "trained"
         self.position = (0.0, 0.0)
 
@@ -221,7 +222,14 @@ class FetchTaskEnv(gym.Env):
         return bool(np.linalg.norm(self.gripper() - self.home) < 2 * self.task.tolerance)
 
     def attractor(self) -> str | None:
-        """The state of the task graph the gripper is in (its pose and fingers), or ``None`` between them."""
+        """The state of the task graph the gripper rests in (its pose and fingers), or ``None`` between
+        them (a gripper passing through a state's pose, e.g. HOME on the way to the goal, is not in it)."""
+        if np.linalg.norm(self.gripper() - self._prev_grip) > 0.002:
+            return None
+        return self._state()
+
+    def _state(self) -> str | None:
+        """The state whose pose and fingers the gripper has, or ``None``."""
         raise NotImplementedError
 
     def _disturb_due(self) -> bool:
@@ -239,12 +247,13 @@ class FetchTaskEnv(gym.Env):
         return {"image": np.ascontiguousarray(self.fetch.render()), "joints": joints}
 
     def _info(self) -> dict[str, Any]:
-        home = self.at_home()
+        success = bool(self.in_goal() and self.at_home())
         return {
             "block_pose": self.block_pose(),
-            "attractor": self.attractor(),
+            # Success ends the episode as the gripper arrives home: it is there, if not yet at rest.
+            "attractor": self.task_graph.final_state if success else self.attractor(),
             "in_goal": self.in_goal(),
-            "is_success": bool(self.in_goal() and home),
+            "is_success": success,
             "position": self.position,
             "clamped": self._clamped,
         }
@@ -276,6 +285,7 @@ class FetchTaskEnv(gym.Env):
         self._drop_done = self.condition != "disturbed"
         self._drop_rng = rng
         mujoco.mj_forward(m, d)
+        self._prev_grip = self.gripper()
         self._clamped = False
         self._fingers = -1.0  # the fingers start closed
         return self._obs(), self._info()
@@ -286,6 +296,7 @@ class FetchTaskEnv(gym.Env):
             raise ValueError(f"FetchPickPlaceEnv.step: a finite action of shape (4,), got {action}")
         clipped = np.clip(action, -1.0, 1.0)
         self._clamped = bool(np.any(clipped != action))
+        self._prev_grip = self.gripper()
         self.fetch.step(clipped)
         self._fingers = float(clipped[3])
         if not self._drop_done and self._disturb_due():
@@ -337,7 +348,7 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         near = np.linalg.norm(self.block_pose()[:3] - self.gripper()) < 0.02
         return bool(near and self.finger_width() < self.task.open_width)
 
-    def attractor(self) -> str | None:
+    def _state(self) -> str | None:
         g, tol, lift = self.gripper(), self.task.tolerance, self.task.lift
         opened = self.finger_width() >= self.task.open_width
         block, goal = self.block_pose()[:3], self.goal()
@@ -387,7 +398,7 @@ class FetchPushEnv(FetchTaskEnv):
         xy = self.block_pose()[:2] - self.task.standoff * self.push_direction()
         return np.array([xy[0], xy[1], self.task.push_height])
 
-    def attractor(self) -> str | None:
+    def _state(self) -> str | None:
         g, tol = self.gripper(), self.task.tolerance
         if np.linalg.norm(g - self.home) < 2 * tol:
             return "HOME"

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from visuomotor.data.episodes import Episode
-from visuomotor.envs.task_graph import UnitSegment
+from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.evaluation.stats import wilson_interval
 from visuomotor.policies.base import Policy
 from visuomotor.robot import UnsafeCommandError
@@ -29,8 +29,11 @@ class EpisodeResult:
     latencies: list[float] = field(default_factory=list)
     episode: Episode | None = None
     frames: list[np.ndarray] | None = None
-    frame_attractors: list[str | None] | None = None
+    #: The env's ``info["attractor"]`` before each command and after the last: the states the robot was in.
+    env_states: list[str | None] = field(default_factory=list)
     decoded: list[str] | None = None
+    #: The task graph (``env.unwrapped.task_graph``): names the units ``env_states`` pass through.
+    graph: TaskGraph | None = None
     stopped: str | None = None
 
     def summary(self) -> dict[str, Any]:
@@ -41,6 +44,8 @@ class EpisodeResult:
             "units": [u.name for u in self.units],
             "steps": self.steps,
         }
+        if self.graph is not None and self.env_states:
+            doc["env_units"] = self.env_units()
         # Where the episode ended: the block's centre and the paddle's tip (metres, table frame), and
         # whether the block was in the goal, so a failure tells an unfinished push from a missed return.
         if "block_pose" in self.final_info:
@@ -59,6 +64,15 @@ class EpisodeResult:
         if self.stopped:
             doc["stopped"] = self.stopped
         return doc
+
+    def env_units(self) -> list[str]:
+        """The units the robot went through by the simulator's account of its states (not the policy's
+        decoding): a recovery loop taken in closed loop shows here (``regrasp``, ``realign``)."""
+        from visuomotor.policies.runner import UNDEFINED, units_from_states
+
+        assert self.graph is not None
+        states = [UNDEFINED if s is None else s for s in self.env_states]
+        return [u.name for u in units_from_states(states[1:], self.graph, states[0])]
 
 
 def rollout(
@@ -79,7 +93,7 @@ def rollout(
     policy.reset(seed)
     images, joints, actions, states = [], [], [], []
     frames = [obs["image"]] if keep_frames else None
-    frame_attractors = [info["attractor"]] if keep_frames else None
+    env_states = [info["attractor"]]
     latencies: list[float] = []
     terminated = truncated = False
     stopped = None
@@ -101,9 +115,9 @@ def rollout(
         if record:
             actions.append(action)
         obs, _, terminated, truncated, info = env.step(action)
-        if frames is not None and frame_attractors is not None:
+        env_states.append(info["attractor"])
+        if frames is not None:
             frames.append(obs["image"])
-            frame_attractors.append(info["attractor"])
     steps = len(latencies)
     episode = None
     if record:
@@ -130,9 +144,10 @@ def rollout(
         latencies=latencies,
         episode=episode,
         frames=frames,
-        frame_attractors=frame_attractors,
+        env_states=env_states,
         decoded=list(policy.states) if hasattr(policy, "states") else None,
         stopped=stopped,
+        graph=getattr(base, "task_graph", None),
     )
 
 
@@ -148,6 +163,15 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
         "success_ci95": [lo, hi],
         "per_episode": [r.summary() for r in results],
     }
+    if results and results[0].graph is not None:
+        # Per unit: the episodes that went through it (by the env's states) and how many of them succeeded.
+        taken: dict[str, dict[str, int]] = {}
+        for r in results:
+            for name in set(r.env_units()):
+                row = taken.setdefault(name, {"episodes": 0, "succeeded": 0})
+                row["episodes"] += 1
+                row["succeeded"] += int(r.success)
+        doc["units_taken"] = dict(sorted(taken.items()))
     if results and results[0].decoded is not None and any(r.latencies for r in results):
         lat = np.concatenate([r.latencies for r in results]) * 1e3
         doc["control_latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}

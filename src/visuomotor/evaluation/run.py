@@ -145,13 +145,13 @@ def run_episodes(
 
 def episode_frames(result: EpisodeResult) -> list:
     """Camera frames of an episode with the step, the unit and the attractor the arm rests in."""
-    assert result.frames is not None and result.frame_attractors is not None
+    assert result.frames is not None
     unit_at = ["-"] * len(result.frames)
     for u in result.units:
         for t in range(u.t_start, min(u.t_end, len(unit_at))):
             unit_at[t] = u.name
     frames = []
-    for t, (frame, att) in enumerate(zip(result.frames, result.frame_attractors, strict=True)):
+    for t, (frame, att) in enumerate(zip(result.frames, result.env_states, strict=True)):
         lines = [f"seed {result.seed} t={t}", f"unit: {unit_at[t]}"]
         if result.decoded is not None:
             # The decoded state after command t-1 is the one the network is in at frame t.
