@@ -225,6 +225,11 @@ def test_the_step_log_drops_a_torn_record_and_refuses_a_corrupt_one(tmp_path):
     path.write_bytes(b"not a log\n")
     with pytest.raises(ValueError, match="not a visuomotor step log"):
         read_step_log(path)
+    wide = tmp_path / "cartesian.steps"  # a command of another width than the joints (Fetch: 4 of 5)
+    with StepLogWriter(wide, (4, 4, 3), 5, 4) as log:
+        log.append(np.zeros((4, 4, 3), np.uint8), np.arange(5.0), np.array([1.0, 0.0, 0.2, -1.0]), 0.0, 1e-3)
+    steps = read_step_log(wide)
+    assert steps.joints.tolist() == [[0, 1, 2, 3, 4]] and np.allclose(steps.commands, [[1.0, 0.0, 0.2, -1.0]])
 
 
 def test_robot_factories_and_the_protocol_are_checked_by_name():
@@ -288,3 +293,43 @@ def test_an_episode_ends_once_the_state_machine_has_settled_back_in_its_start_st
     assert not _decoded_done(Decoded(["HOME"] * 20), "HOME", 5)  # still at the start: no unit yet
     with pytest.raises(ValueError, match="settle_steps must be >= 1"):
         RobotRunConfig(settle_steps=0)
+
+
+class ReachFor:
+    """A stand-in policy that predicts the next joints as the measured ones plus ``offset`` (too far on
+    purpose), then NaN at step ``nan_at``."""
+
+    def __init__(self, offset, nan_at: int) -> None:
+        self.offset, self.nan_at, self.t = np.asarray(offset, dtype=np.float32), nan_at, 0
+
+    def reset(self, seed: int) -> None:
+        self.t = 0
+
+    def act(self, obs):
+        self.t += 1
+        return np.full(5, np.nan, np.float32) if self.t == self.nan_at else obs["joints"] + self.offset
+
+    def units(self, total_steps: int) -> list:
+        return []
+
+
+def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_hold(tmp_path):
+    """A robot whose ``command_space`` is Cartesian (the simulated Fetch): the predicted next joints are
+    clamped per entry (5 cm a step for the grip site) and sent as Fetch's displacement command; the
+    safe stop holds with no displacement; the episode file holds the 4-wide commands as sent."""
+    from visuomotor.envs.sim_robot import FetchSimRobot
+
+    robot = FetchSimRobot("fetch-push", position=(0.0, -0.05))
+    config = RobotRunConfig(episodes=1, max_steps=10, realtime=False, prompt=False)
+    sent: list[np.ndarray] = []
+    command = robot.command
+    robot.command = lambda c: sent.append(np.asarray(c, dtype=np.float64)) or command(c)  # type: ignore[method-assign]
+    doc = run_robot(robot, ReachFor([0.2, 0.0, 0.01, 0.0, 0.5], nan_at=4), config, tmp_path / "out", progress=False)
+    robot.close()
+    assert "NaN" in doc["stopped"] and doc["per_episode"][0]["steps"] == 3
+    # 20 cm of x asked, 5 cm allowed: a full +1; 1 cm of z: 0.2; the finger command as predicted.
+    for c, fingers in zip(sent[:3], (-0.5, 0.0, 0.5), strict=True):  # the last finger command + 0.5
+        np.testing.assert_allclose(c, [1.0, 0.0, 0.2, fingers], atol=1e-6)
+    assert len(sent) == 4 and np.array_equal(sent[3][:3], np.zeros(3))  # the hold: no displacement
+    (episode,) = _episodes(tmp_path / "out" / "episodes.h5")
+    assert episode.actions.shape == (3, 4) and np.allclose(episode.actions, np.stack(sent[:3]), atol=1e-6)

@@ -46,6 +46,10 @@ class CommandSpace:
         bound[list(self.delta_dims)] = self.scale * max(abs(self.low), abs(self.high))
         return bound
 
+    def hold(self, current: np.ndarray) -> np.ndarray:
+        """The command that keeps the robot where ``current`` (``[J]``) says it is: the safe stop's."""
+        return self.command(current, current)
+
     def command(self, target: np.ndarray, current: np.ndarray) -> np.ndarray:
         """The robot's command for reaching ``target`` from ``current`` (both ``[J]``)."""
         t, c = np.asarray(target, dtype=np.float64), np.asarray(current, dtype=np.float64)
@@ -85,14 +89,25 @@ class Robot(Protocol):
         ...
 
 
+def command_space_of(robot: object) -> CommandSpace:
+    """The robot's :class:`CommandSpace` (its optional ``command_space`` attribute; joint targets without)."""
+    space = getattr(robot, "command_space", None)
+    if space is None:
+        return CommandSpace()
+    if not isinstance(space, CommandSpace):
+        raise TypeError(f"{type(robot).__name__}.command_space must be a visuomotor.robot.CommandSpace, got {space!r}")
+    return space
+
+
 def clamp_command(
     targets: np.ndarray,
     current: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
-    max_step: float,
+    max_step: float | np.ndarray,
 ) -> tuple[np.ndarray, bool]:
-    """Clamp joint targets to ``[lower, upper]`` and to ``current +- max_step``.
+    """Clamp joint targets to ``[lower, upper]`` and to ``current +- max_step`` (one bound, or one per
+    entry: :meth:`CommandSpace.step_bounds`).
 
     Returns the safe targets (float64 ``[J]``) and whether anything was changed. Raises
     :class:`UnsafeCommandError` for a wrong shape or a non-finite target or measured joint, which no

@@ -113,7 +113,11 @@ def cmd_run_robot(config: Any, opts: Any) -> int:
     robot_config = opts.robot_config(config.episodes)
     robot = _make_robot(opts.robot, opts.robot_option)
     try:
-        policy = load_policy_folder(config.policy, float(robot.max_joint_step))
+        from visuomotor.robot import command_space_of
+
+        joints = len(robot.joint_limits[0])
+        bounds = command_space_of(robot).step_bounds(joints, float(robot.max_joint_step))
+        policy = load_policy_folder(config.policy, bounds)
         doc = run_robot(robot, policy, robot_config, opts.out, progress=not opts.quiet)
     finally:
         _close(robot)

@@ -3,7 +3,8 @@
 ``run --robot visuomotor.envs.sim_robot:SimRobot --robot-option condition=heldout``: episode ``i``
 resets the task with seed ``seed + i`` at the condition's ``i``-th start position (cycling), as
 ``run --task compound-push`` does, or always at ``position`` (``--robot-option position=[0,0.04]``);
-``success()`` is the task's (block in the goal, arm at home).
+``success()`` is the task's (block in the goal, arm at home). :class:`FetchSimRobot` does the same for a
+Fetch task: a robot commanded in Cartesian displacements (its ``command_space``).
 """
 
 from __future__ import annotations
@@ -64,6 +65,69 @@ class SimRobot:
 
     def success(self) -> bool:
         return bool(self.env._info()["is_success"])
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class FetchSimRobot:
+    """A Fetch task (``fetch-pick-place`` or ``fetch-push``) behind the robot protocol: its ``joints`` are
+    the task's (grip site xyz in the table frame, finger opening, last finger command), its commands
+    Fetch's displacement actions, as its ``command_space`` declares."""
+
+    #: Where the grip site may be sent (table frame, m), the finger opening (m) and command.
+    LIMITS = (np.array([-0.25, -0.3, -0.03, 0.0, -1.0]), np.array([0.25, 0.25, 0.3, 0.11, 1.0]))
+
+    def __init__(
+        self,
+        task: str = "fetch-pick-place",
+        condition: str = "trained",
+        seed: int = 0,
+        image_size: int = 64,
+        position: tuple[float, float] | list[float] | None = None,
+    ) -> None:
+        from visuomotor.envs.fetch import FetchPickPlaceEnv, FetchPushEnv
+
+        kinds = {"fetch-pick-place": FetchPickPlaceEnv, "fetch-push": FetchPushEnv}
+        if task not in kinds:
+            raise ValueError(f"FetchSimRobot: task must be one of {sorted(kinds)}, got {task!r}")
+        if condition not in CONDITIONS:
+            raise ValueError(f"FetchSimRobot: condition must be one of {list(CONDITIONS)}, got {condition!r}")
+        self.env = kinds[task](image_size=int(image_size))
+        self.command_space = self.env.command_space
+        self.condition, self.seed = condition, int(seed)
+        task_geometry = self.env.task
+        pool = task_geometry.heldout_positions() if condition == "heldout" else task_geometry.grid_positions()
+        self.positions = pool if position is None else [(float(position[0]), float(position[1]))]
+        self.reset(0)
+
+    @property
+    def control_period(self) -> float:
+        return 1.0 / self.env.task.control_hz
+
+    @property
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.LIMITS
+
+    @property
+    def max_joint_step(self) -> float:
+        """Fetch moves its gripper at most 5 cm a step (a full displacement command)."""
+        return self.command_space.scale
+
+    def observe(self) -> dict[str, np.ndarray]:
+        return self._obs
+
+    def command(self, command: np.ndarray) -> np.ndarray:
+        self._obs, _, _, _, self._info = self.env.step(np.asarray(command, dtype=np.float64))
+        return np.asarray(command)
+
+    def reset(self, episode: int) -> None:
+        x, y = self.positions[int(episode) % len(self.positions)]
+        options = {"condition": self.condition, "position": (x, y)}
+        self._obs, self._info = self.env.reset(seed=self.seed + int(episode), options=options)
+
+    def success(self) -> bool:
+        return bool(self._info["is_success"])
 
     def close(self) -> None:
         self.env.close()

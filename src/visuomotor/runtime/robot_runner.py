@@ -34,7 +34,7 @@ import numpy as np
 from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.policies.base import Policy
-from visuomotor.robot import Robot, UnsafeCommandError, clamp_command
+from visuomotor.robot import Robot, UnsafeCommandError, clamp_command, command_space_of
 from visuomotor.runtime.step_log import StepLogWriter
 from visuomotor.training.checkpoint import atomic_write_json
 
@@ -143,6 +143,7 @@ def check_robot(robot: object) -> Robot:
         raise ValueError(f"{type(robot).__name__}.max_joint_step must be a positive number, got {step}")
     if lower.ndim != 1 or lower.shape != upper.shape or not np.all(lower < upper):
         raise ValueError(f"{type(robot).__name__}.joint_limits must be two [J] arrays with lower < upper")
+    command_space_of(robot)  # a declared command space must be one
     return r
 
 
@@ -197,7 +198,7 @@ def safe_stop(robot: Robot, last_joints: np.ndarray | None, observe: bool) -> tu
             hold = last_joints
     if hold is not None and np.all(np.isfinite(hold)):
         try:
-            robot.command(np.asarray(hold, dtype=np.float64))
+            robot.command(command_space_of(robot).hold(np.asarray(hold, dtype=np.float64)))
             held = np.asarray(hold, dtype=np.float64)
         except Exception as exc:  # the robot is unreachable: nothing more can be sent
             error = f"the hold command failed: {type(exc).__name__}: {exc}"
@@ -229,7 +230,8 @@ def run_robot_episode(
     """One episode (see the module docstring); returns it and its recording (``None`` when stopped
     before the first observation)."""
     lower, upper = (np.asarray(a, dtype=np.float64) for a in robot.joint_limits)
-    period, max_step = float(robot.control_period), float(robot.max_joint_step)
+    period, space = float(robot.control_period), command_space_of(robot)
+    bounds = space.step_bounds(len(lower), float(robot.max_joint_step))
     start = getattr(policy, "start", None)
     policy.reset(index)
     images: list[np.ndarray] = []
@@ -260,7 +262,8 @@ def run_robot_episode(
                 last_q = obs["joints"].astype(np.float64)
                 t1 = time.monotonic()
                 target = np.asarray(policy.act(obs), dtype=np.float64)
-                safe, _ = clamp_command(target, last_q, lower, upper, max_step)
+                # The policy predicts the next joints; the robot takes them as its command space says.
+                safe = space.command(clamp_command(target, last_q, lower, upper, bounds)[0], last_q)
                 latencies.append(time.monotonic() - t1)
             except (UnsafeCommandError, LateObservationError) as exc:
                 stopped, fresh = str(exc), not isinstance(exc, LateObservationError)
@@ -269,7 +272,7 @@ def run_robot_episode(
                 stopped = f"{type(exc).__name__}: {exc}"
                 break
             if log is None and log_path is not None:
-                log = StepLogWriter(log_path, obs["image"].shape, len(lower))
+                log = StepLogWriter(log_path, obs["image"].shape, len(lower), len(safe))
             if log is not None:
                 log.append(obs["image"], obs["joints"], safe, t1 - t_episode, latencies[-1], _last_state(policy))
             images.append(obs["image"])

@@ -1,8 +1,9 @@
 """A live per-step log of a robot episode: every finished step readable after a kill at any moment.
 
 One file per episode: a JSON header line (``{"format": "visuomotor-steps", "version": 1, "image":
-[H, W, 3], "joints": J}``), then one record per control step: ``uint32 length``, ``uint32 crc32`` of
-the payload, the payload (image bytes, measured joints float32, command sent float32, time since the
+[H, W, 3], "joints": J, "commands": C}``; ``commands`` is ``J`` when absent: joint targets), then one
+record per control step: ``uint32 length``, ``uint32 crc32`` of the payload, the payload (image bytes,
+measured joints float32 ``[J]``, command sent float32 ``[C]``, time since the
 episode started float64, step latency float64, the decoded state as 32 bytes). Each record is flushed
 to the operating system when written, so a killed process loses nothing that was written; the reader
 stops at the first torn or corrupt record (the one being written at the kill) and says so.
@@ -34,6 +35,7 @@ class Steps:
 
     images: np.ndarray
     joints: np.ndarray
+    #: ``[T, C]``: the robot's commands as sent (``C = J`` for joint targets).
     commands: np.ndarray
     times: np.ndarray
     latencies: np.ndarray
@@ -44,12 +46,21 @@ class Steps:
 class StepLogWriter:
     """Appends steps to ``path`` (created; an existing file is refused)."""
 
-    def __init__(self, path: str | os.PathLike, image_shape: tuple[int, ...], joints: int) -> None:
+    def __init__(
+        self, path: str | os.PathLike, image_shape: tuple[int, ...], joints: int, commands: int | None = None
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.image_shape, self.joints = tuple(int(s) for s in image_shape), int(joints)
+        self.commands = self.joints if commands is None else int(commands)
         self._file: BinaryIO | None = open(self.path, "xb")  # noqa: SIM115  (closed in close())
-        header = {"format": MAGIC, "version": VERSION, "image": list(self.image_shape), "joints": self.joints}
+        header = {
+            "format": MAGIC,
+            "version": VERSION,
+            "image": list(self.image_shape),
+            "joints": self.joints,
+            "commands": self.commands,
+        }
         self._file.write((json.dumps(header) + "\n").encode())
         self._file.flush()
 
@@ -64,7 +75,7 @@ class StepLogWriter:
             [
                 np.ascontiguousarray(image).tobytes(),
                 np.asarray(joints, dtype="<f4").reshape(self.joints).tobytes(),
-                np.asarray(command, dtype="<f4").reshape(self.joints).tobytes(),
+                np.asarray(command, dtype="<f4").reshape(self.commands).tobytes(),
                 struct.pack("<dd", float(t), float(latency)),
                 state.encode()[:_STATE_BYTES].ljust(_STATE_BYTES, b"\0"),
             ]
@@ -104,8 +115,9 @@ def read_step_log(path: str | os.PathLike) -> Steps:
     if header.get("version") != VERSION:
         raise ValueError(f"{path}: step log version {header.get('version')!r}; this version reads {VERSION}")
     shape, j = tuple(int(s) for s in header["image"]), int(header["joints"])
+    c = int(header.get("commands", j))
     n_image = int(np.prod(shape))
-    size = n_image + 8 * j + 16 + _STATE_BYTES
+    size = n_image + 4 * (j + c) + 16 + _STATE_BYTES
     images: list[np.ndarray] = []
     joints: list[np.ndarray] = []
     commands: list[np.ndarray] = []
@@ -127,16 +139,16 @@ def read_step_log(path: str | os.PathLike) -> Steps:
             raise ValueError(f"{path}: step {len(times)} is corrupt (length or checksum)")
         images.append(np.frombuffer(payload, np.uint8, n_image).reshape(shape))
         joints.append(np.frombuffer(payload, "<f4", j, n_image))
-        commands.append(np.frombuffer(payload, "<f4", j, n_image + 4 * j))
-        t, lat = struct.unpack_from("<dd", payload, n_image + 8 * j)
+        commands.append(np.frombuffer(payload, "<f4", c, n_image + 4 * j))
+        t, lat = struct.unpack_from("<dd", payload, n_image + 4 * (j + c))
         times.append(t)
         latencies.append(lat)
-        states.append(payload[n_image + 8 * j + 16 :].rstrip(b"\0").decode(errors="replace"))
+        states.append(payload[n_image + 4 * (j + c) + 16 :].rstrip(b"\0").decode(errors="replace"))
         pos += _PREFIX.size + length
     return Steps(
         images=np.stack(images) if images else np.zeros((0, *shape), np.uint8),
         joints=np.stack(joints) if joints else np.zeros((0, j), np.float32),
-        commands=np.stack(commands) if commands else np.zeros((0, j), np.float32),
+        commands=np.stack(commands) if commands else np.zeros((0, c), np.float32),
         times=np.asarray(times, np.float64),
         latencies=np.asarray(latencies, np.float64),
         states=states,
