@@ -4,9 +4,9 @@ Run: ``.venv/bin/python benchmarks/bench_env.py`` (or ``make bench``). Prints a 
 ``benchmarks/results/env.json``. Baselines measured in the same run: the bare MuJoCo physics of one
 control step (50 substeps, no rendering) and a bare ``mujoco.Renderer`` frame of the same scene, so the
 environment's own overhead is visible as a ratio. Targets on the 2-core reference machine: >= 400
-steps/s at 64x64 and the default dataset in under 2 minutes. ``fetch-pick-place`` (Gymnasium-Robotics'
-FetchPickAndPlace under the project's wrapper) the same way: its control step (20 substeps) against its
-bare physics and a bare frame of its camera.
+steps/s at 64x64 and the default dataset in under 2 minutes. ``fetch-pick-place`` and ``fetch-push``
+(Gymnasium-Robotics' FetchPickAndPlace and FetchPush under the project's wrapper) the same way: the
+control step (20 substeps) against its bare physics and a bare frame of its camera.
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ from visuomotor.envs.rendering import make_renderer
 from visuomotor.runtime.collect import CollectConfig, collect
 
 RESULTS = Path(__file__).parent / "results"
+
+
+FETCH_TASKS = ("fetch-pick-place", "fetch-push")
 
 
 def _median_rate(fn, n: int, repeats: int = 3) -> float:
@@ -71,6 +74,11 @@ def bench_steps(image_size: int, n: int) -> dict[str, float]:
     renderer = make_renderer(env.model, image_size, image_size)
     render_rate = _median_rate(render_only, n)
     renderer.close()
+    return _row(image_size, env_rate, physics_rate, render_rate)
+
+
+def _row(image_size: int, env_rate: float, physics_rate: float, render_rate: float) -> dict[str, float]:
+    """One table row: the env's rate against its bare physics and frame run one after the other."""
     bare = 1.0 / (1.0 / physics_rate + 1.0 / render_rate)
     return {
         "image_size": image_size,
@@ -82,15 +90,15 @@ def bench_steps(image_size: int, n: int) -> dict[str, float]:
     }
 
 
-def bench_fetch(image_size: int, n: int) -> dict[str, float]:
+def bench_fetch(task: str, image_size: int, n: int) -> dict[str, float]:
     import mujoco
 
-    from visuomotor.envs.fetch import CAMERA, FetchPickPlaceEnv
-    from visuomotor.envs.fetch_expert import FetchExpert
+    from visuomotor.envs import make_expert
+    from visuomotor.envs.fetch import CAMERA, FetchPickPlaceEnv, FetchPushEnv
 
-    env = FetchPickPlaceEnv(image_size=image_size)
+    env = (FetchPickPlaceEnv if task == "fetch-pick-place" else FetchPushEnv)(image_size=image_size)
     obs, _ = env.reset(seed=0, options={"condition": "trained"})
-    expert = FetchExpert(env, seed=0)
+    expert = make_expert(task, env)
     model, data = env.fetch.model, env.fetch.data
 
     def env_steps(k: int) -> None:
@@ -123,15 +131,7 @@ def bench_fetch(image_size: int, n: int) -> dict[str, float]:
 
     render_rate = _median_rate(render_only, n)
     renderer.close()
-    bare = 1.0 / (1.0 / physics_rate + 1.0 / render_rate)
-    return {
-        "image_size": image_size,
-        "env_steps_per_s": env_rate,
-        "bare_physics_steps_per_s": physics_rate,
-        "bare_render_frames_per_s": render_rate,
-        "bare_physics_plus_render_per_s": bare,
-        "env_over_bare": env_rate / bare,
-    }
+    return _row(image_size, env_rate, physics_rate, render_rate)
 
 
 def bench_collect() -> dict[str, float]:
@@ -150,17 +150,18 @@ def main() -> None:
     p.add_argument("--no-collect", action="store_true")
     args = p.parse_args()
     rows = [bench_steps(s, args.steps) for s in (64, 128)]
-    fetch = [bench_fetch(s, args.steps // 3) for s in (64, 128)]
+    fetch = {task: [bench_fetch(task, s, args.steps // 3) for s in (64, 128)] for task in FETCH_TASKS}
     head = ("task", "image", "env steps/s", "bare physics steps/s", "bare render frames/s", "bare physics+render /s")
     print("| " + " | ".join(head) + " | env / bare |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    for task, r in [*(("compound-push", r) for r in rows), *(("fetch-pick-place", r) for r in fetch)]:
+    for task, r in [*(("compound-push", r) for r in rows), *((t, r) for t in FETCH_TASKS for r in fetch[t])]:
         print(
             f"| {task} | {r['image_size']}x{r['image_size']} | {r['env_steps_per_s']:.0f} "
             f"| {r['bare_physics_steps_per_s']:.0f} | {r['bare_render_frames_per_s']:.0f} "
             f"| {r['bare_physics_plus_render_per_s']:.0f} | {r['env_over_bare']:.2f} |"
         )
-    doc: dict = {"machine": platform.processor() or platform.machine(), "steps": rows, "fetch_pick_place": fetch}
+    doc: dict = {"machine": platform.processor() or platform.machine(), "steps": rows}
+    doc.update({task.replace("-", "_"): fetch[task] for task in FETCH_TASKS})
     if not args.no_collect:
         c = bench_collect()
         doc["collect_default"] = c
