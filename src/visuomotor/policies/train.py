@@ -121,10 +121,15 @@ class PolicyTrainConfig:
         for name in ("input_noise", "lam"):  # NaN fails every comparison: it would switch the term off
             if not 0.0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"PolicyTrainConfig.{name} must be finite and >= 0, got {getattr(self, name)}")
-        TrainConfig(
+        self.train_config()  # its checks too
+
+    def train_config(self) -> TrainConfig:
+        """The optimisation settings :func:`~visuomotor.training.loop.fit` takes."""
+        return TrainConfig(
             epochs=self.epochs,
             lr=self.lr,
             seed=self.seed,
+            lr_schedule=self.lr_schedule,
             keep=self.keep,
             snapshot_every=self.snapshot_every,
             val_every=self.val_every,
@@ -538,15 +543,7 @@ def _fit_policy(
             config.feature_hold_steps,
         ),
         lambda: SequenceBatches(val, config.batch_size, None, 0),
-        TrainConfig(
-            epochs=config.epochs,
-            lr=config.lr,
-            seed=config.seed,
-            lr_schedule=config.lr_schedule,
-            keep=config.keep,
-            snapshot_every=config.snapshot_every,
-            val_every=config.val_every,
-        ),
+        config.train_config(),
         out,
         resume=resume,
         overwrite=config.overwrite,
