@@ -333,3 +333,16 @@ def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_ho
     assert len(sent) == 4 and np.array_equal(sent[3][:3], np.zeros(3))  # the hold: no displacement
     (episode,) = _episodes(tmp_path / "out" / "episodes.h5")
     assert episode.actions.shape == (3, 4) and np.allclose(episode.actions, np.stack(sent[:3]), atol=1e-6)
+
+    # The same robot served over TCP: its command space travels with it, and the run is the same.
+    server, port = _serve(
+        "--robot", "visuomotor.envs.sim_robot:FetchSimRobot", "--robot-option", "task=fetch-push",
+        "--robot-option", "position=[0.0,-0.05]", "--once",
+    )  # fmt: skip
+    client = SocketRobot(port=port)
+    assert client.command_space == robot.command_space
+    remote = run_robot(client, ReachFor([0.2, 0.0, 0.01, 0.0, 0.5], nan_at=4), config, tmp_path / "tcp", progress=False)
+    client.close()
+    assert server.wait(timeout=30) == 0 and remote["per_episode"][0]["steps"] == 3
+    (over_tcp,) = _episodes(tmp_path / "tcp" / "episodes.h5")
+    assert np.array_equal(over_tcp.actions, episode.actions) and np.array_equal(over_tcp.joints, episode.joints)

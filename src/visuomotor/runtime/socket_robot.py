@@ -3,9 +3,11 @@
 Protocol (version 1): every message is a 4-byte big-endian length, a UTF-8 JSON object of that
 length, then ``nbytes`` raw bytes when the object has ``"nbytes"``. The client sends ``{"op": ...}``:
 
-- ``info`` -> ``{"version", "control_period", "lower", "upper", "max_joint_step", "hooks"}``
+- ``info`` -> ``{"version", "control_period", "lower", "upper", "max_joint_step", "hooks"}``, and
+  ``"command_space"`` (a :class:`~visuomotor.robot.CommandSpace`'s fields) when the robot declares one
 - ``observe`` -> ``{"joints": [...], "shape": [H, W, 3], "nbytes": n}`` + the image bytes (uint8)
-- ``command`` with ``"targets": [...]`` -> ``{"sent": [...]}`` (the server's robot clamps again)
+- ``command`` with ``"targets": [...]`` (the command in the robot's command space) -> ``{"sent": [...]}``
+  (the server's robot clamps again)
 - ``reset`` with ``"episode": i``, ``success``, ``stop`` -> ``{}``, ``{"success": bool}``, ``{}``
 
 A failure on the server answers ``{"error": "..."}``; the client raises :class:`RobotConnectionError`
@@ -14,6 +16,7 @@ for it, for a closed connection and for a reply later than its ``timeout``, so t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 import struct
@@ -23,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from visuomotor.robot import Robot
+from visuomotor.robot import CommandSpace, Robot
 
 PROTOCOL_VERSION = 1
 _LENGTH = struct.Struct(">I")
@@ -92,6 +95,13 @@ class SocketRobot:
         self._limits = (np.asarray(info["lower"], np.float64), np.asarray(info["upper"], np.float64))
         self._max_step = float(info["max_joint_step"])
         self._hooks = set(info.get("hooks", []))
+        space = info.get("command_space")
+        if space is not None:  # the served robot's own; without one, joint targets
+            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in space.items()}
+            try:
+                self.command_space = CommandSpace(**fields)
+            except (TypeError, ValueError) as exc:
+                raise RobotConnectionError(f"the robot server's command_space {space!r}: {exc}") from exc
 
     def _call(self, request: dict[str, Any]) -> tuple[dict[str, Any], bytes]:
         try:
@@ -151,6 +161,7 @@ def _handle(robot: Robot, request: dict[str, Any], realtime: bool, last: list[fl
     op = request.get("op")
     if op == "info":
         lower, upper = robot.joint_limits
+        space = getattr(robot, "command_space", None)
         hooks = [h for h in ("reset", "success", "stop") if callable(getattr(robot, h, None))]
         return {
             "version": PROTOCOL_VERSION,
@@ -159,6 +170,7 @@ def _handle(robot: Robot, request: dict[str, Any], realtime: bool, last: list[fl
             "upper": np.asarray(upper, np.float64).tolist(),
             "max_joint_step": float(robot.max_joint_step),
             "hooks": hooks,
+            **({"command_space": dataclasses.asdict(space)} if space is not None else {}),
         }, b""
     if op == "observe":
         obs = robot.observe()
