@@ -97,7 +97,7 @@ class SocketRobot:
         self._hooks = set(info.get("hooks", []))
         space = info.get("command_space")
         if space is not None:  # the served robot's own; without one, joint targets
-            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in space.items()}
+            fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in space.items()}
             try:
                 self.command_space = CommandSpace(**fields)
             except (TypeError, ValueError) as exc:
