@@ -211,9 +211,17 @@ def test_run_flags_come_from_its_configs_and_keep_the_documented_spellings(tmp_p
         run("--config", str(tmp_path / "c.json"))
 
 
-def test_demo_flags_are_demo_configs_fields():
+def test_demo_flags_are_demo_configs_fields(monkeypatch, capsys):
+    import visuomotor.rl.demo as rl_demo
     from visuomotor.cli.flags import DemoFlags, DemoOptions
     from visuomotor.cli.typed import parse
+
+    seen = []
+    monkeypatch.setattr(rl_demo, "run_rl_demo", lambda config: seen.append(config) or {})
+    monkeypatch.setattr(rl_demo, "table", lambda results: "")
+    assert main(["demo", "--pipeline", "spatial-rl", "--quick", "--seed", "3"]) == 0
+    assert main(["demo", "--pipeline", "spatial-rl", "--out", "elsewhere"]) == 0
+    assert [(c.out, c.quick, c.seed) for c in seen] == [("runs/demo_rl", True, 3), ("elsewhere", False, 0)]
 
     flags, opts = parse(DemoFlags, DemoOptions, ["--quick", "--seed", "2", "--out", "d"], prog="demo", description="")
     assert (flags.preset, flags.seed, flags.out, opts.pipeline) == ("quick", 2, "d", "attractor")
