@@ -215,6 +215,7 @@ def test_demo_flags_are_demo_configs_fields(monkeypatch, capsys):
     import visuomotor.rl.demo as rl_demo
     from visuomotor.cli.flags import DemoFlags, DemoOptions
     from visuomotor.cli.typed import parse
+    from visuomotor.demo import DemoConfig
 
     seen = []
     monkeypatch.setattr(rl_demo, "run_rl_demo", lambda config: seen.append(config) or {})
@@ -223,9 +224,15 @@ def test_demo_flags_are_demo_configs_fields(monkeypatch, capsys):
     assert main(["demo", "--pipeline", "spatial-rl", "--out", "elsewhere"]) == 0
     assert [(c.out, c.quick, c.seed) for c in seen] == [("runs/demo_rl", True, 3), ("elsewhere", False, 0)]
 
-    flags, opts = parse(DemoFlags, DemoOptions, ["--quick", "--seed", "2", "--out", "d"], prog="demo", description="")
-    assert (flags.preset, flags.seed, flags.out, opts.pipeline) == ("quick", 2, "d", "attractor")
-    assert flags.policy == parse(DemoFlags, DemoOptions, ["--preset", "quick"], prog="demo", description="")[0].policy
+    def demo(*argv: str):
+        flags, opts = parse(DemoFlags, DemoOptions, argv, prog="demo", description="")
+        return flags.config(), opts
+
+    # Each preset's sections as DemoConfig resolves them, nothing of another preset's (the flags' defaults).
+    config, opts = demo("--quick", "--seed", "2", "--out", "d")
+    assert config == DemoConfig(quick=True, seed=2, out="d") and opts.pipeline == "attractor"
+    assert demo("--preset", "quick")[0] == DemoConfig(preset="quick") and demo()[0] == DemoConfig()
+    assert demo("--task", "fetch-pick-place", "--quick")[0].preset == "fetch-pick-place-quick"
 
 
 def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):

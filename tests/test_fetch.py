@@ -46,11 +46,8 @@ def test_the_env_keeps_the_contract_and_is_reproducible(env):
     np.testing.assert_array_equal(env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"], first)
 
 
-def _collected_units(task, out, graph, demos):
-    """``collect --task TASK`` at the held-out positions, one demo each plus a disturbed one: every demo's
-    units tile it and follow ``graph``; their names per demo."""
-    args = ["collect", "--task", task, "--out", str(out), "--positions", "heldout"]
-    assert main([*args, "--demos-per-position", "1", "--recover-share", "0.2", "--quiet"]) == 0
+def _unit_names(out, graph, demos):
+    """The unit names of every demo of ``out``, after checking that its units tile it and follow ``graph``."""
     with EpisodeDataset(out) as ds:
         assert len(ds) == demos and ds.task_graph == graph
         names = []
@@ -62,25 +59,30 @@ def _collected_units(task, out, graph, demos):
     return names
 
 
-def test_collect_records_labelled_demos_and_the_regrasp_loop(tmp_path):
-    """``collect --task fetch-pick-place``: every demo succeeds, its units tile it and follow the task
-    graph; a disturbed demo (the block pulled from the fingers as they lift) has the regrasp loop."""
-    out = tmp_path / "fetch.h5"
-    names = _collected_units("fetch-pick-place", out, FETCH_GRAPH, len(FETCH.heldout_positions()) + 1)
+def _collected_units(task, out, graph, demos):
+    """``collect --task TASK`` at the held-out positions, one demo each plus a disturbed one."""
+    args = ["collect", "--task", task, "--out", str(out), "--positions", "heldout"]
+    assert main([*args, "--demos-per-position", "1", "--recover-share", "0.2", "--quiet"]) == 0
+    return _unit_names(out, graph, demos)
+
+
+def test_the_quick_demo_runs_part_a_on_pick_and_place_with_the_regrasp_loop(tmp_path):
+    """``demo --task fetch-pick-place --quick``: its demos (one per held-out position and a disturbed one)
+    succeed, their units tile them and follow the task graph, the disturbed one has the regrasp loop; the
+    encoder, the LSTM (predicting the next gripper position and finger command, which the command space
+    turns into Fetch's displacement action) and every condition's episode run to their end."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--task", "fetch-pick-place", "--quick", "--out", str(out)]) == 0
+    names = _unit_names(out / "data.h5", FETCH_GRAPH, len(FETCH.heldout_positions()) + 1)
     assert names[0] == ["approach", "grasp", "transport", "place", "retreat"]
     assert names[-1] == ["approach", "grasp", "regrasp", "grasp", "transport", "place", "retreat"]
-    doc_path = tmp_path / "run.json"
-
-    # Part A's commands on it, at a tiny size: the LSTM predicts the next gripper position and finger
-    # command, which the env's command space turns into Fetch's displacement action.
-    enc, pol = tmp_path / "enc", tmp_path / "pol"
-    assert main(["train-encoder", "--data", str(out), "--out", str(enc), "--epochs", "1", "--quiet"]) == 0
-    args = ["train-policy", "--data", str(out), "--encoder", str(enc), "--out", str(pol), "--epochs", "2"]
-    assert main([*args, "--quiet"]) == 0
-    argv = ["run", "--policy", str(pol), "--task", "fetch-pick-place", "--episodes", "1", "--quiet"]
-    assert main([*argv, "--json", str(doc_path)]) == 0
-    episode = json.loads(doc_path.read_text())["per_episode"][0]
-    assert episode["steps"] == FETCH.time_limit or episode["success"]  # ran to its end: no stop, no error
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["conditions"]) == {"trained", "heldout", "distractor", "disturbed"}
+    for condition in results["conditions"]:
+        (episode,) = json.loads((out / f"run_{condition}.json").read_text())["per_episode"]
+        assert episode["steps"] == FETCH.time_limit or episode["success"]  # ran to its end: no stop, no error
+    assert json.loads((out / "config.json").read_text())["evaluate"]["task"] == "fetch-pick-place"
+    assert (out / "report.md").is_file() and len(results["trajectory"]["episodes"]) == 1
 
 
 def test_push_demos_follow_the_graph_and_the_disturbed_one_realigns(tmp_path):

@@ -19,7 +19,7 @@ from visuomotor.configs import check_fields, load_preset
 from visuomotor.data.inspect import format_summary, summarize
 from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
-from visuomotor.envs.names import Condition
+from visuomotor.envs.names import Condition, Task
 from visuomotor.evaluation.analyze import analyze
 from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
 from visuomotor.evaluation.trajectory import trajectory_rmse
@@ -39,8 +39,8 @@ class DemoConfig:
     the settings in which the demo differs from that stage's command (``collect``, ``train-encoder``,
     ``train-policy``, ``run``); the sections passed here override the preset's. ``default`` is the full
     demo; ``quick`` (``--quick``) records 5 demos at each start position one stroke from the goal, trains
-    briefly and runs 5 episodes per condition (what CI runs). ``OUT/config.json`` holds every resolved
-    config."""
+    briefly and runs 5 episodes per condition (what CI runs). Another ``task`` has its own two presets,
+    ``<task>`` and ``<task>-quick``. ``OUT/config.json`` holds every resolved config."""
 
     #: The run folder (data.h5, encoder/, policy/, results.json, report.md).
     out: str = "runs/demo"
@@ -50,6 +50,8 @@ class DemoConfig:
     preset: str = "default"
     #: The seed of every stage (collection, both trainings, the evaluation episodes).
     seed: int = 0
+    #: The task the demo records, trains and evaluates on (its presets: ``<task>``, ``<task>-quick``).
+    task: Task = "compound-push"
     #: Worker processes of the collection (the same file as one process writes) and of the evaluation
     #: (one PyTorch thread each; the conditions are shared among them).
     workers: int = 2
@@ -67,6 +69,8 @@ class DemoConfig:
             if self.preset not in ("default", "quick"):
                 raise ValueError(f"DemoConfig: quick is the 'quick' preset; got preset {self.preset!r} as well")
             self.preset = "quick"
+        if self.task != "compound-push" and self.preset in ("default", "quick"):
+            self.preset = self.task if self.preset == "default" else f"{self.task}-quick"
         doc = load_preset("attractor", self.preset)
         unknown = set(doc) - set(SECTIONS)
         if unknown:
@@ -75,6 +79,10 @@ class DemoConfig:
             where = f"attractor preset {self.preset!r}, section {name!r}"
             section = check_fields(cls, doc.get(name, {}), where)
             setattr(self, name, {**section, **check_fields(cls, getattr(self, name), f"DemoConfig.{name}")})
+        for name in ("collect", "evaluate"):  # the demo's task is every stage's
+            section = getattr(self, name)
+            if section.setdefault("task", self.task) != self.task:
+                raise ValueError(f"DemoConfig: task {self.task!r}, but section {name!r} says {section['task']!r}")
         # Validated now, with the typed configs' own checks, rather than minutes into the run.
         try:
             self.collect_config("x")
@@ -124,7 +132,7 @@ class DemoConfig:
         """Every config the run uses, in full (``OUT/config.json``)."""
         data, enc, pol = str(out / "data.h5"), str(out / "encoder"), str(out / "policy")
         return {
-            **{k: getattr(self, k) for k in ("out", "preset", "seed", "workers", "overwrite")},
+            **{k: getattr(self, k) for k in ("out", "preset", "seed", "task", "workers", "overwrite")},
             "collect": asdict(self.collect_config(data)),
             "encoder": asdict(self.encoder_config(data, enc)),
             "policy": asdict(self.policy_config(data, enc, pol)),
@@ -202,14 +210,16 @@ def evaluate_conditions(
 
 
 def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:
-    """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions,
-    relative to holding the start posture (:mod:`visuomotor.evaluation.trajectory`)."""
+    """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions (at
+    most as many as each condition runs), relative to holding the start posture
+    (:mod:`visuomotor.evaluation.trajectory`)."""
     run = config.run_config(pol_dir, "trained")
-    env = make_task_env("compound-push")
+    env = make_task_env(run.task)
     try:
-        policy = load_policy(pol_dir, env)
+        policy = load_policy(pol_dir, env, run.task)
         rows = [
-            trajectory_rmse(env, policy, config.seed + i, run.episode_options(i)["position"]) for i in range(episodes)
+            trajectory_rmse(env, policy, config.seed + i, run.episode_options(i)["position"], task=run.task)
+            for i in range(min(episodes, run.episodes))
         ]
     finally:
         env.close()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Mapping, Sequence
@@ -293,9 +292,9 @@ def cmd_demo(argv: Sequence[str]) -> int:
         print(table(results))
         print(f"report: {Path(out) / 'report.md'}")
         return 0
-    from visuomotor.demo import DemoConfig, run_demo, success_table
+    from visuomotor.demo import run_demo, success_table
 
-    config = DemoConfig(**{f.name: getattr(flags, f.name) for f in dataclasses.fields(DemoConfig)})
+    config = flags.config()
     run_demo(config)
     results = json.loads((Path(config.out) / "results.json").read_text())
     print(success_table(results))

@@ -43,12 +43,19 @@ class RunOptions(Options):
 
 @dataclasses.dataclass
 class DemoFlags(DemoConfig):
-    """``demo``'s settings; the stage sections come from the preset (``--preset FILE.json``)."""
+    """``demo``'s settings as given; the stage sections come from the preset (``--preset FILE.json``) or
+    the ``--config`` file. :meth:`config` resolves them."""
 
     collect: Annotated[dict[str, Any], tyro.conf.Suppress] = dataclasses.field(default_factory=dict)
     encoder: Annotated[dict[str, Any], tyro.conf.Suppress] = dataclasses.field(default_factory=dict)
     policy: Annotated[dict[str, Any], tyro.conf.Suppress] = dataclasses.field(default_factory=dict)
     evaluate: Annotated[dict[str, Any], tyro.conf.Suppress] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        """Nothing resolved here: the flags' defaults must not carry a preset's sections into another."""
+
+    def config(self) -> DemoConfig:
+        return DemoConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(DemoConfig)})
 
 
 @dataclasses.dataclass

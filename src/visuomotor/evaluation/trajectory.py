@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from visuomotor.envs.expert import ScriptedExpert
+from visuomotor.envs import make_expert
 from visuomotor.evaluation.rollout import rollout
 from visuomotor.policies.base import Policy
 
@@ -44,12 +44,17 @@ def dtw_rmse(a: np.ndarray, ref: np.ndarray) -> float:
 
 
 def trajectory_rmse(
-    env: gym.Env, policy: Policy, seed: int, position: tuple[float, float], condition: str = "trained"
+    env: gym.Env,
+    policy: Policy,
+    seed: int,
+    position: tuple[float, float],
+    condition: str = "trained",
+    task: str = "compound-push",
 ) -> dict[str, Any]:
-    """Joint RMSE (rad) of ``policy`` and of holding the start posture, against the expert's episode on
-    ``env`` (a ``compound-push`` environment) from the same seed and start position."""
+    """Joint RMSE (the task's joint units: rad for ``compound-push``) of ``policy`` and of holding the
+    start posture, against ``task``'s expert episode on ``env`` from the same seed and start position."""
     options = {"condition": condition, "position": (float(position[0]), float(position[1]))}
-    expert = rollout(env, ScriptedExpert(env.unwrapped), seed, options, record=True).episode  # type: ignore[arg-type]
+    expert = rollout(env, make_expert(task, env.unwrapped), seed, options, record=True).episode
     run = rollout(env, policy, seed, options, record=True).episode
     assert expert is not None and run is not None
     ref = expert.joints.astype(np.float64)
