@@ -311,8 +311,12 @@ def test_help_loads_no_numerics_and_importing_the_package_still_registers_the_en
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "[]"
-    for order in ("import visuomotor, gymnasium as gym", "import gymnasium as gym, visuomotor"):
-        code = f"{order}\nprint(visuomotor.ENV_ID in gym.registry)"
+    for order in (
+        "import visuomotor, gymnasium as gym",
+        "import gymnasium as gym, visuomotor",
+        "import visuomotor.envs.fetch, gymnasium as gym, visuomotor",  # a task module first: no import cycle
+    ):
+        code = f"{order}\nprint(visuomotor.ENV_ID in gym.registry and 'visuomotor/FetchPush-v0' in gym.registry)"
         assert (
             subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
             == "True"

@@ -100,3 +100,27 @@ def test_operator_mistakes_are_shown_and_the_recording_goes_on(tmp_path):
     np.testing.assert_allclose(saved.actions[0] - start, [-0.5 * robot.max_joint_step, 0, 0, 0, 0], atol=1e-6)
     with pytest.raises(ValueError, match="no unit 7 leaves HOME"):
         resolve_unit(COMPOUND_PUSH_GRAPH, "HOME", "unit:7")
+
+
+def test_a_cartesian_robot_records_its_displacement_commands(tmp_path):
+    """On a robot commanded in displacements (the simulated Fetch): a full deflection of x moves the grip
+    site by speed x 5 cm (Fetch's command 0.5), an entry a command sets outright (the finger command) by
+    speed x its range; the file holds the 4-wide commands as sent and the units as keyed."""
+    from visuomotor.envs.fetch import FETCH_PUSH_GRAPH
+    from visuomotor.envs.sim_robot import FetchSimRobot
+
+    steps = [{"delta": [1, 0, 0, 0, 0]}, {"delta": [1, 0, 0, 0, 1], "events": ["unit"]}, {"events": ["unit"]}]
+    steps += [{"delta": [0, -1, 0, 0, 0]}, {"events": ["unit=retreat", "save"]}]
+    script = tmp_path / "keys.json"
+    script.write_text(json.dumps({"steps": steps}))
+    robot = FetchSimRobot("fetch-push")
+    config = RecordConfig(out=str(tmp_path / "push.h5"), task_graph="", realtime=False)
+    doc = record(robot, ScriptedDevice(script), FETCH_PUSH_GRAPH, config)
+    robot.close()
+    assert doc["saved"] == 1 and doc["stopped"] is None
+    with EpisodeDataset(tmp_path / "push.h5") as ds:
+        got = ds.load(0)
+    assert [u.name for u in got.units] == ["approach", "push", "retreat"] and got.actions.shape[1] == 4
+    np.testing.assert_allclose(got.actions[0], [0.5, 0.0, 0.0, -1.0], atol=1e-6)  # fingers: as they were
+    np.testing.assert_allclose(got.actions[1], [0.5, 0.0, 0.0, 0.0], atol=1e-6)  # -1 + 0.5 x range 2
+    np.testing.assert_allclose(got.actions[3][:3], [0.0, -0.5, 0.0], atol=1e-6)

@@ -9,7 +9,15 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS, ENV_ID, FETCH_PICK_PLACE_ID, FETCH_PUSH_ID, TASKS
+from visuomotor.envs.names import (
+    CONDITIONS,
+    DISTRACTOR_PARTS,
+    ENV_ID,
+    FETCH_PICK_PLACE_ID,
+    FETCH_PUSH_ID,
+    FETCH_TIME_LIMIT,
+    TASKS,
+)
 
 if TYPE_CHECKING:
     from visuomotor.envs.compound_push import CompoundPushEnv, condition_positions
@@ -49,15 +57,10 @@ def register_envs() -> None:
             entry_point="visuomotor.envs.compound_push:CompoundPushEnv",
             max_episode_steps=DEFAULT_TASK.time_limit,
         )
-    for env_id, entry, geometry in (
-        (FETCH_PICK_PLACE_ID, "FetchPickPlaceEnv", "FETCH"),
-        (FETCH_PUSH_ID, "FetchPushEnv", "FETCH_PUSH"),
-    ):
+    for env_id, entry in ((FETCH_PICK_PLACE_ID, "FetchPickPlaceEnv"), (FETCH_PUSH_ID, "FetchPushEnv")):
         if env_id not in gym.registry:
-            from visuomotor.envs import fetch
-
-            limit = getattr(fetch, geometry).time_limit
-            gym.register(id=env_id, entry_point=f"visuomotor.envs.fetch:{entry}", max_episode_steps=limit)
+            entry_point = f"visuomotor.envs.fetch:{entry}"
+            gym.register(id=env_id, entry_point=entry_point, max_episode_steps=FETCH_TIME_LIMIT)
 
 
 def make_task_env(task: str = "compound-push", image_size: int = 64) -> Any:

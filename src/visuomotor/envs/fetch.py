@@ -25,6 +25,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from visuomotor.envs.names import FETCH_TIME_LIMIT
 from visuomotor.envs.task_graph import TaskGraph, Unit
 from visuomotor.robot import CommandSpace
 
@@ -72,8 +73,8 @@ class FetchGeometry:
     tolerance: float = 0.015
     #: Finger opening (sum of both finger joints, m) above which the gripper counts as open.
     open_width: float = 0.06
-    #: 25 control steps/s (20 substeps of 2 ms); the time limit in steps.
-    time_limit: int = 250
+    #: 25 control steps/s (20 substeps of 2 ms); the time limit in steps (the registered envs').
+    time_limit: int = FETCH_TIME_LIMIT
     #: Disturbed: the block is moved once this far (m): out of the lifting fingers (pick-and-place), off
     #: the line of the push (push).
     drop: tuple[float, float] = (0.03, 0.06)

@@ -2,11 +2,13 @@
 
 Each control step: observe, read the device, act on its events (end a unit, save, discard, quit),
 then move: ``target`` as given, or the measured joints plus ``delta x speed x max_joint_step``,
-clamped like every command (:func:`~visuomotor.robot.clamp_command`). The operator ends each unit
-with a key; its name comes from the task graph (the unit leaving the current state, or the N-th of
-several). ``save`` writes the demo to the HDF5 file (crash-safe, the units checked against the graph)
-once the last unit has been ended; ``discard`` drops it and starts again. SIGINT / SIGTERM, an error of
-the robot or the device stop the robot safely (a hold) and keep every demo already saved.
+clamped like every command (:func:`~visuomotor.robot.clamp_command`) and sent as the robot's command
+space says (:class:`~visuomotor.robot.CommandSpace`: joint targets, or Fetch's displacements). The
+operator ends each unit with a key; its name comes from the task graph (the unit leaving the current
+state, or the N-th of several). ``save`` writes the demo to the HDF5 file (crash-safe, the units
+checked against the graph) once the last unit has been ended; ``discard`` drops it and starts again.
+SIGINT / SIGTERM, an error of the robot or the device stop the robot safely (a hold) and keep every demo
+already saved.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 
 from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
-from visuomotor.robot import Robot, clamp_command
+from visuomotor.robot import Robot, clamp_command, command_space_of
 from visuomotor.runtime.robot_runner import (
     check_observation,
     check_robot,
@@ -109,7 +111,11 @@ def record(robot: Robot, device: TeleopDevice, graph: TaskGraph, config: RecordC
     """Record demonstrations until the device says ``quit`` (see the module docstring)."""
     robot = check_robot(robot)
     lower, upper = (np.asarray(a, dtype=np.float64) for a in robot.joint_limits)
-    period, max_step = float(robot.control_period), float(robot.max_joint_step)
+    period, space = float(robot.control_period), command_space_of(robot)
+    bounds = space.step_bounds(len(lower), float(robot.max_joint_step))
+    # A full deflection moves an entry by speed x its step bound, or (one a command sets outright, such
+    # as a gripper command) by speed x its range.
+    reach = np.where(np.isfinite(bounds), bounds, upper - lower)
     writer = EpisodeWriter(
         Path(config.out),
         "robot",
@@ -169,9 +175,9 @@ def record(robot: Robot, device: TeleopDevice, graph: TaskGraph, config: RecordC
                         target = inp.target
                     else:
                         delta = np.zeros_like(last_q) if inp.delta is None else np.asarray(inp.delta, np.float64)
-                        target = last_q + np.clip(delta, -1, 1) * config.speed * max_step
+                        target = last_q + np.clip(delta, -1, 1) * config.speed * reach
                     try:
-                        safe, _ = clamp_command(target, last_q, lower, upper, max_step)
+                        safe = space.command(clamp_command(target, last_q, lower, upper, bounds)[0], last_q)
                         robot.command(safe)
                     except Exception as exc:
                         stopped = f"{type(exc).__name__}: {exc}"
