@@ -326,6 +326,7 @@ class FetchTaskEnv(gym.Env):
         m, d = self.fetch.model, self.fetch.data
         mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(m, d)
+        self._prev_grip = self.gripper()  # a restored state is one the gripper rests in
 
     def close(self) -> None:
         self.fetch.close()
