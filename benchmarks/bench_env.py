@@ -94,9 +94,9 @@ def bench_fetch(task: str, image_size: int, n: int) -> dict[str, float]:
     import mujoco
 
     from visuomotor.envs import make_expert
-    from visuomotor.envs.fetch import CAMERA, FetchPickPlaceEnv, FetchPushEnv
+    from visuomotor.envs.fetch import CAMERA, FETCH_ENVS
 
-    env = (FetchPickPlaceEnv if task == "fetch-pick-place" else FetchPushEnv)(image_size=image_size)
+    env = FETCH_ENVS[task](image_size=image_size)
     obs, _ = env.reset(seed=0, options={"condition": "trained"})
     expert = make_expert(task, env)
     model, data = env.fetch.model, env.fetch.data

@@ -8,7 +8,7 @@ joint limits and a maximum change per step before it reaches the simulated servo
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import mujoco
@@ -27,7 +27,15 @@ STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere")
 
 
-def condition_positions(condition: str, task: TaskGeometry = DEFAULT_TASK) -> list[tuple[float, float]]:
+class StartPositions(Protocol):
+    """A task's start positions: ``TaskGeometry`` or a Fetch task's ``FetchGeometry``."""
+
+    def grid_positions(self) -> list[tuple[float, float]]: ...
+
+    def heldout_positions(self) -> list[tuple[float, float]]: ...
+
+
+def condition_positions(condition: str, task: StartPositions = DEFAULT_TASK) -> list[tuple[float, float]]:
     """Start positions of a condition: the 25 grid positions, or the held-out list for ``heldout``."""
     if condition not in CONDITIONS:
         raise ValueError(f"unknown condition {condition!r}; choose one of {list(CONDITIONS)}")

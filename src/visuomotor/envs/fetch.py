@@ -18,6 +18,7 @@ off the line, or the disturbed condition knocked it aside during the push).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -248,12 +249,13 @@ class FetchTaskEnv(gym.Env):
         return {"image": np.ascontiguousarray(self.fetch.render()), "joints": joints}
 
     def _info(self) -> dict[str, Any]:
-        success = bool(self.in_goal() and self.at_home())
+        in_goal = self.in_goal()
+        success = bool(in_goal and self.at_home())
         return {
             "block_pose": self.block_pose(),
             # Success ends the episode as the gripper arrives home: it is there, if not yet at rest.
             "attractor": self.task_graph.final_state if success else self.attractor(),
-            "in_goal": self.in_goal(),
+            "in_goal": in_goal,
             "is_success": success,
             "position": self.position,
             "clamped": self._clamped,
@@ -426,3 +428,7 @@ class FetchPushEnv(FetchTaskEnv):
         side = np.array([-d[1], d[0]]) * (1.0 if self._drop_rng.uniform() < 0.5 else -1.0)
         xy = b + self._drop_rng.uniform(*self.task.drop) * side
         self._place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.2, 0.1)))
+
+
+#: The Fetch tasks by their command-line names.
+FETCH_ENVS: dict[str, Callable[..., FetchTaskEnv]] = {"fetch-pick-place": FetchPickPlaceEnv, "fetch-push": FetchPushEnv}

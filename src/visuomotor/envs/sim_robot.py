@@ -86,18 +86,16 @@ class FetchSimRobot:
         image_size: int = 64,
         position: tuple[float, float] | list[float] | None = None,
     ) -> None:
-        from visuomotor.envs.fetch import FetchPickPlaceEnv, FetchPushEnv
+        from visuomotor.envs.fetch import FETCH_ENVS
 
-        kinds = {"fetch-pick-place": FetchPickPlaceEnv, "fetch-push": FetchPushEnv}
-        if task not in kinds:
-            raise ValueError(f"FetchSimRobot: task must be one of {sorted(kinds)}, got {task!r}")
+        if task not in FETCH_ENVS:
+            raise ValueError(f"FetchSimRobot: task must be one of {sorted(FETCH_ENVS)}, got {task!r}")
         if condition not in CONDITIONS:
             raise ValueError(f"FetchSimRobot: condition must be one of {list(CONDITIONS)}, got {condition!r}")
-        self.env = kinds[task](image_size=int(image_size))
+        self.env = FETCH_ENVS[task](image_size=int(image_size))
         self.command_space = self.env.command_space
         self.condition, self.seed = condition, int(seed)
-        task_geometry = self.env.task
-        pool = task_geometry.heldout_positions() if condition == "heldout" else task_geometry.grid_positions()
+        pool = condition_positions(condition, self.env.task)
         self.positions = pool if position is None else [(float(position[0]), float(position[1]))]
         self.reset(0)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,7 +46,7 @@ class EpisodeResult:
             "steps": self.steps,
         }
         if self.graph is not None and self.env_states:
-            doc["env_units"] = self.env_units()
+            doc["env_units"] = self.env_units
         # Where the episode ended: the block's centre and the paddle's tip (metres, table frame), and
         # whether the block was in the goal, so a failure tells an unfinished push from a missed return.
         if "block_pose" in self.final_info:
@@ -65,6 +66,7 @@ class EpisodeResult:
             doc["stopped"] = self.stopped
         return doc
 
+    @functools.cached_property
     def env_units(self) -> list[str]:
         """The units the robot went through by the simulator's account of its states (not the policy's
         decoding): a recovery loop taken in closed loop shows here (``regrasp``, ``realign``)."""
@@ -167,7 +169,7 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
         # Per unit: the episodes that went through it (by the env's states) and how many of them succeeded.
         taken: dict[str, dict[str, int]] = {}
         for r in results:
-            for name in set(r.env_units()):
+            for name in set(r.env_units):
                 row = taken.setdefault(name, {"episodes": 0, "succeeded": 0})
                 row["episodes"] += 1
                 row["succeeded"] += int(r.success)
