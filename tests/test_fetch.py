@@ -28,6 +28,11 @@ def test_the_env_keeps_the_contract_and_is_reproducible(env):
     # The block where asked (table frame), resting on the table; the gripper at HOME with open fingers.
     np.testing.assert_allclose(info["block_pose"][:2], (0.05, -0.10), atol=1e-6)
     assert info["attractor"] == "HOME" and not info["in_goal"] and not info["is_success"]
+    # Every start at least 10 cm from the gripper's (Gymnasium-Robotics' rule); one in the fingers is refused.
+    task = env.unwrapped.task
+    assert min(np.hypot(*p) for p in task.grid_positions() + task.heldout_positions()) >= 0.1
+    with pytest.raises(ValueError, match="in or against the fingers"):
+        env.reset(seed=0, options={"position": (0.0, 0.02)})
     frames = []
     for _ in range(2):
         env.reset(seed=3, options={"condition": "distractor"})
@@ -44,6 +49,34 @@ def test_the_env_keeps_the_contract_and_is_reproducible(env):
     first = env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"]
     env.unwrapped.set_state(state)
     np.testing.assert_array_equal(env.step(np.array([0.3, 0.3, 0.0, -1.0]))[0]["joints"], first)
+    with pytest.raises(ValueError, match="a state of"):
+        env.unwrapped.set_state(state[:-6])
+
+
+def test_the_distractor_condition_adds_one_object_beside_the_path(env):
+    """DESIGN.md's distractor: one extra object of a random shape and colour (the block's colour on
+    another shape included) beside the block's path, and the table in another colour; none otherwise."""
+    from visuomotor.envs.fetch import DISTRACTOR_SHAPES, DISTRACTOR_X, DISTRACTOR_Y, PARKED
+
+    base = env.unwrapped
+    model = base.fetch.model
+    bodies = {name: body for name, (body, _) in base._distractors.items()}
+
+    def shown() -> dict[str, np.ndarray]:
+        at = {n: model.body_pos[b] - [*base.origin[:2], 0] for n, b in bodies.items()}
+        return {n: p for n, p in at.items() if p[2] > PARKED[2]}
+
+    shapes, block_coloured = set(), 0
+    for seed in range(12):
+        env.reset(seed=seed, options={"condition": "distractor"})
+        ((name, pos),) = shown().items()
+        assert name == base.distractor and DISTRACTOR_X[0] <= abs(pos[0]) <= DISTRACTOR_X[1]
+        assert DISTRACTOR_Y[0] <= pos[1] <= DISTRACTOR_Y[1] and pos[2] == pytest.approx(base.block_z)
+        shapes.add(name)
+        block_coloured += bool(np.array_equal(model.geom_rgba[base._distractors[name][1]], base._block_rgba))
+    assert shapes == set(DISTRACTOR_SHAPES) and block_coloured >= 1
+    env.reset(seed=0, options={"condition": "trained"})
+    assert shown() == {} and base.distractor is None  # parked again: the other conditions have none
 
 
 def _unit_names(out, graph, demos):
@@ -99,7 +132,9 @@ def test_push_demos_follow_the_graph_and_the_disturbed_one_realigns(tmp_path):
     assert main([*argv, "--quiet", "--json", str(doc)]) == 0
     run = json.loads(doc.read_text())
     for e in run["per_episode"]:  # the expert's labels, and the simulator's account of the states it rested in
-        assert e["success"] and e["units"] == e["env_units"] == ["approach", "push", "realign", "push", "retreat"], e
+        units = e["units"]  # realign, push: once or more (a 32 cm push may need two)
+        assert e["success"] and units == e["env_units"] and units[:3] == ["approach", "push", "realign"], e
+        assert units[-2:] == ["push", "retreat"] and set(units[2:-1]) == {"realign", "push"}, e
     assert run["units_taken"]["realign"] == {"episodes": 2, "succeeded": 2}
 
 

@@ -319,7 +319,7 @@ def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_ho
     safe stop holds with no displacement; the episode file holds the 4-wide commands as sent."""
     from visuomotor.envs.sim_robot import FetchSimRobot
 
-    robot = FetchSimRobot("fetch-push", position=(0.0, -0.05))
+    robot = FetchSimRobot("fetch-push", position=(0.0, -0.10))
     config = RobotRunConfig(episodes=1, max_steps=10, realtime=False, prompt=False)
     sent: list[np.ndarray] = []
     command = robot.command
@@ -337,7 +337,7 @@ def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_ho
     # The same robot served over TCP: its command space travels with it, and the run is the same.
     server, port = _serve(
         "--robot", "visuomotor.envs.sim_robot:FetchSimRobot", "--robot-option", "task=fetch-push",
-        "--robot-option", "position=[0.0,-0.05]", "--once",
+        "--robot-option", "position=[0.0,-0.10]", "--once",
     )  # fmt: skip
     client = SocketRobot(port=port)
     assert client.command_space == robot.command_space

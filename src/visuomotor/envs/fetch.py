@@ -63,9 +63,10 @@ class FetchGeometry:
     """The task's numbers (table frame: origin under the gripper's start, x away from the robot's base, y to
     its left, metres); they define success for every Fetch figure."""
 
-    #: Block start grid (x, y): 3 x 3 positions 5 cm apart; held out: the 4 cell centres.
+    #: Block start grid (x, y): 3 x 3 positions 5 cm apart, every one at least 10 cm from the gripper's
+    #: start (Gymnasium-Robotics' own rule for its random starts); held out: the 4 cell centres.
     grid_x: tuple[float, ...] = (-0.05, 0.0, 0.05)
-    grid_y: tuple[float, ...] = (-0.15, -0.10, -0.05)
+    grid_y: tuple[float, ...] = (-0.20, -0.15, -0.10)
     #: The goal on the table (Gymnasium-Robotics' success test: the block within 5 cm of it).
     goal: tuple[float, float] = (0.0, 0.12)
     distance_threshold: float = 0.05
@@ -99,14 +100,55 @@ class FetchGeometry:
 
 
 FETCH = FetchGeometry()
-#: Push: the block starts 12-22 cm in front of the goal, on a 3 x 3 grid 5 cm apart; disturbed: knocked
-#: 6-9 cm aside, clear of the fingers.
-FETCH_PUSH = FetchGeometry(grid_y=(-0.10, -0.05, 0.0), drop=(0.06, 0.09))
+#: Push: the block starts 22-32 cm in front of the goal (the same grid); disturbed: knocked 6-9 cm aside,
+#: clear of the fingers.
+FETCH_PUSH = FetchGeometry(drop=(0.06, 0.09))
+#: A block start nearer the gripper's start than this (m) would lie in or against the fingers.
+MIN_START_DISTANCE = 0.05
 #: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
 #: finger command as predicted (``joints[4]``).
 COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
 #: The camera: beside the table, looking down at 55 degrees; the block spans about 4 pixels at 64x64.
 CAMERA = {"distance": 0.85, "azimuth": 90.0, "elevation": -55.0, "lookat": np.array([1.30, 0.75, 0.42])}
+
+
+#: The distractor condition's extra object (DESIGN.md): one of these block-sized shapes (MuJoCo geom type,
+#: half-sizes), on the table beside the block's path: |x| and y in these ranges (m, table frame).
+DISTRACTOR_SHAPES: dict[str, tuple[int, tuple[float, float, float]]] = {
+    "box": (int(mujoco.mjtGeom.mjGEOM_BOX), (0.025, 0.025, 0.025)),
+    "cylinder": (int(mujoco.mjtGeom.mjGEOM_CYLINDER), (0.025, 0.025, 0.0)),
+    "sphere": (int(mujoco.mjtGeom.mjGEOM_SPHERE), (0.025, 0.0, 0.0)),
+}
+DISTRACTOR_X = (0.12, 0.16)
+DISTRACTOR_Y = (-0.20, 0.10)
+#: Where a distractor object waits when it is not shown (under the floor: it touches nothing).
+PARKED = (0.0, 0.0, -1.0)
+
+
+def with_distractors(base: Any) -> Any:
+    """``base`` (a Gymnasium-Robotics Fetch env class) whose model also holds the distractor objects: one
+    static body per shape of :data:`DISTRACTOR_SHAPES`, parked, added through ``MjSpec`` to the env's own
+    model file. Their initialisation is theirs, but for the model's source."""
+
+    class WithDistractors(base):
+        def _initialize_simulation(self) -> None:
+            given: Any = getattr(self, "initial_qpos")  # noqa: B009 (their __init__ sets it, untyped)
+            spec = mujoco.MjSpec.from_file(self.fullpath)
+            for name, (kind, size) in DISTRACTOR_SHAPES.items():
+                body = spec.worldbody.add_body(name=f"distractor_{name}", pos=list(PARKED))
+                body.add_geom(name=f"distractor_{name}", type=mujoco.mjtGeom(kind), size=list(size), rgba=[1, 1, 1, 1])
+            self.model = spec.compile()
+            self.data = self._mujoco.MjData(self.model)
+            self._model_names = self._utils.MujocoModelNames(self.model)
+            self.model.vis.global_.offwidth = self.width
+            self.model.vis.global_.offheight = self.height
+            self._env_setup(initial_qpos=given)
+            self.initial_time = self.data.time
+            self.initial_qpos = np.copy(self.data.qpos)
+            self.initial_qvel = np.copy(self.data.qvel)
+
+    WithDistractors.__name__ = WithDistractors.__qualname__ = base.__name__
+    return WithDistractors
 
 
 def _joint_dims(model: Any, joint_id: int, free: int, ball: int) -> int:
@@ -184,6 +226,16 @@ class FetchTaskEnv(gym.Env):
         self._finger_adr = [int(model.jnt_qposadr[_joint(model, n)]) for n in fingers]
         self._block_qpos = int(model.jnt_qposadr[_joint(model, "object0:joint")])
         self._block_qvel = int(model.jnt_dofadr[_joint(model, "object0:joint")])
+        self._distractors = {
+            name: (
+                int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"distractor_{name}")),
+                int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"distractor_{name}")),
+            )
+            for name in DISTRACTOR_SHAPES
+        }
+        block_mat = int(model.geom_matid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "object0")])
+        self._block_rgba = model.mat_rgba[block_mat].copy()
+        self.distractor: str | None = None
         self.origin = np.array(self.fetch.initial_gripper_xpos[:3], dtype=np.float64)
         self.block_z = float(self.fetch.height_offset)
         self.home = np.array([0.0, 0.0, self.origin[2] - self.block_z])
@@ -272,6 +324,11 @@ class FetchTaskEnv(gym.Env):
             pool = self.task.heldout_positions() if self.condition == "heldout" else self.task.grid_positions()
             position = pool[int(rng.integers(len(pool)))]
         self.position = (float(position[0]), float(position[1]))
+        if np.hypot(*self.position) < MIN_START_DISTANCE:
+            raise ValueError(
+                f"{type(self).__name__}.reset: the block's start {self.position} is within {MIN_START_DISTANCE} m "
+                "of the gripper's start (0, 0): it would lie in or against the fingers"
+            )
         self.fetch.reset(seed=seed)
         m, d = self.fetch.model, self.fetch.data
         a = self._block_qpos
@@ -282,9 +339,13 @@ class FetchTaskEnv(gym.Env):
         )
         self.fetch._render_callback()  # the goal marker where the goal now is
         m.mat_rgba[:] = self._mat_rgba
-        if self.condition == "distractor":  # the table and the floor in other colours
+        for body, _ in self._distractors.values():
+            m.body_pos[body] = PARKED
+        self.distractor = None
+        if self.condition == "distractor":  # the table and the floor in other colours, and an extra object
             for name in ("table_mat", "floor_mat"):
                 m.mat_rgba[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, name), :3] = rng.uniform(0.3, 1.0, 3)
+            self._show_distractor(rng)
         self._drop_done = self.condition != "disturbed"
         self._drop_rng = rng
         mujoco.mj_forward(m, d)
@@ -292,6 +353,17 @@ class FetchTaskEnv(gym.Env):
         self._clamped = False
         self._fingers = -1.0  # the fingers start closed
         return self._obs(), self._info()
+
+    def _show_distractor(self, rng: np.random.Generator) -> None:
+        """Put one shape on the table beside the block's path (every shape stands 5 cm tall, as the block),
+        in a random colour; a cylinder or a sphere a third of the time in the block's own."""
+        m = self.fetch.model
+        self.distractor = list(DISTRACTOR_SHAPES)[int(rng.integers(len(DISTRACTOR_SHAPES)))]
+        body, geom = self._distractors[self.distractor]
+        x = rng.choice([-1.0, 1.0]) * rng.uniform(*DISTRACTOR_X)
+        m.body_pos[body] = [self.origin[0] + x, self.origin[1] + rng.uniform(*DISTRACTOR_Y), self.block_z]
+        same = self.distractor != "box" and rng.uniform() < 1 / 3
+        m.geom_rgba[geom] = self._block_rgba if same else [*rng.uniform(0.0, 1.0, 3), 1.0]
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         action = np.asarray(action, dtype=np.float64)
@@ -326,7 +398,14 @@ class FetchTaskEnv(gym.Env):
 
     def set_state(self, state: np.ndarray) -> None:
         m, d = self.fetch.model, self.fetch.data
-        mujoco.mj_setState(m, d, np.asarray(state, dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (mujoco.mj_stateSize(m, spec),):
+            raise ValueError(
+                f"{type(self).__name__}.set_state: a state of {mujoco.mj_stateSize(m, spec)} values, got shape "
+                f"{state.shape} (a state recorded by another model of the task, e.g. before its distractor objects)"
+            )
+        mujoco.mj_setState(m, d, state, spec)
         mujoco.mj_forward(m, d)
         self._prev_grip = self.gripper()  # a restored state is one the gripper rests in
 
@@ -341,7 +420,7 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         patch_joint_helpers()
         from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
 
-        fetch = MujocoFetchPickAndPlaceEnv(
+        fetch = with_distractors(MujocoFetchPickAndPlaceEnv)(
             render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
         )
         fetch.target_in_the_air = False  # the goal on the table: placing is a unit of its own
@@ -376,7 +455,7 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         g = self.gripper()
         angle = self._drop_rng.uniform(0, 2 * np.pi)
         r = self._drop_rng.uniform(*self.task.drop)
-        self._place_block(np.clip(g[0] + r * np.cos(angle), -0.12, 0.12), np.clip(g[1] + r * np.sin(angle), -0.2, 0.0))
+        self._place_block(np.clip(g[0] + r * np.cos(angle), -0.12, 0.12), np.clip(g[1] + r * np.sin(angle), -0.25, 0.0))
 
 
 class FetchPushEnv(FetchTaskEnv):
@@ -386,7 +465,7 @@ class FetchPushEnv(FetchTaskEnv):
         patch_joint_helpers()
         from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 
-        fetch = MujocoFetchPushEnv(
+        fetch = with_distractors(MujocoFetchPushEnv)(
             render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
         )
         super().__init__(fetch, geometry, FETCH_PUSH_GRAPH, image_size)
@@ -427,7 +506,7 @@ class FetchPushEnv(FetchTaskEnv):
         b, d = self.block_pose()[:2], self.push_direction()
         side = np.array([-d[1], d[0]]) * (1.0 if self._drop_rng.uniform() < 0.5 else -1.0)
         xy = b + self._drop_rng.uniform(*self.task.drop) * side
-        self._place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.2, 0.1)))
+        self._place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.25, 0.1)))
 
 
 #: The Fetch tasks by their command-line names.

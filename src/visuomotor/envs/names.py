@@ -8,8 +8,8 @@ from typing import Literal, get_args
 ENV_ID = "visuomotor/CompoundPush-v0"
 FETCH_PICK_PLACE_ID = "visuomotor/FetchPickAndPlace-v0"
 FETCH_PUSH_ID = "visuomotor/FetchPush-v0"
-#: The Fetch tasks' time limit in steps (10 s at 25 steps/s), here so that registering needs no MuJoCo.
-FETCH_TIME_LIMIT = 250
+#: The Fetch tasks' time limit in steps (12 s at 25 steps/s), here so that registering needs no MuJoCo.
+FETCH_TIME_LIMIT = 300
 #: Task names of the command line and the Gymnasium ids they stand for.
 Task = Literal["compound-push", "fetch-pick-place", "fetch-push"]
 TASKS: dict[str, str] = {
