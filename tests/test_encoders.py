@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from visuomotor.encoders import (
 )
 from visuomotor.encoders.keypoints import KalmanFilter, SelectionConfig, select_points
 from visuomotor.encoders.spatial import presence, smoothness_penalty
+from visuomotor.encoders.train import EncoderTrainConfig
 from visuomotor.training.checkpoint import CheckpointError, save_checkpoint
 
 
@@ -463,3 +465,27 @@ def test_encoder_folders_from_before_the_point_templates_load_with_the_linear_de
     save_checkpoint(folder, "encoder", "spatial", config, enc.state_dict(), {})
     loaded = load_encoder(folder)
     assert isinstance(loaded, SpatialAutoencoder) and loaded.sprites is None and loaded.config.sprite_kernel == 0
+
+
+def test_train_encoder_keeps_the_best_scored_of_its_candidates(small_dataset, tmp_path):
+    """``train-encoder --candidates 2``: two seeds train a short while, the best-scored one (its kept
+    points alone) continues to the full epochs and is the encoder; the scores are kept beside it."""
+    from visuomotor.cli import main
+    from visuomotor.encoders.train import candidate_score
+
+    out = tmp_path / "enc"
+    args = ["train-encoder", "--data", str(small_dataset), "--out", str(out), "--seed", "4", "--epochs", "2"]
+    args += ["--candidates", "2", "--candidate-epochs", "1", "--points", "8", "--quiet"]
+    assert main(args) == 0
+    doc = json.loads((tmp_path / "enc.candidates" / "candidates.json").read_text())
+    assert [c["seed"] for c in doc["candidates"]] == [4, 1004] and [c["epochs"] for c in doc["candidates"]] == [1, 1]
+    scores = [c["score"] for c in doc["candidates"]]
+    assert doc["chosen"] == int(np.argmax(scores))
+    chosen = tmp_path / "enc.candidates" / str(doc["chosen"])
+    assert (out / "model.safetensors").read_bytes() == (chosen / "model.safetensors").read_bytes()
+    keypoints = json.loads((out / "keypoints.json").read_text())
+    assert keypoints == json.loads((chosen / "keypoints.json").read_text()) and candidate_score(keypoints) >= 0
+    assert json.loads((out / "config.json").read_text())["train"]["seed"] == doc["candidates"][doc["chosen"]]["seed"]
+    assert main(args) == 2  # a finished encoder is replaced only with --overwrite
+    with pytest.raises(ValueError, match="candidates"):
+        EncoderTrainConfig(data="d.h5", out="o", candidates=0)

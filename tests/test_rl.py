@@ -409,7 +409,7 @@ def test_cost_time_profiles_and_the_pusher_target_ramp():
 
 
 def test_candidate_score_is_the_sharpest_moving_kept_point():
-    from visuomotor.rl.pipeline import candidate_score
+    from visuomotor.encoders.train import candidate_score
 
     rows = [
         {"index": 0, "kept": True, "presence_mean": 1.0, "position_std": 0.05},  # on the table: static
@@ -430,7 +430,8 @@ def test_encoder_candidates_continue_the_best_scored_one_as_a_straight_run(small
 
     import torch
 
-    from visuomotor.rl.pipeline import candidate_score, train_stage3_encoder
+    from visuomotor.encoders.train import candidate_score
+    from visuomotor.rl.pipeline import train_stage3_encoder
     from visuomotor.rl.run import RLConfig
     from visuomotor.training.checkpoint import load_tensors
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -76,6 +77,13 @@ class EncoderTrainConfig:
     #: Spatial encoder: each point also draws a learned template at its position (``SpatialAEConfig.
     #: sprite_kernel``); off (``--linear-decoder``) = the paper's linear decoder alone.
     sprites: bool = True
+    #: Spatial encoder: train this many encoders (seeds ``seed + 1000 k``) for ``candidate_epochs`` each
+    #: and continue the one whose kept points score highest (:func:`candidate_score`, from the points
+    #: alone: no block position) to ``epochs``; 1: one encoder from ``seed``. The candidates stay in
+    #: ``OUT.candidates/``.
+    candidates: int = 1
+    #: Epochs of each candidate before the choice.
+    candidate_epochs: int = 2
 
     def __post_init__(self) -> None:
         if self.model not in ENCODERS:
@@ -88,6 +96,11 @@ class EncoderTrainConfig:
             raise ValueError(f"EncoderTrainConfig.colour_jitter must lie in [0, 1), got {self.colour_jitter}")
         if self.points < 1 or self.features < 1:
             raise ValueError(f"EncoderTrainConfig.points and features must be >= 1, got {self.points}, {self.features}")
+        if self.candidates < 1 or self.candidate_epochs < 1:
+            raise ValueError(
+                "EncoderTrainConfig.candidates and candidate_epochs must be >= 1, got "
+                f"{self.candidates} and {self.candidate_epochs}"
+            )
         if self.max_demos < 0:
             raise ValueError(f"EncoderTrainConfig.max_demos must be >= 0 (0 = all), got {self.max_demos}")
         TrainConfig(epochs=self.epochs, lr=self.lr, seed=self.seed)  # validates those fields
@@ -181,8 +194,77 @@ def points_and_presence(
     return np.concatenate(pts), np.concatenate(pres)
 
 
+def candidate_score(keypoints: dict[str, Any]) -> float:
+    """How sharply an encoder's kept points follow something that moves, from its ``keypoints.json``
+    alone (no object position): the largest ``presence x position std`` over its kept points. A point
+    locked on the block or the object is both concentrated (presence near 1) and spread over the frames
+    (std 0.15-0.25 of the half image); points on an arm are diffuse or follow it less sharply, points on
+    the table or the goal are static (docs/experiments/rl-history.md, docs/numerics.md). 0 when no point
+    is kept."""
+    rows = [r for r in keypoints["points"] if r["kept"]]
+    return max((r["presence_mean"] * r["position_std"] for r in rows), default=0.0)
+
+
+def train_candidates(
+    config: EncoderTrainConfig,
+    candidates: int,
+    candidate_epochs: int,
+    root: Path,
+    doc_path: Path,
+    progress: bool = True,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Train ``candidates`` encoders of ``config`` (candidate ``k``: seed ``config.seed + 1000 k``, in
+    ``root/k``) for ``candidate_epochs`` each, continue the best-scored one (:func:`candidate_score`) to
+    ``config.epochs`` in its folder (the same weights as that seed's straight run) and copy it to
+    ``config.out``. The scores go to ``doc_path`` as each is known, so a killed run picks up where it
+    was. Returns that document, ``{"candidates": [{"index", "seed", "epochs", "score"}], "chosen"}``, and
+    the chosen encoder's :func:`train_encoder` result."""
+    from visuomotor.training.checkpoint import atomic_write_json
+
+    def train(out: Path, seed: int, epochs: int) -> dict[str, Any]:
+        one = replace(config, out=str(out), seed=seed, epochs=epochs, candidates=1, overwrite=False)
+        return train_encoder(one, resume=True, progress=progress)  # resume: what a killed run left half done
+
+    short = min(candidate_epochs, config.epochs)
+    doc: dict[str, Any] = json.loads(doc_path.read_text()) if doc_path.is_file() else {"candidates": []}
+    for k in range(len(doc["candidates"]), candidates):
+        seed = config.seed + 1000 * k
+        train(root / str(k), seed, short)
+        score = candidate_score(json.loads((root / str(k) / "keypoints.json").read_text()))
+        doc["candidates"].append({"index": k, "seed": seed, "epochs": short, "score": score})
+        atomic_write_json(doc_path, doc)
+    chosen = max(doc["candidates"], key=lambda c: (c["score"], -c["index"]))
+    doc["chosen"] = chosen["index"]
+    atomic_write_json(doc_path, doc)
+    src = root / str(chosen["index"])
+    result = train(src, chosen["seed"], config.epochs)
+    enc_dir = Path(config.out)
+    tmp = enc_dir.with_name(enc_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(enc_dir, ignore_errors=True)
+    tmp.rename(enc_dir)
+    return doc, {**result, "out": str(enc_dir)}
+
+
 def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train, select feature points (spatial), fit the normalisation and save the checkpoint folder."""
+    """Train, select feature points (spatial), fit the normalisation and save the checkpoint folder.
+    With ``config.candidates`` > 1 (spatial), the best of that many candidates (:func:`train_candidates`,
+    in ``OUT.candidates/``, always resumable)."""
+    if config.candidates > 1 and config.model == "spatial":
+        out = Path(config.out)
+        if (out / "model.safetensors").is_file() and not config.overwrite and not resume:
+            raise FileExistsError(
+                f"{out} holds a finished checkpoint; choose another --out, or pass --overwrite to replace it"
+            )
+        root = out.with_name(out.name + ".candidates")
+        if config.overwrite and not resume:
+            shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True, exist_ok=True)
+        doc, result = train_candidates(
+            config, config.candidates, config.candidate_epochs, root, root / "candidates.json", progress
+        )
+        return {**result, "candidates": doc}
     torch.set_flush_denormal(True)  # low-temperature softmaxes make denormals, which CPUs handle slowly
     out = Path(config.out)
     with EpisodeDataset(config.data) as ds:

@@ -140,7 +140,7 @@ class RLConfig:
     vision_samples: int = 0
     #: Stage 3 (spatial encoder only): train this many encoders from different seeds for
     #: ``encoder_candidate_epochs`` each, continue the one whose most present moving kept point scores
-    #: highest (:func:`pipeline.candidate_score`, no object position used) to the full epochs. 1: one
+    #: highest (`encoders.train.candidate_score`, no object position used) to the full epochs. 1: one
     #: encoder, from the run's seed. Candidate ``k`` has seed ``seed + 1000 k`` (candidate 0 is the
     #: single encoder's own run, so where it is chosen the encoder is the same as with 1).
     encoder_candidates: int = 1

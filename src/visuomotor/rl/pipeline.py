@@ -393,16 +393,6 @@ def write_rollout_video(
     write_video(path, frames)
 
 
-def candidate_score(keypoints: dict[str, Any]) -> float:
-    """How sharply an encoder's kept points follow something that moves, from its ``keypoints.json``
-    alone (no object position): the largest ``presence x position std`` over its kept points. A point
-    locked on the object is both concentrated (presence near 1) and spread over the rollouts (std
-    0.15-0.2 of the half image); points on the arm are diffuse and points on the table or the goal
-    static (docs/experiments/rl-history.md). 0 when no point is kept."""
-    rows = [r for r in keypoints["points"] if r["kept"]]
-    return max((r["presence_mean"] * r["position_std"] for r in rows), default=0.0)
-
-
 def train_stage3_encoder(
     config: RLConfig,
     images: Path,
@@ -415,57 +405,33 @@ def train_stage3_encoder(
     """Stage 3: the encoder issue's ``train_encoder`` on the stage-2 images, unchanged. With
     ``config.encoder_candidates`` K > 1 (spatial only) K encoders of seeds ``seed + 1000 k`` train for
     ``encoder_candidate_epochs`` in ``OUT/encoder_candidates/k``; the one of highest
-    :func:`candidate_score` resumes to ``epochs`` there and is copied to ``enc_dir``. The scores are
+    ``encoders.train.candidate_score`` resumes to ``epochs`` there and is copied to ``enc_dir``. The scores are
     kept in ``OUT/encoder_candidates.json`` as each is known, so a killed run picks up where it was.
     Returns that document (``None`` for a single encoder)."""
-    import shutil
+    from visuomotor.encoders.train import EncoderTrainConfig, train_candidates, train_encoder
 
-    from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
-
-    def train(out: Path, seed: int, n_epochs: int, resume: bool) -> None:
-        train_encoder(
-            EncoderTrainConfig(
-                data=str(images),
-                out=str(out),
-                model=encoder_kind,
-                smoothness=smoothness,
-                epochs=n_epochs,
-                seed=seed,
-                # The documented RL figures (docs/rl.md) were measured without colour jitter and with
-                # the paper's linear decoder alone.
-                colour_jitter=0.0,
-                sprites=False,
-                min_presence=RL_MIN_PRESENCE,
-                points=RL_POINTS,
-            ),
-            resume=resume,
-            progress=progress,
-        )
-
+    base = EncoderTrainConfig(
+        data=str(images),
+        out=str(enc_dir),
+        model=encoder_kind,
+        smoothness=smoothness,
+        epochs=epochs,
+        seed=config.seed,
+        # The documented RL figures (docs/rl.md) were measured without colour jitter and with the paper's
+        # linear decoder alone.
+        colour_jitter=0.0,
+        sprites=False,
+        min_presence=RL_MIN_PRESENCE,
+        points=RL_POINTS,
+    )
     k_total = config.encoder_candidates if encoder_kind == "spatial" else 1
-    short = min(config.encoder_candidate_epochs, epochs)
     if k_total == 1:
-        train(enc_dir, config.seed, epochs, resume=False)
+        train_encoder(base, resume=False, progress=progress)
         return None
     root = enc_dir.parent / "encoder_candidates"
-    doc_path = enc_dir.parent / "encoder_candidates.json"
-    doc: dict[str, Any] = json.loads(doc_path.read_text()) if doc_path.is_file() else {"candidates": []}
-    for k in range(len(doc["candidates"]), k_total):
-        seed = config.seed + 1000 * k
-        train(root / str(k), seed, short, resume=True)  # resume: a candidate a killed run left half done
-        score = candidate_score(json.loads((root / str(k) / "keypoints.json").read_text()))
-        doc["candidates"].append({"index": k, "seed": seed, "epochs": short, "score": score})
-        atomic_write_json(doc_path, doc)
-    chosen = max(doc["candidates"], key=lambda c: (c["score"], -c["index"]))
-    doc["chosen"] = chosen["index"]
-    atomic_write_json(doc_path, doc)
-    src = root / str(chosen["index"])
-    train(src, chosen["seed"], epochs, resume=True)
-    tmp = enc_dir.with_name(enc_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp)
-    shutil.rmtree(enc_dir, ignore_errors=True)
-    tmp.rename(enc_dir)
+    doc, _ = train_candidates(
+        base, k_total, config.encoder_candidate_epochs, root, enc_dir.parent / "encoder_candidates.json", progress
+    )
     return doc
 
 
