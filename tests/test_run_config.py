@@ -67,14 +67,14 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
 
     full, quick = DemoConfig(), DemoConfig(quick=True)
     expected = [
-        (full, (3, 0.35, None), ("spatial", 8, 94, True), (300, 8, 10, "start", 0.1), 100),
-        (quick, (5, 0.2, 1), ("spatial", 4, 31, False), (600, 32, 20, "start", 0.03), 5),
+        (full, (3, 0.35, None), ("spatial", 8, 94, True, 3), (300, 8, 10, "start", 0.1), 100),
+        (quick, (5, 0.2, 1), ("spatial", 4, 31, False, 1), (600, 32, 20, "start", 0.03), 5),
     ]
     for demo, collect, encoder, policy, episodes in expected:
         c = demo.collect_config("d.h5")
         assert (c.demos_per_position, c.recover_share, c.max_pushes) == collect and c.seed == 0
         e = demo.encoder_config("d.h5", "e")
-        assert (e.model, e.epochs, e.max_demos, e.sprites) == encoder and e.colour_jitter == 0.1
+        assert (e.model, e.epochs, e.max_demos, e.sprites, e.candidates) == encoder and e.colour_jitter == 0.1
         p = demo.policy_config("d.h5", "e", "p")
         assert (p.epochs, p.batch_size, p.rest_steps, p.rest_posture, p.lam) == policy and p.input_noise == 0.02
         r = demo.run_config("p", "trained")
