@@ -206,15 +206,10 @@ def candidate_score(keypoints: dict[str, Any]) -> float:
 
 
 def train_candidates(
-    config: EncoderTrainConfig,
-    candidates: int,
-    candidate_epochs: int,
-    root: Path,
-    doc_path: Path,
-    progress: bool = True,
+    config: EncoderTrainConfig, root: Path, doc_path: Path, progress: bool = True
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Train ``candidates`` encoders of ``config`` (candidate ``k``: seed ``config.seed + 1000 k``, in
-    ``root/k``) for ``candidate_epochs`` each, continue the best-scored one (:func:`candidate_score`) to
+    """Train ``config.candidates`` encoders of ``config`` (candidate ``k``: seed ``config.seed + 1000 k``,
+    in ``root/k``) for ``config.candidate_epochs`` each, continue the best-scored one (:func:`candidate_score`) to
     ``config.epochs`` in its folder (the same weights as that seed's straight run) and copy it to
     ``config.out``. The scores go to ``doc_path`` as each is known, so a killed run picks up where it
     was. Returns that document, ``{"candidates": [{"index", "seed", "epochs", "score"}], "chosen"}``, and
@@ -225,9 +220,9 @@ def train_candidates(
         one = replace(config, out=str(out), seed=seed, epochs=epochs, candidates=1, overwrite=False)
         return train_encoder(one, resume=True, progress=progress)  # resume: what a killed run left half done
 
-    short = min(candidate_epochs, config.epochs)
+    short = min(config.candidate_epochs, config.epochs)
     doc: dict[str, Any] = json.loads(doc_path.read_text()) if doc_path.is_file() else {"candidates": []}
-    for k in range(len(doc["candidates"]), candidates):
+    for k in range(len(doc["candidates"]), config.candidates):
         seed = config.seed + 1000 * k
         train(root / str(k), seed, short)
         score = candidate_score(json.loads((root / str(k) / "keypoints.json").read_text()))
@@ -261,9 +256,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
         if config.overwrite and not resume:
             shutil.rmtree(root, ignore_errors=True)
         root.mkdir(parents=True, exist_ok=True)
-        doc, result = train_candidates(
-            config, config.candidates, config.candidate_epochs, root, root / "candidates.json", progress
-        )
+        doc, result = train_candidates(config, root, root / "candidates.json", progress)
         return {**result, "candidates": doc}
     torch.set_flush_denormal(True)  # low-temperature softmaxes make denormals, which CPUs handle slowly
     out = Path(config.out)

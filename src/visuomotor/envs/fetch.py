@@ -399,10 +399,10 @@ class FetchTaskEnv(gym.Env):
     def set_state(self, state: np.ndarray) -> None:
         m, d = self.fetch.model, self.fetch.data
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.asarray(state, dtype=np.float64)
-        if state.shape != (mujoco.mj_stateSize(m, spec),):
+        state, size = np.asarray(state, dtype=np.float64), mujoco.mj_stateSize(m, spec)
+        if state.shape != (size,):
             raise ValueError(
-                f"{type(self).__name__}.set_state: a state of {mujoco.mj_stateSize(m, spec)} values, got shape "
+                f"{type(self).__name__}.set_state: a state of {size} values, got shape "
                 f"{state.shape} (a state recorded by another model of the task, e.g. before its distractor objects)"
             )
         mujoco.mj_setState(m, d, state, spec)

@@ -423,15 +423,14 @@ def train_stage3_encoder(
         sprites=False,
         min_presence=RL_MIN_PRESENCE,
         points=RL_POINTS,
+        candidates=config.encoder_candidates if encoder_kind == "spatial" else 1,
+        candidate_epochs=config.encoder_candidate_epochs,
     )
-    k_total = config.encoder_candidates if encoder_kind == "spatial" else 1
-    if k_total == 1:
+    if base.candidates == 1:
         train_encoder(base, resume=False, progress=progress)
         return None
     root = enc_dir.parent / "encoder_candidates"
-    doc, _ = train_candidates(
-        base, k_total, config.encoder_candidate_epochs, root, enc_dir.parent / "encoder_candidates.json", progress
-    )
+    doc, _ = train_candidates(base, root, enc_dir.parent / "encoder_candidates.json", progress)
     return doc
 
 
