@@ -157,3 +157,45 @@ def test_the_command_space_turns_a_predicted_state_into_fetchs_action():
         COMMAND_SPACE.command(np.full(5, np.nan), current)
     with pytest.raises(ValueError, match="delta_dims"):
         CommandSpace("cartesian_delta")
+
+
+def test_pick_and_place_counts_its_grasps_made_lost_and_made_again(tmp_path):
+    """``info["grasps"]``: the block pulled out of the lifting fingers (disturbed) and fingers that close
+    beside a block moved away under them both count as lost grasps, and the expert's regrasp as a grasp
+    made again; ``run --json`` sums them as the regrasp loop taken in closed loop."""
+    from visuomotor.envs import make_expert
+
+    env = make_task_env("fetch-pick-place")
+    base = env.unwrapped
+    try:
+        expert = make_expert("fetch-pick-place", base)
+
+        def episode(condition, move_block=False):
+            obs, info = env.reset(seed=1, options={"condition": condition, "position": (0.0, -0.10)})
+            expert.reset(1)
+            moved = not move_block
+            for _ in range(FETCH.time_limit):
+                obs, _, done, _, info = env.step(expert.act(obs))
+                low_and_open = base.gripper()[2] < 0.01 and base.finger_width() > FETCH.open_width
+                if not moved and expert.current_unit == "grasp" and low_and_open:
+                    bx, by = base.block_pose()[:2]
+                    base._place_block(bx + 0.03, by)  # the fingers now close beside it
+                    moved = True
+                if done:
+                    break
+            return info
+
+        info = episode("trained")
+        assert info["is_success"] and info["grasps"] == {"grasped": 1, "lost": 0, "regrasped": 0}
+        info = episode("disturbed")
+        assert info["is_success"] and info["grasps"] == {"grasped": 2, "lost": 1, "regrasped": 1}
+        info = episode("trained", move_block=True)
+        assert info["grasps"]["lost"] >= 1 and info["grasps"]["regrasped"] >= 1, info["grasps"]
+    finally:
+        env.close()
+    doc = tmp_path / "run.json"
+    argv = ["run", "--policy", "expert", "--task", "fetch-pick-place", "--condition", "disturbed", "--episodes", "2"]
+    assert main([*argv, "--quiet", "--json", str(doc)]) == 0
+    run = json.loads(doc.read_text())
+    assert run["regrasp"] == {"episodes_with_a_lost_grasp": 2, "regrasped": 2, "succeeded": 2}
+    assert all(e["grasps"]["lost"] == 1 for e in run["per_episode"])

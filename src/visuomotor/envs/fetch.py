@@ -105,6 +105,8 @@ FETCH = FetchGeometry()
 FETCH_PUSH = FetchGeometry(drop=(0.06, 0.09))
 #: A block start nearer the gripper's start than this (m) would lie in or against the fingers.
 MIN_START_DISTANCE = 0.05
+#: Half the block's edge (Gymnasium-Robotics' 5 cm cube).
+BLOCK_HALF = 0.025
 #: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
 #: finger command as predicted (``joints[4]``).
 COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
@@ -352,7 +354,14 @@ class FetchTaskEnv(gym.Env):
         self._prev_grip = self.gripper()
         self._clamped = False
         self._fingers = -1.0  # the fingers start closed
+        self._start_tracking()
         return self._obs(), self._info()
+
+    def _start_tracking(self) -> None:
+        """Reset what a task counts over an episode (pick-and-place: its grasps)."""
+
+    def _track(self) -> None:
+        """Count a task's events after a step (pick-and-place: grasps made and lost)."""
 
     def _show_distractor(self, rng: np.random.Generator) -> None:
         """Put one shape on the table beside the block's path (every shape stands 5 cm tall, as the block),
@@ -377,6 +386,7 @@ class FetchTaskEnv(gym.Env):
         if not self._drop_done and self._disturb_due():
             self._drop_done = True
             self._disturb()
+        self._track()
         info = self._info()
         return self._obs(), float(info["is_success"]), bool(info["is_success"]), False, info
 
@@ -430,6 +440,35 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         """The block between the closed fingers."""
         near = np.linalg.norm(self.block_pose()[:3] - self.gripper()) < 0.02
         return bool(near and self.finger_width() < self.task.open_width)
+
+    def _start_tracking(self) -> None:
+        self._held = self._attempt = False
+        self.grasps = {"grasped": 0, "lost": 0, "regrasped": 0}
+
+    def _track(self) -> None:
+        """Count the grasps (the block comes into the closed fingers), the grasps lost (it leaves them away
+        from the goal: slipped, or pulled out in the disturbed condition; or fingers closed low at the block
+        lift without it) and the regrasps (a grasp after a loss): the regrasp loop in closed loop."""
+        held, counts = self.holding(), self.grasps
+        g, block = self.gripper(), self.block_pose()[:3]
+        low = g[2] < self.task.lift / 2
+        at_goal = np.linalg.norm(block[:2] - self.goal()[:2]) < self.task.distance_threshold
+        at_block = np.linalg.norm(g[:2] - block[:2]) < BLOCK_HALF + self.task.tolerance
+        if held and not self._held:
+            counts["grasped"] += 1
+            counts["regrasped"] += int(counts["lost"] > 0)
+            self._attempt = False
+        elif self._held and not held and not at_goal:
+            counts["lost"] += 1
+        if not held and low and at_block and self.finger_width() < self.task.open_width:
+            self._attempt = True  # the fingers closed at the block: a grasp unless it lifts without it
+        elif self._attempt and not held and not low:
+            counts["lost"] += 1
+            self._attempt = False
+        self._held = held
+
+    def _info(self) -> dict[str, Any]:
+        return {**super()._info(), "grasps": dict(self.grasps)}
 
     def _state(self) -> str | None:
         g, tol, lift = self.gripper(), self.task.tolerance, self.task.lift

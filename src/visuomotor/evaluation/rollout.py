@@ -55,6 +55,8 @@ class EpisodeResult:
             doc["final_tip"] = [round(float(v), 4) for v in self.final_info["tip"]]
         if "in_goal" in self.final_info:
             doc["final_in_goal"] = bool(self.final_info["in_goal"])
+        if "grasps" in self.final_info:  # pick-and-place: grasps made, lost and made again after a loss
+            doc["grasps"] = dict(self.final_info["grasps"])
         if self.decoded is not None:
             from visuomotor.policies.runner import collapse_states
 
@@ -174,6 +176,14 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
                 row["episodes"] += 1
                 row["succeeded"] += int(r.success)
         doc["units_taken"] = dict(sorted(taken.items()))
+    if results and "grasps" in results[0].final_info:
+        # The regrasp loop by the simulator's grasp events: episodes that lost a grasp, regrasped, succeeded.
+        lost = [r for r in results if r.final_info["grasps"]["lost"] > 0]
+        doc["regrasp"] = {
+            "episodes_with_a_lost_grasp": len(lost),
+            "regrasped": sum(r.final_info["grasps"]["regrasped"] > 0 for r in lost),
+            "succeeded": sum(r.success for r in lost),
+        }
     if results and results[0].decoded is not None and any(r.latencies for r in results):
         lat = np.concatenate([r.latencies for r in results]) * 1e3
         doc["control_latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
