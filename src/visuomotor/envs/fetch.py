@@ -105,8 +105,10 @@ FETCH = FetchGeometry()
 FETCH_PUSH = FetchGeometry(drop=(0.06, 0.09))
 #: A block start nearer the gripper's start than this (m) would lie in or against the fingers.
 MIN_START_DISTANCE = 0.05
-#: Half the block's edge (Gymnasium-Robotics' 5 cm cube).
+#: Half the block's edge (Gymnasium-Robotics' 5 cm cube), and how far above its resting centre (m) it
+#: counts as lifted.
 BLOCK_HALF = 0.025
+LIFTED = 0.01
 #: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
 #: finger command as predicted (``joints[4]``).
 COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
@@ -442,30 +444,37 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         return bool(near and self.finger_width() < self.task.open_width)
 
     def _start_tracking(self) -> None:
-        self._held = self._attempt = False
+        self._carried = self._attempt = False
         self.grasps = {"grasped": 0, "lost": 0, "regrasped": 0}
 
+    def carried(self) -> bool:
+        """The block off the table in the closed fingers, held anywhere between them (a learned grasp is
+        seldom centred as the expert's, which :meth:`holding` asks)."""
+        block = self.block_pose()[:3]
+        near = np.linalg.norm(block - self.gripper()) < BLOCK_HALF + self.task.tolerance
+        return bool(near and block[2] > LIFTED and self.finger_width() < self.task.open_width)
+
     def _track(self) -> None:
-        """Count the grasps (the block comes into the closed fingers), the grasps lost (it leaves them away
-        from the goal: slipped, or pulled out in the disturbed condition; or fingers closed low at the block
-        lift without it) and the regrasps (a grasp after a loss): the regrasp loop in closed loop."""
-        held, counts = self.holding(), self.grasps
+        """Count the grasps (the fingers lift the block), the grasps lost (it leaves them away from the goal:
+        slipped, or pulled out in the disturbed condition; or fingers closed low at the block rise without
+        it) and the regrasps (a grasp after a loss): the regrasp loop in closed loop."""
+        carried, counts = self.carried(), self.grasps
         g, block = self.gripper(), self.block_pose()[:3]
         low = g[2] < self.task.lift / 2
         at_goal = np.linalg.norm(block[:2] - self.goal()[:2]) < self.task.distance_threshold
         at_block = np.linalg.norm(g[:2] - block[:2]) < BLOCK_HALF + self.task.tolerance
-        if held and not self._held:
+        if carried and not self._carried:
             counts["grasped"] += 1
             counts["regrasped"] += int(counts["lost"] > 0)
             self._attempt = False
-        elif self._held and not held and not at_goal:
+        elif self._carried and not carried and not at_goal:
             counts["lost"] += 1
-        if not held and low and at_block and self.finger_width() < self.task.open_width:
-            self._attempt = True  # the fingers closed at the block: a grasp unless it lifts without it
-        elif self._attempt and not held and not low:
+        if not carried and low and at_block and not at_goal and self.finger_width() < self.task.open_width:
+            self._attempt = True  # the fingers closed at the block: a grasp unless they rise without it
+        elif self._attempt and not carried and not low:
             counts["lost"] += 1
             self._attempt = False
-        self._held = held
+        self._carried = carried
 
     def _info(self) -> dict[str, Any]:
         return {**super()._info(), "grasps": dict(self.grasps)}
