@@ -53,6 +53,23 @@ def test_the_env_keeps_the_contract_and_is_reproducible(env):
         env.unwrapped.set_state(state[:-6])
 
 
+def test_the_camera_sees_the_block_at_every_start_and_at_the_goal(env):
+    """The block's pixels at 64x64 (the frame with the block against the frame without it): at every
+    start of both position sets and at the goal, none hidden by the gripper at HOME."""
+    import mujoco
+
+    base = env.unwrapped
+    task = base.task
+    for x, y in [*task.grid_positions(), *task.heldout_positions(), task.goal]:
+        env.reset(seed=0, options={"position": (0.05, -0.20)})
+        base._place_block(x, y)
+        with_block = base.fetch.render().astype(int)
+        base.fetch.data.qpos[base._block_qpos + 2] = -1.0  # under the floor
+        mujoco.mj_forward(base.fetch.model, base.fetch.data)
+        changed = (np.abs(with_block - base.fetch.render().astype(int)).sum(axis=-1) > 30).sum()
+        assert changed >= 40, ((x, y), changed)  # 63-88 here; the earlier side camera: 1 at the goal, under HOME
+
+
 def test_the_distractor_condition_adds_one_object_beside_the_path(env):
     """DESIGN.md's distractor: one extra object of a random shape and colour (the block's colour on
     another shape included) beside the block's path, and the table in another colour; none otherwise."""

@@ -140,3 +140,18 @@ def test_a_finished_demo_run_is_replaced_only_with_overwrite(tmp_path, capsys):
     assert main(["demo", "--quick", "--out", str(tmp_path)]) == 2
     assert "holds a finished demo run; pass --overwrite" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]  # nothing touched
+
+
+def test_the_fetch_preset_records_distractor_scenes_and_its_encoder_trains_on_them():
+    """``configs/attractor/fetch-pick-place.json``: a fifth of the demos in distractor scenes (docs/fetch.md:
+    without them the distractor condition's colours and object were what the policy missed), every demo
+    in the encoder's training set."""
+    from collections import Counter
+
+    from visuomotor.demo import DemoConfig
+
+    demo = DemoConfig(task="fetch-pick-place")
+    plan = demo.collect_config("d.h5").plan()
+    counts = Counter(item["options"]["condition"] for item in plan)
+    assert counts == {"trained": 27, "disturbed": 9, "distractor": 9} and demo.encoder_demos == len(plan)
+    assert demo.run_config("p", "distractor").episodes == 100

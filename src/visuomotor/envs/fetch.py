@@ -112,8 +112,9 @@ LIFTED = 0.01
 #: Fetch's action from a predicted next ``joints``: the grip site's displacement (5 cm per unit), then the
 #: finger command as predicted (``joints[4]``).
 COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05, absolute_dims=(4,))
-#: The camera: beside the table, looking down at 55 degrees; the block spans about 4 pixels at 64x64.
-CAMERA = {"distance": 0.85, "azimuth": 90.0, "elevation": -55.0, "lookat": np.array([1.30, 0.75, 0.42])}
+#: The camera: facing the robot across the table, looking down at 50 degrees, so that the block's starts,
+#: HOME and the goal lie apart along the image's width (seen from the side, the goal lay under HOME).
+CAMERA = {"distance": 0.6, "azimuth": 180.0, "elevation": -50.0, "lookat": np.array([1.34, 0.70, 0.44])}
 
 
 #: The distractor condition's extra object (DESIGN.md): one of these block-sized shapes (MuJoCo geom type,
