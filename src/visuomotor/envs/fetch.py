@@ -448,29 +448,24 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         self._carried = self._attempt = False
         self.grasps = {"grasped": 0, "lost": 0, "regrasped": 0}
 
-    def carried(self) -> bool:
-        """The block off the table in the closed fingers, held anywhere between them (a learned grasp is
-        seldom centred as the expert's, which :meth:`holding` asks)."""
-        block = self.block_pose()[:3]
-        near = np.linalg.norm(block - self.gripper()) < BLOCK_HALF + self.task.tolerance
-        return bool(near and block[2] > LIFTED and self.finger_width() < self.task.open_width)
-
     def _track(self) -> None:
-        """Count the grasps (the fingers lift the block), the grasps lost (it leaves them away from the goal:
+        """Count the grasps (the closed fingers lift the block, held anywhere between them: a learned grasp
+        is seldom centred as :meth:`holding` asks), the grasps lost (it leaves them away from the goal:
         slipped, or pulled out in the disturbed condition; or fingers closed low at the block rise without
         it) and the regrasps (a grasp after a loss): the regrasp loop in closed loop."""
-        carried, counts = self.carried(), self.grasps
-        g, block = self.gripper(), self.block_pose()[:3]
+        g, block, counts = self.gripper(), self.block_pose()[:3], self.grasps
+        closed, reach = self.finger_width() < self.task.open_width, BLOCK_HALF + self.task.tolerance
+        carried = bool(closed and block[2] > LIFTED and np.linalg.norm(block - g) < reach)
         low = g[2] < self.task.lift / 2
         at_goal = np.linalg.norm(block[:2] - self.goal()[:2]) < self.task.distance_threshold
-        at_block = np.linalg.norm(g[:2] - block[:2]) < BLOCK_HALF + self.task.tolerance
+        at_block = np.linalg.norm(g[:2] - block[:2]) < reach
         if carried and not self._carried:
             counts["grasped"] += 1
             counts["regrasped"] += int(counts["lost"] > 0)
             self._attempt = False
         elif self._carried and not carried and not at_goal:
             counts["lost"] += 1
-        if not carried and low and at_block and not at_goal and self.finger_width() < self.task.open_width:
+        if not carried and closed and low and at_block and not at_goal:
             self._attempt = True  # the fingers closed at the block: a grasp unless they rise without it
         elif self._attempt and not carried and not low:
             counts["lost"] += 1
