@@ -377,6 +377,43 @@ def test_pusher_initial_controller_pushes_with_a_level_palm():
     assert start - run.final_distance > 0.05, (start, run.final_distance)
 
 
+def test_fetch_push_task_pushes_the_block_and_shows_it_in_the_goal_image(tmp_path):
+    """``rl --env fetch-push``: the gripper's position is the task's joints and Fetch's Cartesian command
+    its action; the initial controller goes over the block's far side, down and pushes (the block moves
+    towards the goal, noise-free, no learning); the goal image shows the block at the goal, in front of
+    the gripper; and two learner iterations run through the CLI."""
+    from visuomotor.cli import main
+    from visuomotor.rl.run import config_for_env, initial_controller, rollout
+    from visuomotor.rl.state import StateBuilder
+    from visuomotor.rl.tasks import make_task
+
+    task = make_task("fetch-push", render=True)
+    try:
+        builder = StateBuilder(task, "oracle")
+        assert builder.dim == 3 + 3 + 3 + 3 + 2 + 2 and task.du == 3
+        goal = np.asarray(task.spec.goal_xy)
+        for c in (2, 3):
+            ctrl = initial_controller(task, builder, c, config_for_env("fetch-push"))
+            run = rollout(task, builder, ctrl, c, np.random.default_rng(0), 0.0, noise=False)
+            start = np.linalg.norm(np.asarray(task.spec.conditions[c]) - goal)
+            assert run.final_distance < start - 0.05 and np.all(np.abs(run.U) <= 1.0)
+        # The goal image shows the block on the goal, not hidden by the gripper: taking it away changes
+        # more than 10 pixels (of 64 x 64; the block is about 5 px across).
+        task.pose_goal(0)
+        assert np.linalg.norm(task.object_xy() - goal) < 1e-3
+        assert np.linalg.norm(task.tip()[:2] - goal) < 0.06
+        with_block = task.render().astype(int)
+        task.wrapper._place_block(0.25, -0.25)
+        assert (np.abs(task.render().astype(int) - with_block).sum(-1) > 60).sum() > 10
+    finally:
+        task.close()
+    out = tmp_path / "fp"
+    args = ["rl", "--env", "fetch-push", "--state", "oracle", "--out", str(out), "--iterations", "2"]
+    assert main([*args, "--initial-conditions", "2", "--test-rollouts", "2", "--quiet"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["trials_per_condition"] == 10 and doc["env"] == "fetch-push" and len(doc["per_condition_cm"]) == 2
+
+
 def test_cost_time_profiles_and_the_pusher_target_ramp():
     """``time_weights``' profiles; Pusher's blind and vision target terms count only at the last step
     (a constant one drew the tip straight to the push end, past the object)."""
@@ -548,6 +585,18 @@ def test_the_environment_presets_give_the_settings_the_figures_were_measured_wit
             "keep": "best",
             "learner": {**base["learner"], "kl_step": 2.0},
             "costs": {**base["costs"], "l2": 10.0},
+        },
+        "fetch-push": {
+            "kp": 10.0,
+            "kd": 0.2,
+            "init_variance": 0.01,
+            "keep": "best",
+            "learner": {**base["learner"], "kl_step": 3.0},
+            "vision_prior": "images",
+            "vision_step": "inherit",
+            "vision_samples": 8,
+            "encoder_candidates": 3,
+            "costs": {**base["costs"], "tip_object": 0.1, "target_ramp": "final"},
         },
     }
     for env, changed in expected.items():

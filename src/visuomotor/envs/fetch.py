@@ -505,12 +505,14 @@ class FetchPickPlaceEnv(FetchTaskEnv):
 class FetchPushEnv(FetchTaskEnv):
     """FetchPush (``fetch-push``): the fingers held closed (their command is ignored), the goal on the table."""
 
-    def __init__(self, image_size: int = 64, geometry: FetchGeometry = FETCH_PUSH) -> None:
+    def __init__(
+        self, image_size: int = 64, geometry: FetchGeometry = FETCH_PUSH, camera: dict[str, Any] | None = None
+    ) -> None:
         patch_joint_helpers()
         from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 
         fetch = with_distractors(MujocoFetchPushEnv)(
-            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=CAMERA
+            render_mode="rgb_array", width=image_size, height=image_size, default_camera_config=camera or CAMERA
         )
         super().__init__(fetch, geometry, FETCH_PUSH_GRAPH, image_size)
         self._start_xy = np.zeros(2)

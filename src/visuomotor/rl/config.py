@@ -82,7 +82,7 @@ class RLConfig:
     what differs for it."""
 
     #: The Gymnasium task.
-    env: Literal["Pusher-v5", "Reacher-v5"] = "Pusher-v5"
+    env: Literal["Pusher-v5", "Reacher-v5", "fetch-push"] = "Pusher-v5"
     #: The controllers' state: the simulator's object positions (``oracle``), the spatial encoder's
     #: feature points (``vision``, the four-stage pipeline) or the robot's own joints only (``blind``).
     state: State = "oracle"

@@ -24,12 +24,11 @@ from visuomotor.rl.run import (
     RLConfig,
     load_controllers,
     load_samples,
-    push_tip_target,
     rollout,
     train_stage,
 )
 from visuomotor.rl.state import StateBuilder
-from visuomotor.rl.tasks import GymTask
+from visuomotor.rl.tasks import GymTask, make_task
 from visuomotor.training.checkpoint import atomic_write_json
 
 JSON_KEYS = ("final_distance_cm", "trials_per_condition", "cost_per_iteration")
@@ -140,21 +139,7 @@ def collect_images(
 def goal_features(task: GymTask, builder: StateBuilder, condition: int) -> np.ndarray:
     """Feature-point targets: the encoder's features of an image of the goal configuration (object at
     the goal, the tip where a push ends; Reacher: the tip on the target)."""
-    n = task.spec.arm_joints
-    task.reset(condition, np.zeros(2), seed=0)
-    if task.spec.goal_xy is not None:
-        goal = np.asarray(task.spec.goal_xy)
-        off = goal - np.asarray(task.spec.conditions[condition])
-        tip = push_tip_target(task, condition, off)
-        direction = np.append(goal - np.asarray(task.spec.conditions[condition]), 0.0)
-        q = task.joint_target(tip, forward=direction)  # the palm as the push ends it
-        task.reset(condition, off, seed=0)
-    else:
-        target = np.asarray(task.spec.conditions[condition])
-        q = task.joint_target(np.append(target, 0.0))
-    qpos = task.data.qpos.copy()
-    qpos[:n] = q
-    task.base.set_state(qpos, np.zeros_like(task.data.qvel))
+    task.pose_goal(condition)
     return builder.features(task.render())
 
 
@@ -272,7 +257,7 @@ def _run_rl(
 ) -> dict[str, Any]:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    task = GymTask(config.env, render=config.state == "vision" or video is not None)
+    task = make_task(config.env, render=config.state == "vision" or video is not None)
     try:
         if config.state != "vision":
             builder = StateBuilder(task, config.state)

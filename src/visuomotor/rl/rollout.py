@@ -27,13 +27,13 @@ PUSH_HEIGHT = -0.26
 
 def push_tip_target(task: GymTask, condition: int, offset: np.ndarray, depth: float = 0.0) -> np.ndarray:
     """Where the tip stands to push an object at ``conditions[condition] + offset`` towards the goal:
-    ``0.08 - depth`` m behind it along the push direction (from the nominal object to the goal), at the
-    object's height."""
+    ``push_standoff - depth`` m behind it along the push direction (from the nominal object to the goal),
+    at the task's push height (Pusher: :data:`PUSH_HEIGHT`)."""
     nominal = np.asarray(task.spec.conditions[condition], dtype=np.float64)
     goal = task.goal_xy(condition, np.zeros(2))
     direction = (goal - nominal) / max(float(np.linalg.norm(goal - nominal)), 1e-9)
-    xy = nominal + offset - (0.08 - depth) * direction
-    return np.array([xy[0], xy[1], PUSH_HEIGHT])
+    xy = nominal + offset - (task.spec.push_standoff - depth) * direction
+    return np.array([xy[0], xy[1], task.spec.push_height])
 
 
 def rollout(

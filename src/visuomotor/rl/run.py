@@ -37,11 +37,14 @@ from visuomotor.training.checkpoint import atomic_write_json
 def initial_controller(
     task: GymTask, builder: StateBuilder, condition: int, config: RLConfig
 ) -> LinearGaussianController:
-    """PD control in joint space along inverse-kinematics waypoints of a tip path.
+    """PD control in joint space along inverse-kinematics waypoints of a tip path (Fetch: the gripper's
+    position is its joints).
 
-    Pusher: the tip moves in straight lines to 15 cm behind the object (nominal position, on the line
-    to the goal; 20% of the horizon), to 8 cm behind it (30%), then along the push direction until the
-    object would reach the goal (95%; a slow push, Pusher's object moves at most ~5 cm/s), and holds —
+    Pusher and Fetch: the tip moves in straight lines to ``push_standoff`` + 7 cm behind the object
+    (nominal position, on the line to the goal, at the push height; 20% of the horizon), to
+    ``push_standoff`` behind it (Pusher 8 cm; 30%), then along the push direction until the object would
+    reach the goal (95%; a slow push, Pusher's object moves at most ~5 cm/s), and holds (Fetch: over
+    the first point first, 12%) —
     so the first rollouts touch the object and the fitted dynamics see it move. Reacher: hold the start
     posture (the learner has to find the reach).
     """
@@ -56,15 +59,13 @@ def initial_controller(
         goal_off = np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
         end = push_tip_target(task, condition, goal_off)
         keys = [(0, start), (int(0.2 * T), far), (int(0.3 * T), behind), (int(0.95 * T), end), (T - 1, end)]
+        if task.spec.approach_height is not None:
+            keys.insert(1, (int(0.12 * T), far + np.array([0.0, 0.0, task.spec.approach_height])))
         path = np.zeros((T, 3))
         for (t0, p0), (t1, p1) in itertools.pairwise(keys):
             s = np.linspace(0.0, 1.0, t1 - t0 + 1)[:, None]
             path[t0 : t1 + 1] = p0[None] + s * (p1 - p0)[None]
-        direction = np.append(end[:2] - behind[:2], 0.0)
-        q_target = np.zeros((T, n))
-        for t in range(T):  # each solve starts from the previous one: a smooth joint path
-            q_target[t] = task.joint_target(path[t], forward=direction)
-            task.data.qpos[:n] = q_target[t]
+        q_target = task.joint_path(path, forward=np.append(end[:2] - behind[:2], 0.0))
         task.reset(condition, np.zeros(2), seed=0)
     else:
         q_target = np.zeros((T, n))

@@ -1,4 +1,5 @@
-"""Gymnasium's ``Pusher-v5`` and ``Reacher-v5`` as trajectory-optimisation tasks (METHODS B2).
+"""Gymnasium's ``Pusher-v5`` and ``Reacher-v5`` and Gymnasium-Robotics' FetchPush (``fetch-push``) as
+trajectory-optimisation tasks (METHODS B2).
 
 The environments are used as they are (``gymnasium.make``); this module only reads their MuJoCo state,
 places the object (Pusher) or target (Reacher) at a fixed *initial condition* perturbed by up to 2 cm
@@ -23,6 +24,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from visuomotor.envs.fetch import FETCH_PUSH
+
 State = Literal["oracle", "vision", "blind"]
 STATES: tuple[str, ...] = get_args(State)
 
@@ -38,6 +41,10 @@ CAMERAS: dict[str, dict[str, Any]] = {
         "lookat": (0.45, -0.2, -0.3),
     },
     "Reacher-v5": {"trackbodyid": -1, "distance": 0.75, "elevation": -90.0, "azimuth": 90.0, "lookat": (0.0, 0.0, 0.0)},
+    # From beyond the goal, looking back along the push (world frame): the block stays in front of the
+    # gripper that pushes it (part A's camera, facing the robot, saw it hidden as a push ended; from
+    # above, the arm hides the table).
+    "fetch-push": {"distance": 0.5, "elevation": -60.0, "azimuth": -90.0, "lookat": (1.34, 0.78, 0.42)},
 }
 
 
@@ -57,6 +64,13 @@ class TaskSpec:
     #: conditions (Pusher 3.5-5 cm from the nearest, Reacher 7-11 cm), never an initial condition of
     #: training (``run.evaluate_unseen``).
     unseen: tuple[tuple[float, float], ...] = ()
+    #: Where the tip stands to push (:func:`~visuomotor.rl.rollout.push_tip_target`): its height and its
+    #: distance behind the object's centre, along the push.
+    push_height: float = -0.26
+    push_standoff: float = 0.08
+    #: The initial controller's tip first goes this high over its first point behind the object, then
+    #: down (None: straight there; Fetch's gripper would sweep the block aside on the way).
+    approach_height: float | None = None
 
 
 SPECS: dict[str, TaskSpec] = {
@@ -85,6 +99,24 @@ SPECS: dict[str, TaskSpec] = {
         2,
         50,
         ((0.01, 0.11), (0.10, -0.10), (0.135, 0.025)),
+    ),
+    # Block start positions (table frame of the Fetch tasks, docs/fetch.md), 13.5-18 cm from the goal on
+    # the table and at least 8 cm from the gripper's start (the env refuses a block within 5 cm of it,
+    # and every rollout moves it up to 2 cm); 25 control steps/s, so the episode is 2.4 s. The push is
+    # part A's (the closed fingers' centre at the block's height, in contact 3.5 cm behind its centre).
+    "fetch-push": TaskSpec(
+        "fetch-push",
+        3,
+        "",
+        "",
+        (0.0, 0.12),
+        ((0.08, -0.04), (-0.08, -0.04), (0.10, 0.03), (-0.10, 0.03)),
+        3,
+        60,
+        ((0.09, -0.005), (-0.09, -0.005)),
+        push_height=FETCH_PUSH.push_height,
+        push_standoff=FETCH_PUSH.contact,
+        approach_height=0.08,
     ),
 }
 
@@ -201,6 +233,38 @@ class GymTask:
         self.env.close()
 
     # ------------------------------------------------------------------ initial controller
+    def joint_path(self, path: np.ndarray, forward: np.ndarray | None = None) -> np.ndarray:
+        """Joint targets ``[T, n]`` along a tip path ``[T, 3]`` (:meth:`joint_target` at each point, each
+        solve started from the previous one: a smooth joint path); the env's state is left as it was."""
+        n = self.spec.arm_joints
+        saved = self.data.qpos[:n].copy()
+        q = np.zeros((len(path), n))
+        for t, p in enumerate(path):
+            q[t] = self.joint_target(p, forward=forward)
+            self.data.qpos[:n] = q[t]
+        self.data.qpos[:n] = saved
+        return q
+
+    def pose_goal(self, condition: int) -> None:
+        """Put the scene in the goal configuration (the image the vision cost's targets come from): Pusher's
+        object on the goal and the tip where the push ends, the palm as it ends it; Reacher's tip on the
+        nominal target."""
+        from visuomotor.rl.rollout import push_tip_target
+
+        n = self.spec.arm_joints
+        self.reset(condition, np.zeros(2), seed=0)
+        if self.spec.goal_xy is not None:
+            goal = np.asarray(self.spec.goal_xy)
+            off = goal - np.asarray(self.spec.conditions[condition])
+            tip = push_tip_target(self, condition, off)
+            q = self.joint_target(tip, forward=np.append(off, 0.0))
+            self.reset(condition, off, seed=0)
+        else:
+            q = self.joint_target(np.append(np.asarray(self.spec.conditions[condition]), 0.0))
+        qpos = self.data.qpos.copy()
+        qpos[:n] = q
+        self.base.set_state(qpos, np.zeros_like(self.data.qvel))
+
     def joint_target(
         self,
         tip_xyz: np.ndarray,
@@ -244,3 +308,95 @@ class GymTask:
             data.qpos[:n] += np.clip(dq, -0.2, 0.2)
             data.qpos[:n] = np.where(limited, np.clip(data.qpos[:n], lo, hi), data.qpos[:n])
         return data.qpos[:n].copy()
+
+
+class FetchPushTask(GymTask):
+    """Gymnasium-Robotics' FetchPush (``fetch-push``: the project's wrapper, :class:`~visuomotor.envs.fetch.
+    FetchPushEnv`, its camera and table frame) as a trajectory-optimisation task with :class:`GymTask`'s
+    interface. The gripper is position-controlled through Fetch's mocap, so its "joints" are the grip
+    site's position (table frame, m) and the action is Fetch's Cartesian displacement (1 = 5 cm per step)
+    of it, the fingers held closed; the object is the block. Each rollout steps the Gymnasium-Robotics env
+    itself (rendering only when the state or a video asks)."""
+
+    def __init__(self, env_id: str = "fetch-push", image_size: int = 64, render: bool = False) -> None:
+        from visuomotor.envs.fetch import FetchPushEnv
+
+        if env_id != "fetch-push":
+            raise ValueError(f"FetchPushTask runs 'fetch-push', got {env_id!r}")
+        self.spec = SPECS[env_id]
+        cam = {k: (np.array(v) if isinstance(v, tuple) else v) for k, v in CAMERAS[env_id].items()}
+        self.wrapper = FetchPushEnv(image_size=image_size, camera=cam)
+        self.fetch: Any = self.wrapper.fetch
+        self.model, self.data = self.fetch.model, self.fetch.data
+        self.dt = float(self.fetch.dt)
+        self.du = 3
+        self.u_low, self.u_high = -np.ones(3), np.ones(3)
+        self.rendering = render
+        self._prev = np.zeros(3)
+
+    def tip(self) -> np.ndarray:
+        return self.wrapper.gripper()
+
+    def object_xy(self) -> np.ndarray:
+        return self.wrapper.block_pose()[:2].copy()
+
+    def reset(self, condition: int, offset: np.ndarray, seed: int) -> None:
+        """Reset Fetch with the gripper at its start and the block at ``conditions[condition] + offset``."""
+        xy = np.asarray(self.spec.conditions[condition]) + offset
+        self.wrapper.reset(seed=seed, options={"condition": "trained", "position": (float(xy[0]), float(xy[1]))})
+        self._prev = self.wrapper.gripper()
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Send a gripper displacement (clamped to [-1, 1], 1 = 5 cm), the fingers closed; returns it."""
+        u = np.clip(np.asarray(u, dtype=np.float64), self.u_low, self.u_high)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"non-finite command {u}; the env was not stepped")
+        self._prev = self.wrapper.gripper()
+        self.fetch.step(np.append(u, -1.0).astype(np.float32))
+        return u
+
+    def render(self) -> np.ndarray:
+        return np.ascontiguousarray(self.fetch.render())
+
+    def proprio(self) -> np.ndarray:
+        """The grip site's position and its velocity over the last step."""
+        g = self.wrapper.gripper()
+        return np.concatenate([g, (g - self._prev) / self.dt])
+
+    def object_velocity(self) -> np.ndarray:
+        a = self.wrapper._block_qvel
+        return np.array(self.data.qvel[a : a + 2], dtype=np.float64)
+
+    def close(self) -> None:
+        self.wrapper.close()
+
+    def joint_path(self, path: np.ndarray, forward: np.ndarray | None = None) -> np.ndarray:
+        """The gripper's targets are the path itself."""
+        return np.asarray(path, dtype=np.float64).copy()
+
+    def joint_target(
+        self, tip_xyz: np.ndarray, forward: np.ndarray | None = None, iterations: int = 200, damping: float = 1e-2
+    ) -> np.ndarray:
+        return np.asarray(tip_xyz, dtype=np.float64).copy()
+
+    def pose_goal(self, condition: int) -> None:
+        """The block on the goal and the gripper where the push ends: the block is set aside, the gripper
+        driven there (over the block's side, then down), the block put on the goal."""
+        from visuomotor.rl.rollout import push_tip_target
+
+        goal = np.asarray(self.spec.goal_xy)
+        off = goal - np.asarray(self.spec.conditions[condition])
+        end = push_tip_target(self, condition, off)
+        self.reset(condition, np.zeros(2), seed=0)
+        self.wrapper._place_block(0.25, -0.25)  # out of the gripper's way
+        for target in (np.array([end[0], end[1], end[2] + 0.08]), end):
+            for _ in range(40):
+                self.step(np.clip((target - self.wrapper.gripper()) / 0.05, -0.5, 0.5))
+        self.wrapper._place_block(float(goal[0]), float(goal[1]))
+
+
+def make_task(env_id: str, image_size: int = 64, render: bool = False) -> GymTask:
+    """The RL task of ``env_id``: a Gymnasium MuJoCo env (:class:`GymTask`) or Fetch (:class:`FetchPushTask`)."""
+    if env_id == "fetch-push":
+        return FetchPushTask(env_id, image_size=image_size, render=render)
+    return GymTask(env_id, image_size=image_size, render=render)
