@@ -178,6 +178,27 @@ def test_disturbed_condition_shoves_the_block_once(env):
     assert expert.current_unit == "push"
 
 
+def test_a_reset_option_sets_the_shove_length_of_a_disturbed_episode(env):
+    """``disturb_shift`` (what ``collect --disturb-shift`` records with): a 1 cm shove, the same episode
+    otherwise."""
+    for shift in ((0.01, 0.01), None):
+        options = {"condition": "disturbed", "position": (0.0, 0.0), "disturb_shift": shift}
+        obs, _ = env.reset(seed=2, options=options)
+        expert = ScriptedExpert(env, seed=2)
+        for _ in range(120):
+            before = env.block_pose()[0]
+            obs, *_ = env.step(expert.act(obs))
+            if env.disturbed:
+                break
+        moved = abs(env.block_pose()[0] - before)
+        if shift is not None:
+            assert env.disturbed and moved == pytest.approx(0.01, abs=1e-3)
+        else:
+            assert env.disturbed and 0.02 - 1e-3 <= moved <= 0.04 + 1e-3
+    with pytest.raises(ValueError, match="0 < lo <= hi"):
+        env.reset(seed=0, options={"condition": "disturbed", "disturb_shift": (0.0, 0.01)})
+
+
 def test_positions_of_the_conditions():
     grid = condition_positions("trained")
     assert len(grid) == 25 and len(set(grid)) == 25

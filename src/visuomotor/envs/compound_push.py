@@ -15,7 +15,14 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from visuomotor.envs.geometry import DEFAULT_ARM, DEFAULT_TASK, JOINT_NAMES, ArmGeometry, TaskGeometry
+from visuomotor.envs.geometry import (
+    DEFAULT_ARM,
+    DEFAULT_TASK,
+    JOINT_NAMES,
+    ArmGeometry,
+    TaskGeometry,
+    check_shift,
+)
 from visuomotor.envs.kinematics import inverse_kinematics
 from visuomotor.envs.names import CONDITIONS, DISTRACTOR_PARTS
 from visuomotor.envs.rendering import make_renderer
@@ -46,7 +53,8 @@ class CompoundPushEnv(gym.Env):
     """MuJoCo arm, block, goal and a fixed top camera; implements :class:`visuomotor.robot.Robot`.
 
     Observation ``{"image": uint8 [H, W, 3], "joints": float32 [5]}``; action: float32 ``[5]`` joint
-    targets. ``reset(seed=S, options={"condition": C, "position": (x, y) or None})``.
+    targets. ``reset(seed=S, options={"condition": C, "position": (x, y) or None})``; a disturbed
+    episode's shove range can be set with ``"disturb_shift": (lo, hi)`` (default the task's).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 (gymnasium's)
@@ -127,10 +135,11 @@ class CompoundPushEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"condition", "position", "distractor_parts"}
+        unknown = set(options) - {"condition", "position", "distractor_parts", "disturb_shift"}
         if unknown:
             raise ValueError(
-                f"unknown reset options {sorted(unknown)}; allowed: 'condition', 'position', 'distractor_parts'"
+                f"unknown reset options {sorted(unknown)}; allowed: 'condition', 'position', 'distractor_parts', "
+                "'disturb_shift'"
             )
         parts = options.get("distractor_parts") or "both"
         if parts not in DISTRACTOR_PARTS:
@@ -154,7 +163,7 @@ class CompoundPushEnv(gym.Env):
         self._disturb = None
         if condition == "disturbed":
             lo, hi = self.task.disturb_after
-            slo, shi = self.task.disturb_shift
+            slo, shi = check_shift(options.get("disturb_shift") or self.task.disturb_shift)
             self._disturb = {
                 "after": float(self.np_random.uniform(lo, hi)),
                 "shift": float(self.np_random.uniform(slo, shi)) * float(self.np_random.choice([-1.0, 1.0])),

@@ -16,6 +16,14 @@ import numpy as np
 JOINT_NAMES: tuple[str, ...] = ("yaw", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
 
 
+def check_shift(shift: tuple[float, float] | list[float]) -> tuple[float, float]:
+    """A disturbed episode's range of sideways shove lengths ``(lo, hi)`` in metres, checked."""
+    lo, hi = (float(v) for v in shift)
+    if not 0.0 < lo <= hi <= 0.05:
+        raise ValueError(f"disturb_shift must be (lo, hi) with 0 < lo <= hi <= 0.05 m, got {tuple(shift)}")
+    return lo, hi
+
+
 @dataclass(frozen=True)
 class ArmGeometry:
     """A 5-joint arm: base yaw, three pitch joints, and a roll joint that keeps the paddle square.

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs import CONDITIONS, make_expert, make_task_env, task_geometry
+from visuomotor.envs.geometry import check_shift
 from visuomotor.envs.names import TASKS, Condition, Task
 from visuomotor.evaluation.rollout import rollout
 from visuomotor.runtime.workers import worker_pool
@@ -36,6 +37,9 @@ class CollectConfig:
     demos_per_position: int = 3
     recover_share: float = 0.2
     distractor_share: float = 0.0
+    #: Shove lengths (lo, hi) in metres of the recorded disturbed episodes (compound-push); None: the
+    #: disturbed condition's own. Wider than the condition's, the recoveries show every relocation length.
+    disturb_shift: tuple[float, float] | None = None
     max_pushes: int | None = None
     image_size: int = 64
     seed: int = 0
@@ -59,6 +63,10 @@ class CollectConfig:
                 "CollectConfig.distractor_share must lie in [0, 1) and leave room beside recover_share, got "
                 f"{self.distractor_share} (recover_share {self.recover_share})"
             )
+        if self.disturb_shift is not None:
+            if self.task != "compound-push":
+                raise ValueError("CollectConfig.disturb_shift applies to compound-push only")
+            self.disturb_shift = check_shift(self.disturb_shift)
         if self.seed < 0:
             raise ValueError(f"CollectConfig.seed must be >= 0 (episode i uses seed + i), got {self.seed}")
         if self.max_pushes is not None and self.max_pushes < 1:
@@ -78,8 +86,16 @@ class CollectConfig:
         n_distractor = round(len(plan) * self.distractor_share / rest)
         plan += [("disturbed", base[i % len(base)]) for i in range(n_disturbed)]
         plan += [("distractor", base[i % len(base)]) for i in range(n_distractor)]
+        shift = {} if self.disturb_shift is None else {"disturb_shift": list(self.disturb_shift)}
         return [
-            {"seed": self.seed + i, "options": {"condition": c, "position": [float(p[0]), float(p[1])]}}
+            {
+                "seed": self.seed + i,
+                "options": {
+                    "condition": c,
+                    "position": [float(p[0]), float(p[1])],
+                    **(shift if c == "disturbed" else {}),
+                },
+            }
             for i, (c, p) in enumerate(plan)
         ]
 
