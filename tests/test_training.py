@@ -341,6 +341,38 @@ def test_a_save_killed_at_any_point_leaves_the_old_checkpoint_or_the_new_one_who
             other.rmdir()
 
 
+def test_a_folder_replaced_by_another_is_never_half_there(tmp_path, monkeypatch):
+    """``replace_folder`` (the encoder candidates' final copy): killed between its two renames it leaves
+    the old folder whole as ``.old`` and no half folder; the next call puts the new one in place and
+    clears the rest."""
+    import os
+
+    from visuomotor.training import checkpoint as ckpt
+
+    def folder(name, text):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "f.txt").write_text(text)
+        return tmp_path / name
+
+    target, new = folder("enc", "old"), folder("enc.tmp", "new")
+    real, calls = os.replace, []
+
+    def killed_second(a, b):
+        calls.append((a, b))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real(a, b)
+
+    monkeypatch.setattr(ckpt.os, "replace", killed_second)
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.replace_folder(new, target)
+    monkeypatch.setattr(ckpt.os, "replace", real)
+    assert not target.exists() and (tmp_path / "enc.old" / "f.txt").read_text() == "old"
+    ckpt.replace_folder(new, target)
+    assert (target / "f.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["enc"]
+
+
 def test_weights_replaced_behind_config_json_are_refused(tmp_path):
     import torch
 

@@ -214,7 +214,7 @@ def train_candidates(
     ``config.out``. The scores go to ``doc_path`` as each is known, so a killed run picks up where it
     was. Returns that document, ``{"candidates": [{"index", "seed", "epochs", "score"}], "chosen"}``, and
     the chosen encoder's :func:`train_encoder` result."""
-    from visuomotor.training.checkpoint import atomic_write_json
+    from visuomotor.training.checkpoint import atomic_write_json, replace_folder
 
     def train(out: Path, seed: int, epochs: int) -> dict[str, Any]:
         one = replace(config, out=str(out), seed=seed, epochs=epochs, candidates=1, overwrite=False)
@@ -237,8 +237,7 @@ def train_candidates(
     tmp = enc_dir.with_name(enc_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
-    shutil.rmtree(enc_dir, ignore_errors=True)
-    tmp.rename(enc_dir)
+    replace_folder(tmp, enc_dir)
     return doc, {**result, "out": str(enc_dir)}
 
 

@@ -43,6 +43,19 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def replace_folder(new: str | os.PathLike, folder: str | os.PathLike) -> None:
+    """Put the finished folder ``new`` (on ``folder``'s file system) in ``folder``'s place by two renames:
+    ``folder`` is never half written or half deleted; a process killed between them leaves the old one
+    as ``folder.old``, which the next call removes."""
+    new, folder = Path(new), Path(folder)
+    old = folder.with_name(folder.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(new, folder)
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def file_sha256(path: str | os.PathLike) -> str:
     """The content hash of a file (a data file's or a checkpoint's fingerprint)."""
     import hashlib
