@@ -62,7 +62,7 @@ def test_the_camera_sees_the_block_at_every_start_and_at_the_goal(env):
     task = base.task
     for x, y in [*task.grid_positions(), *task.heldout_positions(), task.goal]:
         env.reset(seed=0, options={"position": (0.05, -0.20)})
-        base._place_block(x, y)
+        base.place_block(x, y)
         with_block = base.fetch.render().astype(int)
         base.fetch.data.qpos[base._block_qpos + 2] = -1.0  # under the floor
         mujoco.mj_forward(base.fetch.model, base.fetch.data)
@@ -196,7 +196,7 @@ def test_pick_and_place_counts_its_grasps_made_lost_and_made_again(tmp_path):
                 low_and_open = base.gripper()[2] < 0.01 and base.finger_width() > FETCH.open_width
                 if not moved and expert.current_unit == "grasp" and low_and_open:
                     bx, by = base.block_pose()[:2]
-                    base._place_block(bx + 0.03, by)  # the fingers now close beside it
+                    base.place_block(bx + 0.03, by)  # the fingers now close beside it
                     moved = True
                 if done:
                     break

@@ -403,7 +403,7 @@ def test_fetch_push_task_pushes_the_block_and_shows_it_in_the_goal_image(tmp_pat
         assert np.linalg.norm(task.object_xy() - goal) < 1e-3
         assert np.linalg.norm(task.tip()[:2] - goal) < 0.06
         with_block = task.render().astype(int)
-        task.wrapper._place_block(0.25, -0.25)
+        task.wrapper.place_block(0.25, -0.25)
         assert (np.abs(task.render().astype(int) - with_block).sum(-1) > 60).sum() > 10
     finally:
         task.close()

@@ -274,6 +274,11 @@ class FetchTaskEnv(gym.Env):
         q[:3] -= [self.origin[0], self.origin[1], self.block_z]
         return q
 
+    def block_velocity(self) -> np.ndarray:
+        """The block's linear velocity ``[3]`` (m/s; the table frame's axes are the world's)."""
+        a = self._block_qvel
+        return np.array(self.fetch.data.qvel[a : a + 3], dtype=np.float64)
+
     def goal(self) -> np.ndarray:
         return np.array([self.task.goal[0], self.task.goal[1], 0.0])
 
@@ -393,7 +398,7 @@ class FetchTaskEnv(gym.Env):
         info = self._info()
         return self._obs(), float(info["is_success"]), bool(info["is_success"]), False, info
 
-    def _place_block(self, x: float, y: float) -> None:
+    def place_block(self, x: float, y: float) -> None:
         """Put the block at rest at ``(x, y)`` on the table (table frame)."""
         m, d = self.fetch.model, self.fetch.data
         a = self._block_qpos
@@ -499,7 +504,7 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         g = self.gripper()
         angle = self._drop_rng.uniform(0, 2 * np.pi)
         r = self._drop_rng.uniform(*self.task.drop)
-        self._place_block(np.clip(g[0] + r * np.cos(angle), -0.12, 0.12), np.clip(g[1] + r * np.sin(angle), -0.25, 0.0))
+        self.place_block(np.clip(g[0] + r * np.cos(angle), -0.12, 0.12), np.clip(g[1] + r * np.sin(angle), -0.25, 0.0))
 
 
 class FetchPushEnv(FetchTaskEnv):
@@ -552,7 +557,7 @@ class FetchPushEnv(FetchTaskEnv):
         b, d = self.block_pose()[:2], self.push_direction()
         side = np.array([-d[1], d[0]]) * (1.0 if self._drop_rng.uniform() < 0.5 else -1.0)
         xy = b + self._drop_rng.uniform(*self.task.drop) * side
-        self._place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.25, 0.1)))
+        self.place_block(float(np.clip(xy[0], -0.15, 0.15)), float(np.clip(xy[1], -0.25, 0.1)))
 
 
 #: The Fetch tasks by their command-line names.

@@ -364,8 +364,7 @@ class FetchPushTask(GymTask):
         return np.concatenate([g, (g - self._prev) / self.dt])
 
     def object_velocity(self) -> np.ndarray:
-        a = self.wrapper._block_qvel
-        return np.array(self.data.qvel[a : a + 2], dtype=np.float64)
+        return self.wrapper.block_velocity()[:2]
 
     def close(self) -> None:
         self.wrapper.close()
@@ -388,11 +387,11 @@ class FetchPushTask(GymTask):
         off = goal - np.asarray(self.spec.conditions[condition])
         end = push_tip_target(self, condition, off)
         self.reset(condition, np.zeros(2), seed=0)
-        self.wrapper._place_block(0.25, -0.25)  # out of the gripper's way
+        self.wrapper.place_block(0.25, -0.25)  # out of the gripper's way
         for target in (np.array([end[0], end[1], end[2] + 0.08]), end):
             for _ in range(40):
                 self.step(np.clip((target - self.wrapper.gripper()) / 0.05, -0.5, 0.5))
-        self.wrapper._place_block(float(goal[0]), float(goal[1]))
+        self.wrapper.place_block(float(goal[0]), float(goal[1]))
 
 
 def make_task(env_id: str, image_size: int = 64, render: bool = False) -> GymTask:
