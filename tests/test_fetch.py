@@ -176,6 +176,26 @@ def test_the_command_space_turns_a_predicted_state_into_fetchs_action():
         CommandSpace("cartesian_delta")
 
 
+def test_the_disturbed_pull_out_follows_any_grasp_that_lifts_the_block():
+    """The disturbed condition pulls out a block held 3 cm off the fingers' centre too (a learned grasp
+    is seldom centred; the expert's centred ones are pulled out at the same step as before)."""
+    import mujoco
+
+    env = make_task_env("fetch-pick-place")
+    base = env.unwrapped
+    try:
+        env.reset(seed=0, options={"condition": "disturbed", "position": (0.0, -0.10)})
+        m, d = base.fetch.model, base.fetch.data
+        a = base._block_qpos
+        grip = d.site_xpos[base._grip_site].copy()
+        d.qpos[a : a + 3] = grip + np.array([0.03, 0.0, 0.0])  # in the closed fingers' reach, off centre
+        mujoco.mj_forward(m, d)
+        assert base.gripper()[2] > 0.04 and base.finger_width() < FETCH.open_width
+        assert base.carrying() and not base.holding() and base._disturb_due()
+    finally:
+        env.close()
+
+
 def test_pick_and_place_counts_its_grasps_made_lost_and_made_again(tmp_path):
     """``info["grasps"]``: the block pulled out of the lifting fingers (disturbed) and fingers that close
     beside a block moved away under them both count as lost grasps, and the expert's regrasp as a grasp

@@ -496,8 +496,15 @@ class FetchPickPlaceEnv(FetchTaskEnv):
                 return "GRASPED"
         return None
 
-    def _disturb_due(self) -> bool:
-        return self.holding() and self.gripper()[2] > 0.04
+    def carrying(self) -> bool:
+        """The closed fingers lift the block, held anywhere between them (a learned grasp is seldom
+        centred as :meth:`holding` asks)."""
+        g, block = self.gripper(), self.block_pose()[:3]
+        closed = self.finger_width() < self.task.open_width
+        return bool(closed and block[2] > LIFTED and np.linalg.norm(block - g) < BLOCK_HALF + self.task.tolerance)
+
+    def _disturb_due(self) -> bool:  # any grasp that lifts the block, centred or not
+        return self.carrying() and self.gripper()[2] > 0.04
 
     def _disturb(self) -> None:
         """Pull the lifted block out of the fingers and put it on the table beside them."""
