@@ -43,17 +43,28 @@ def test_distractor_parts_reach_the_reset_options():
         RunConfig(condition="distractor", distractor_parts="lamp")
 
 
-def test_the_demo_records_more_disturbed_demos_after_the_default_ones_and_trains_its_encoder_on_those():
+def test_the_demo_records_disturbed_demos_with_every_shove_length_and_distractor_scenes():
+    """``configs/attractor/default.json``: 75 grid demos, 52 disturbed ones shoved 1-4 cm (the
+    condition shoves 2-4 cm; the recoveries then show relocations of every length) and 22 in distractor
+    scenes, the encoder training on all of them."""
+    from collections import Counter
+
     from visuomotor.demo import DemoConfig
-    from visuomotor.runtime.collect import CollectConfig
 
     demo = DemoConfig()
     plan = demo.collect_config("x").plan()
-    default = CollectConfig(out="x", seed=demo.seed).plan()
-    assert demo.encoder_demos == len(default) == 94 and len(plan) == 115 and plan[:94] == default
-    assert all(item["options"]["condition"] == "disturbed" for item in plan[94:])
-    quick = DemoConfig(quick=True)  # collect's default share: the encoder trains on all of its 31 demos
-    assert quick.encoder_demos == len(quick.collect_config("x").plan()) == 31
+    counts = Counter(item["options"]["condition"] for item in plan)
+    assert counts == {"trained": 75, "disturbed": 52, "distractor": 22}
+    for item in plan:
+        disturbed = item["options"]["condition"] == "disturbed"
+        assert (item["options"].get("disturb_shift") == [0.01, 0.04]) == disturbed
+    assert demo.encoder_config("x", "e").max_demos == 0
+    quick = DemoConfig(quick=True)
+    assert len(quick.collect_config("x").plan()) == 31 and quick.encoder_config("x", "e").max_demos == 0
+    with pytest.raises(ValueError, match="0 < lo <= hi"):
+        DemoConfig(collect={"disturb_shift": [0.03, 0.01]})
+    with pytest.raises(ValueError, match="compound-push only"):
+        DemoConfig(task="fetch-pick-place", collect={"disturb_shift": [0.01, 0.04]})
 
 
 def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with(tmp_path):
@@ -67,8 +78,8 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
 
     full, quick = DemoConfig(), DemoConfig(quick=True)
     expected = [
-        (full, (3, 0.35, None), ("spatial", 8, 94, True, 3), (300, 8, 10, "start", 0.1), 100),
-        (quick, (5, 0.2, 1), ("spatial", 4, 31, False, 1), (600, 32, 20, "start", 0.03), 5),
+        (full, (3, 0.35, None), ("spatial", 5, 0, True, 3), (300, 8, 10, "start", 0.1), 100),
+        (quick, (5, 0.2, 1), ("spatial", 4, 0, False, 1), (600, 32, 20, "start", 0.03), 5),
     ]
     for demo, collect, encoder, policy, episodes in expected:
         c = demo.collect_config("d.h5")
@@ -87,7 +98,7 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
     own = tmp_path / "mine.json"
     own.write_text(json.dumps({"policy": {"epochs": 7}, "evaluate": {"episodes": 3}}))
     mine = DemoConfig(preset=str(own))
-    assert mine.policy_config("d", "e", "p").epochs == 7 and mine.episodes == 3 and mine.encoder_demos == 94
+    assert mine.policy_config("d", "e", "p").epochs == 7 and mine.episodes == 3
     with pytest.raises(ValueError, match="no attractor preset 'fast'"):
         DemoConfig(preset="fast")
     own.write_text(json.dumps({"polcy": {}}))
@@ -153,5 +164,7 @@ def test_the_fetch_preset_records_distractor_scenes_and_its_encoder_trains_on_th
     demo = DemoConfig(task="fetch-pick-place")
     plan = demo.collect_config("d.h5").plan()
     counts = Counter(item["options"]["condition"] for item in plan)
-    assert counts == {"trained": 27, "disturbed": 9, "distractor": 9} and demo.encoder_demos == len(plan)
+    assert (
+        counts == {"trained": 27, "disturbed": 9, "distractor": 9} and demo.encoder_config("d.h5", "e").max_demos == 0
+    )
     assert demo.run_config("p", "distractor").episodes == 100

@@ -104,16 +104,10 @@ class DemoConfig:
         share = {} if recover_share is None else {"recover_share": recover_share}
         return CollectConfig(out=out, seed=self.seed, overwrite=True, **{**self.collect, **share})
 
-    @property
-    def encoder_demos(self) -> int:
-        """How many of the file's demos the encoder trains on: those that ``collect`` with its default
-        share of disturbed demos would record (the plan lists them first, in the same order)."""
-        return len(self.collect_config("", CollectConfig.recover_share).plan())
-
     def encoder_config(self, data: str, out: str) -> EncoderTrainConfig:
         # A demo run retrains from scratch into its own folder.
         kw = {"overwrite": True, **self.encoder}
-        return EncoderTrainConfig(data=data, out=out, seed=self.seed, max_demos=self.encoder_demos, **kw)
+        return EncoderTrainConfig(data=data, out=out, seed=self.seed, **kw)
 
     def policy_config(self, data: str, encoder: str, out: str) -> PolicyTrainConfig:
         kw = {"overwrite": True, **self.policy}
