@@ -460,7 +460,7 @@ class FetchPickPlaceEnv(FetchTaskEnv):
         it) and the regrasps (a grasp after a loss): the regrasp loop in closed loop."""
         g, block, counts = self.gripper(), self.block_pose()[:3], self.grasps
         closed, reach = self.finger_width() < self.task.open_width, BLOCK_HALF + self.task.tolerance
-        carried = bool(closed and block[2] > LIFTED and np.linalg.norm(block - g) < reach)
+        carried = self._carries(g, block, closed)
         low = g[2] < self.task.lift / 2
         at_goal = np.linalg.norm(block[:2] - self.goal()[:2]) < self.task.distance_threshold
         at_block = np.linalg.norm(g[:2] - block[:2]) < reach
@@ -499,9 +499,11 @@ class FetchPickPlaceEnv(FetchTaskEnv):
     def carrying(self) -> bool:
         """The closed fingers lift the block, held anywhere between them (a learned grasp is seldom
         centred as :meth:`holding` asks)."""
-        g, block = self.gripper(), self.block_pose()[:3]
-        closed = self.finger_width() < self.task.open_width
-        return bool(closed and block[2] > LIFTED and np.linalg.norm(block - g) < BLOCK_HALF + self.task.tolerance)
+        return self._carries(self.gripper(), self.block_pose()[:3], self.finger_width() < self.task.open_width)
+
+    def _carries(self, grip: np.ndarray, block: np.ndarray, closed: bool) -> bool:
+        """:meth:`carrying` from state already read (the grasp count reads it once per step)."""
+        return bool(closed and block[2] > LIFTED and np.linalg.norm(block - grip) < BLOCK_HALF + self.task.tolerance)
 
     def _disturb_due(self) -> bool:  # any grasp that lifts the block, centred or not
         return self.carrying() and self.gripper()[2] > 0.04

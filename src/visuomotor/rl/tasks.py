@@ -164,7 +164,6 @@ class GymTask:
         space: Any = self.env.action_space  # a Box
         self.u_low, self.u_high = space.low.astype(np.float64), space.high.astype(np.float64)
         self.du = int(space.shape[0])
-        self.rendering = render
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -316,7 +315,7 @@ class FetchPushTask(GymTask):
     interface. The gripper is position-controlled through Fetch's mocap, so its "joints" are the grip
     site's position (table frame, m) and the action is Fetch's Cartesian displacement (1 = 5 cm per step)
     of it, the fingers held closed; the object is the block. Each rollout steps the Gymnasium-Robotics env
-    itself (rendering only when the state or a video asks)."""
+    itself; a step renders only when the state or a video asks (a reset renders the wrapper's first frame)."""
 
     def __init__(self, env_id: str = "fetch-push", image_size: int = 64, render: bool = False) -> None:
         from visuomotor.envs.fetch import FetchPushEnv
@@ -331,7 +330,6 @@ class FetchPushTask(GymTask):
         self.dt = float(self.fetch.dt)
         self.du = 3
         self.u_low, self.u_high = -np.ones(3), np.ones(3)
-        self.rendering = render
         self._prev = np.zeros(3)
 
     def tip(self) -> np.ndarray:
@@ -372,11 +370,6 @@ class FetchPushTask(GymTask):
     def joint_path(self, path: np.ndarray, forward: np.ndarray | None = None) -> np.ndarray:
         """The gripper's targets are the path itself."""
         return np.asarray(path, dtype=np.float64).copy()
-
-    def joint_target(
-        self, tip_xyz: np.ndarray, forward: np.ndarray | None = None, iterations: int = 200, damping: float = 1e-2
-    ) -> np.ndarray:
-        return np.asarray(tip_xyz, dtype=np.float64).copy()
 
     def pose_goal(self, condition: int) -> None:
         """The block on the goal and the gripper where the push ends: the block is set aside, the gripper
