@@ -379,8 +379,9 @@ def test_pusher_initial_controller_pushes_with_a_level_palm():
 
 def test_fetch_push_task_pushes_the_block_and_shows_it_in_the_goal_image(tmp_path):
     """``rl --env fetch-push``: the gripper's position is the task's joints and Fetch's Cartesian command
-    its action; the initial controller goes over the block's far side, down and pushes (the block moves
-    towards the goal, noise-free, no learning); the goal image shows the block at the goal, in front of
+    its action; the initial controller rises, goes over the block's far side, down and pushes (the block
+    moves towards the goal, noise-free, no learning; it is not touched before the push, at any start in
+    the 2 cm perturbation, with the exploration noise); the goal image shows the block at the goal, in front of
     the gripper; and two learner iterations run through the CLI."""
     from visuomotor.cli import main
     from visuomotor.rl.run import config_for_env, initial_controller, rollout
@@ -397,6 +398,12 @@ def test_fetch_push_task_pushes_the_block_and_shows_it_in_the_goal_image(tmp_pat
             run = rollout(task, builder, ctrl, c, np.random.default_rng(0), 0.0, noise=False)
             start = np.linalg.norm(np.asarray(task.spec.conditions[c]) - goal)
             assert run.final_distance < start - 0.05 and np.all(np.abs(run.U) <= 1.0)
+        rng = np.random.default_rng(1)
+        for c in range(4):  # the push starts at 30% of the horizon; the gripper passes 8 cm over the block
+            ctrl = initial_controller(task, builder, c, config_for_env("fetch-push"))
+            for _ in range(3):
+                run = rollout(task, builder, ctrl, c, rng, 0.02)
+                assert np.linalg.norm(run.object_xy[: int(0.3 * ctrl.T)] - run.object_xy[0], axis=1).max() < 1e-3
         # The goal image shows the block on the goal, not hidden by the gripper: taking it away changes
         # more than 10 pixels (of 64 x 64; the block is about 5 px across).
         task.pose_goal(0)

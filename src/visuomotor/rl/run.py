@@ -43,8 +43,8 @@ def initial_controller(
     Pusher and Fetch: the tip moves in straight lines to ``push_standoff`` + 7 cm behind the object
     (nominal position, on the line to the goal, at the push height; 20% of the horizon), to
     ``push_standoff`` behind it (Pusher 8 cm; 30%), then along the push direction until the object would
-    reach the goal (95%; a slow push, Pusher's object moves at most ~5 cm/s), and holds (Fetch: over
-    the first point first, 12%) —
+    reach the goal (95%; a slow push, Pusher's object moves at most ~5 cm/s), and holds (Fetch: up by
+    ``approach_height`` first, 5%, then over the first point, 14%) —
     so the first rollouts touch the object and the fitted dynamics see it move. Reacher: hold the start
     posture (the learner has to find the reach).
     """
@@ -59,8 +59,9 @@ def initial_controller(
         goal_off = np.asarray(task.spec.goal_xy) - np.asarray(task.spec.conditions[condition])
         end = push_tip_target(task, condition, goal_off)
         keys = [(0, start), (int(0.2 * T), far), (int(0.3 * T), behind), (int(0.95 * T), end), (T - 1, end)]
-        if task.spec.approach_height is not None:
-            keys.insert(1, (int(0.12 * T), far + np.array([0.0, 0.0, task.spec.approach_height])))
+        if task.spec.approach_height is not None:  # straight up first: a diagonal rise clips the block
+            up = np.array([0.0, 0.0, task.spec.approach_height])
+            keys[1:1] = [(int(0.05 * T), start + up), (int(0.14 * T), far + up)]
         path = np.zeros((T, 3))
         for (t0, p0), (t1, p1) in itertools.pairwise(keys):
             s = np.linspace(0.0, 1.0, t1 - t0 + 1)[:, None]

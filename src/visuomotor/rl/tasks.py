@@ -68,8 +68,8 @@ class TaskSpec:
     #: distance behind the object's centre, along the push.
     push_height: float = -0.26
     push_standoff: float = 0.08
-    #: The initial controller's tip first goes this high over its first point behind the object, then
-    #: down (None: straight there; Fetch's gripper would sweep the block aside on the way).
+    #: The initial controller's tip first rises this high, goes over to its first point behind the object
+    #: and comes down there (None: straight there; Fetch's gripper would sweep the block aside on the way).
     approach_height: float | None = None
 
 
