@@ -393,14 +393,13 @@ def test_fetch_push_task_pushes_the_block_and_shows_it_in_the_goal_image(tmp_pat
         builder = StateBuilder(task, "oracle")
         assert builder.dim == 3 + 3 + 3 + 3 + 2 + 2 and task.du == 3
         goal = np.asarray(task.spec.goal_xy)
+        ctrls = [initial_controller(task, builder, c, config_for_env("fetch-push")) for c in range(4)]
         for c in (2, 3):
-            ctrl = initial_controller(task, builder, c, config_for_env("fetch-push"))
-            run = rollout(task, builder, ctrl, c, np.random.default_rng(0), 0.0, noise=False)
+            run = rollout(task, builder, ctrls[c], c, np.random.default_rng(0), 0.0, noise=False)
             start = np.linalg.norm(np.asarray(task.spec.conditions[c]) - goal)
             assert run.final_distance < start - 0.05 and np.all(np.abs(run.U) <= 1.0)
         rng = np.random.default_rng(1)
-        for c in range(4):  # the push starts at 30% of the horizon; the gripper passes 8 cm over the block
-            ctrl = initial_controller(task, builder, c, config_for_env("fetch-push"))
+        for c, ctrl in enumerate(ctrls):  # the push starts at 30% of the horizon, 8 cm over the block before
             for _ in range(3):
                 run = rollout(task, builder, ctrl, c, rng, 0.02)
                 assert np.linalg.norm(run.object_xy[: int(0.3 * ctrl.T)] - run.object_xy[0], axis=1).max() < 1e-3
