@@ -155,8 +155,8 @@ def test_a_finished_demo_run_is_replaced_only_with_overwrite(tmp_path, capsys):
 
 def test_the_fetch_preset_records_distractor_scenes_and_its_encoder_trains_on_them():
     """``configs/attractor/fetch-pick-place.json``: a fifth of the demos in distractor scenes (docs/fetch.md:
-    without them the distractor condition's colours and object were what the policy missed), every demo
-    in the encoder's training set."""
+    without them the distractor condition's colours and object were what the policy missed), 35% of the
+    rest disturbed, every demo in the encoder's training set, three encoder candidates."""
     from collections import Counter
 
     from visuomotor.demo import DemoConfig
@@ -165,6 +165,7 @@ def test_the_fetch_preset_records_distractor_scenes_and_its_encoder_trains_on_th
     plan = demo.collect_config("d.h5").plan()
     counts = Counter(item["options"]["condition"] for item in plan)
     assert (
-        counts == {"trained": 27, "disturbed": 9, "distractor": 9} and demo.encoder_config("d.h5", "e").max_demos == 0
+        counts == {"trained": 27, "disturbed": 21, "distractor": 12} and demo.encoder_config("d.h5", "e").max_demos == 0
     )
+    assert demo.encoder_config("d.h5", "e").candidates == 3
     assert demo.run_config("p", "distractor").episodes == 100
