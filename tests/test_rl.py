@@ -597,7 +597,7 @@ def test_the_environment_presets_give_the_settings_the_figures_were_measured_wit
             "kd": 0.2,
             "init_variance": 0.01,
             "keep": "best",
-            "learner": {**base["learner"], "kl_step": 3.0},
+            "learner": {**base["learner"], "kl_step": 3.0, "prior_strength": 10.0},
             "vision_prior": "images",
             "vision_step": "inherit",
             "vision_samples": 8,
