@@ -161,7 +161,8 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     t = time.perf_counter()
     results: dict[str, Any] = {"conditions": {}}
     for condition, doc in evaluate_conditions(config, str(pol_dir), progress=progress).items():
-        results["conditions"][condition] = {k: doc[k] for k in ("success_rate", "success_ci95", "episodes")}
+        keys = ("success_rate", "success_ci95", "episodes", "distinct_episodes", "success_ci95_distinct")
+        results["conditions"][condition] = {k: doc[k] for k in keys if k in doc}
         results["conditions"][condition]["control_latency_ms"] = doc.get("control_latency_ms")
     times["evaluate"] = time.perf_counter() - t
     results["trajectory"] = trajectory_check(str(pol_dir), config)
@@ -225,10 +226,19 @@ def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dic
 
 
 def success_table(results: dict[str, Any]) -> str:
-    rows = ["| condition | success | 95% Wilson interval | episodes |", "| --- | --- | --- | --- |"]
+    rows = [
+        "| condition | success | 95% Wilson interval | episodes | distinct episodes (interval over them) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for c, v in results["conditions"].items():
         lo, hi = v["success_ci95"]
-        rows.append(f"| {c} | {v['success_rate'] * 100:.1f}% | {lo * 100:.1f}-{hi * 100:.1f}% | {v['episodes']} |")
+        distinct = "all"
+        if "distinct_episodes" in v:
+            dlo, dhi = v["success_ci95_distinct"]
+            distinct = f"{v['distinct_episodes']} ({dlo * 100:.1f}-{dhi * 100:.1f}%)"
+        rows.append(
+            f"| {c} | {v['success_rate'] * 100:.1f}% | {lo * 100:.1f}-{hi * 100:.1f}% | {v['episodes']} | {distinct} |"
+        )
     return "\n".join(rows)
 
 

@@ -196,6 +196,12 @@ def cmd_run(argv: Sequence[str]) -> int:
         f"{config.policy} on {config.condition}: {doc['success_rate'] * 100:.1f}% success over {doc['episodes']} "
         f"episodes (95% CI {lo * 100:.1f}-{hi * 100:.1f}%)"
     )
+    if "distinct_episodes" in doc:
+        dlo, dhi = doc["success_ci95_distinct"]
+        print(
+            f"  {doc['distinct_episodes']} of them distinct (the others repeat a deterministic start): "
+            f"95% CI over those {dlo * 100:.1f}-{dhi * 100:.1f}%"
+        )
     stopped = [e for e in doc["per_episode"] if e.get("stopped")]
     if stopped:
         print(
