@@ -134,6 +134,11 @@ class DemoConfig:
         }
 
 
+#: What ``results.json`` keeps of each condition's ``run --json`` document (the distinct ones where
+#: episodes repeat a deterministic start).
+RESULT_KEYS = ("success_rate", "success_ci95", "episodes", "distinct_episodes", "success_ci95_distinct")
+
+
 def run_demo(config: DemoConfig, progress: bool = True) -> str:
     """Run the pipeline into ``config.out``; return the report (also written as ``report.md``)."""
     out = Path(config.out)
@@ -161,8 +166,7 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     t = time.perf_counter()
     results: dict[str, Any] = {"conditions": {}}
     for condition, doc in evaluate_conditions(config, str(pol_dir), progress=progress).items():
-        keys = ("success_rate", "success_ci95", "episodes", "distinct_episodes", "success_ci95_distinct")
-        results["conditions"][condition] = {k: doc[k] for k in keys if k in doc}
+        results["conditions"][condition] = {k: doc[k] for k in RESULT_KEYS if k in doc}
         results["conditions"][condition]["control_latency_ms"] = doc.get("control_latency_ms")
     times["evaluate"] = time.perf_counter() - t
     results["trajectory"] = trajectory_check(str(pol_dir), config)

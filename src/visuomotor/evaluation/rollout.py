@@ -155,15 +155,15 @@ def rollout(
     )
 
 
-def distinct_episodes(results: list[EpisodeResult]) -> dict[tuple[Any, ...], bool]:
-    """One entry per episode that differs from the others, with its outcome: a repeat of a deterministic
+def _distinct(results: list[EpisodeResult]) -> tuple[int, int]:
+    """Episodes that differ from one another, and how many of them succeeded: a repeat of a deterministic
     start (the same position, steps, outcome and final block pose) adds no information, so it counts once."""
-    out: dict[tuple[Any, ...], bool] = {}
+    keys = set()
     for r in results:
         pose = r.final_info.get("block_pose")
         end = None if pose is None else tuple(np.round(np.asarray(pose, dtype=np.float64), 9).tolist())
-        out[(r.position, r.success, r.steps, end)] = r.success
-    return out
+        keys.add((r.position, r.success, r.steps, end))
+    return len(keys), sum(key[1] for key in keys)
 
 
 def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, Any]:
@@ -179,10 +179,10 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
         "success_ci95": [lo, hi],
         "per_episode": [r.summary() for r in results],
     }
-    distinct = distinct_episodes(results)
-    if len(distinct) < n:
-        doc["distinct_episodes"] = len(distinct)
-        doc["success_ci95_distinct"] = list(wilson_interval(sum(distinct.values()), len(distinct)))
+    n_distinct, k_distinct = _distinct(results)
+    if n_distinct < n:
+        doc["distinct_episodes"] = n_distinct
+        doc["success_ci95_distinct"] = list(wilson_interval(k_distinct, n_distinct))
     if results and results[0].graph is not None:
         # Per unit: the episodes that went through it (by the env's states) and how many of them succeeded.
         taken: dict[str, dict[str, int]] = {}
