@@ -11,7 +11,7 @@ import visuomotor  # noqa: F401  (registers the environments, sets MUJOCO_GL)
 from visuomotor.data.episodes import EpisodeWriter
 from visuomotor.envs import CompoundPushEnv, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
-from visuomotor.evaluation.rollout import rollout
+from visuomotor.runtime.rollout import rollout
 
 #: (condition, position): every unit of the graph appears, and 1, 2 and 3 pushes.
 SMALL_PLAN = [

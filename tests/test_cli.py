@@ -155,11 +155,11 @@ def test_generated_help_lists_every_field_with_its_doc_and_default(capsys):
     from visuomotor.cli import main
     from visuomotor.demo import SECTIONS, DemoConfig
     from visuomotor.encoders.train import EncoderTrainConfig
-    from visuomotor.evaluation.run import RunConfig
     from visuomotor.policies.train import PolicyTrainConfig
     from visuomotor.rl.config import RLConfig
     from visuomotor.runtime.collect import CollectConfig
     from visuomotor.runtime.robot_runner import RobotRunConfig
+    from visuomotor.runtime.run import RunConfig
 
     for command, classes, required in (
         ("collect", (CollectConfig,), True),
@@ -187,8 +187,8 @@ def test_run_flags_come_from_its_configs_and_keep_the_documented_spellings(tmp_p
     DESIGN.md spells it, ``--robot-option`` repeatable, ``--config`` a JSON object of RunConfig's fields."""
     from visuomotor.cli.flags import RUN_ALIASES, RunOptions
     from visuomotor.cli.typed import parse
-    from visuomotor.evaluation.run import RunConfig
     from visuomotor.runtime.robot_runner import RobotRunConfig
+    from visuomotor.runtime.run import RunConfig
 
     def run(*argv: str):
         return parse(RunConfig, RunOptions, argv, prog="run", description="", aliases=RUN_ALIASES)
@@ -246,7 +246,7 @@ def test_run_refuses_an_output_it_cannot_write_before_running(tmp_path, capsys):
 
 
 def test_run_keeps_every_finished_episode_when_interrupted_or_when_its_video_fails(tmp_path, monkeypatch, capsys):
-    import visuomotor.evaluation.run as run_module
+    import visuomotor.runtime.run as run_module
     from visuomotor.cli import main
 
     real_rollout, calls = run_module.rollout, []

@@ -3,7 +3,7 @@ import pytest
 
 from visuomotor.envs import CONDITIONS, condition_positions, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
-from visuomotor.evaluation.rollout import rollout
+from visuomotor.runtime.rollout import rollout
 
 
 def _run(env, condition, seed, position):
@@ -88,7 +88,7 @@ def test_expert_commands_are_never_clamped(task_env):
 @pytest.mark.slow
 @pytest.mark.parametrize("condition", CONDITIONS)
 def test_expert_success_rate_over_100_episodes(condition):
-    from visuomotor.evaluation.run import RunConfig, run_episodes
+    from visuomotor.runtime.run import RunConfig, run_episodes
 
     doc = run_episodes(RunConfig(condition=condition, episodes=100), progress=False)
     assert doc["success_rate"] >= 0.99

@@ -166,6 +166,12 @@ def test_the_command_space_turns_a_predicted_state_into_fetchs_action():
     # 1 cm of x is 0.2 of Fetch's 5 cm unit; 20 cm of y is clipped to the full -1; z stays; the finger
     # command passes as predicted (the finger opening itself is observed, not commanded).
     np.testing.assert_allclose(COMMAND_SPACE.command(target, current), [0.2, -1.0, 0.0, -1.0])
+    assert COMMAND_SPACE.command(target, current).dtype == np.float32  # as Fetch's action space
+    # A controller that gives Fetch's commands (the scripted expert): the state each asks for, and back
+    # to the same float32 command (the round trip's error is ~1e-17, far below a float32 step).
+    commands = np.random.default_rng(0).uniform(-1, 1, (200, 4)).astype(np.float32)
+    for u in commands:
+        assert np.array_equal(COMMAND_SPACE.command(COMMAND_SPACE.target(u, current), current), u)
     bounds = COMMAND_SPACE.step_bounds(5, 1.0)
     assert bounds[:3].tolist() == [0.05] * 3 and np.isinf(bounds[3:]).all()
     joint = CommandSpace()  # joint targets: the target itself (the robot clamps it)

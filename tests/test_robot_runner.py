@@ -18,9 +18,9 @@ import pytest
 from visuomotor.data.episodes import EpisodeDataset
 from visuomotor.envs import make_task_env
 from visuomotor.envs.sim_robot import SimRobot
-from visuomotor.evaluation.rollout import rollout
 from visuomotor.policies.runner import load_policy_folder
 from visuomotor.runtime.robot_runner import RobotRunConfig, check_robot, load_robot_factory, run_robot
+from visuomotor.runtime.rollout import rollout
 from visuomotor.runtime.socket_robot import SocketRobot
 from visuomotor.runtime.step_log import StepLogWriter, read_step_log
 
@@ -102,10 +102,11 @@ def test_the_runner_drives_the_sim_robot_as_rollout_does_and_the_socket_robot_bi
     direct = _episodes(tmp_path / "direct" / "episodes.h5")
     assert [e.num_samples for e in direct] == [STEPS + 1, STEPS + 1]  # max_steps, then the final observation
 
-    # Evaluation on the task is the same loop: the arm goes through the same states under rollout. Not
-    # bit for bit: the runner clamps against the float32 joints it observes, the env against its float64
-    # ones, so a clamped command differs by their rounding (<= 2.4e-7 rad at |q| <= pi) per step; over 20
-    # steps of feedback that stays far below 1e-5 rad, and a rendered pixel moves by a level or two at most.
+    # Evaluation on the task is the same runner on the env (rollout): the arm goes through the same states.
+    # Not bit for bit: SimRobot reports float32 joints, so the runner clamps from those, while rollout's
+    # env reports its float64 ones; a clamped command differs by their rounding (<= 2.4e-7 rad at
+    # |q| <= pi) per step; over 20 steps of feedback that stays far below 1e-5 rad, and a rendered pixel
+    # moves by a level or two at most.
     env = make_task_env()
     try:
         for i, ep in enumerate(direct):
@@ -332,7 +333,8 @@ def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_ho
         np.testing.assert_allclose(c, [1.0, 0.0, 0.2, fingers], atol=1e-6)
     assert len(sent) == 4 and np.array_equal(sent[3][:3], np.zeros(3))  # the hold: no displacement
     (episode,) = _episodes(tmp_path / "out" / "episodes.h5")
-    assert episode.actions.shape == (3, 4) and np.allclose(episode.actions, np.stack(sent[:3]), atol=1e-6)
+    # float32 commands: the file holds exactly what was sent
+    assert episode.actions.shape == (3, 4) and np.array_equal(episode.actions, np.stack(sent[:3]))
 
     # The same robot served over TCP: its command space travels with it, and the run is the same.
     server, port = _serve(
@@ -346,3 +348,48 @@ def test_a_cartesian_robot_gets_clamped_displacements_and_a_zero_displacement_ho
     assert server.wait(timeout=30) == 0 and remote["per_episode"][0]["steps"] == 3
     (over_tcp,) = _episodes(tmp_path / "tcp" / "episodes.h5")
     assert np.array_equal(over_tcp.actions, episode.actions) and np.array_equal(over_tcp.joints, episode.joints)
+
+
+@pytest.mark.parametrize("fault", ["unsafe", "error", "interrupt"])
+def test_evaluation_is_the_runner_on_the_env_an_unsafe_command_a_failure_any_other_fault_raised(fault):
+    """``rollout`` drives the env through the robot runner: an unsafe command is the runner's safe stop
+    (the arm held where it was measured, the episode a failure); a bug in the policy or Ctrl-C is not
+    an outcome of the episode, so it reaches the caller."""
+    from visuomotor.envs.expert import ScriptedExpert
+    from visuomotor.robot import UnsafeCommandError
+
+    env = make_task_env()
+    expert = ScriptedExpert(env.unwrapped)
+    raised = {
+        "unsafe": UnsafeCommandError("asked for a jump"),
+        "error": ZeroDivisionError(),
+        "interrupt": KeyboardInterrupt(),
+    }
+
+    class FaultAtStep3:
+        def reset(self, seed):
+            self.t = 0
+            expert.reset(seed)
+
+        def act(self, obs):
+            self.t += 1
+            if self.t == 3:
+                self.at = env.unwrapped.joints().copy()
+                raise raised[fault]
+            return expert.act(obs)
+
+        def units(self, total_steps):
+            return expert.units(total_steps)
+
+    policy = FaultAtStep3()
+    try:
+        if fault != "unsafe":
+            with pytest.raises(type(raised[fault])):
+                rollout(env, policy, 0, {"condition": "trained", "position": (0.0, 0.0)})
+            return
+        r = rollout(env, policy, 0, {"condition": "trained", "position": (0.0, 0.0)}, record=True)
+        assert not r.success and r.steps == 2 and "asked for a jump" in r.stopped
+        assert r.episode is not None and r.episode.num_samples == 2  # the two commands sent, no final row
+        np.testing.assert_allclose(env.unwrapped.joints(), policy.at, atol=2e-3)  # held, not moved on
+    finally:
+        env.close()

@@ -1,7 +1,7 @@
 import pytest
 
 from visuomotor.envs.geometry import DEFAULT_TASK
-from visuomotor.evaluation.run import RunConfig
+from visuomotor.runtime.run import RunConfig
 
 
 def test_min_pushes_keeps_the_positions_the_composition_test_needs():
@@ -126,10 +126,10 @@ def test_settings_that_would_be_silently_wrong_are_refused_by_name(build, field)
     """NaN passes every ``<`` check and a negative seed breaks the per-episode seeds only later: the typed
     configs refuse both when they are built, naming the field."""
     from visuomotor.encoders.train import EncoderTrainConfig
-    from visuomotor.evaluation.run import RunConfig
     from visuomotor.policies.train import PolicyTrainConfig
     from visuomotor.rl.run import RLConfig
     from visuomotor.runtime.collect import CollectConfig
+    from visuomotor.runtime.run import RunConfig
 
     names = {c.__name__: c for c in (EncoderTrainConfig, RunConfig, PolicyTrainConfig, RLConfig, CollectConfig)}
     with pytest.raises(ValueError, match=field):

@@ -22,7 +22,7 @@ def test_wilson_rejects_bad_counts():
 def test_repeats_of_a_deterministic_start_count_once_in_the_distinct_interval():
     """``success_summary``: 4 identical visits of 2 starts (same steps, outcome, final block pose) are 2
     distinct episodes, and the interval over them is Wilson's for 1 of 2; episodes that differ add none."""
-    from visuomotor.evaluation.rollout import EpisodeResult, success_summary
+    from visuomotor.evaluation.results import EpisodeResult, success_summary
 
     def ep(seed: int, pos: tuple[float, float], ok: bool, steps: int, x: float) -> EpisodeResult:
         return EpisodeResult(seed, pos, ok, steps, [], {"block_pose": np.array([x, 0.1, 0.02, 1, 0, 0, 0])})

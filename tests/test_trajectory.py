@@ -2,7 +2,7 @@ import numpy as np
 
 from visuomotor.envs import make_task_env
 from visuomotor.envs.expert import ScriptedExpert
-from visuomotor.evaluation.trajectory import dtw_rmse, trajectory_rmse
+from visuomotor.runtime.trajectory import dtw_rmse, trajectory_rmse
 
 
 class _Hold:

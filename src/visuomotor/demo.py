@@ -21,10 +21,10 @@ from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
 from visuomotor.envs.names import Condition, Task
 from visuomotor.evaluation.analyze import analyze
-from visuomotor.evaluation.run import RunConfig, load_policy, run_episodes
-from visuomotor.evaluation.trajectory import trajectory_rmse
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.runtime.collect import CollectConfig, collect
+from visuomotor.runtime.run import RunConfig, load_policy, run_episodes
+from visuomotor.runtime.trajectory import trajectory_rmse
 from visuomotor.runtime.workers import worker_pool
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 from visuomotor.training.loop import one_torch_thread
@@ -211,7 +211,7 @@ def evaluate_conditions(
 def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dict[str, Any]:
     """Closed-loop joint RMSE against the expert on the first evaluation episodes' trained positions (at
     most as many as each condition runs), relative to holding the start posture
-    (:mod:`visuomotor.evaluation.trajectory`)."""
+    (:mod:`visuomotor.runtime.trajectory`)."""
     run = config.run_config(pol_dir, "trained")
     env = make_task_env(run.task)
     try:

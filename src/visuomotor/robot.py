@@ -58,7 +58,22 @@ class CommandSpace:
         if self.kind == "joint_position":
             return t
         d, a = list(self.delta_dims), list(self.absolute_dims)
-        return np.clip(np.concatenate([(t[d] - c[d]) / self.scale, t[a]]), self.low, self.high)
+        # float32 as the action space declares, so that what is sent is what is recorded
+        return np.clip(np.concatenate([(t[d] - c[d]) / self.scale, t[a]]), self.low, self.high).astype(np.float32)
+
+    def target(self, command: np.ndarray, current: np.ndarray) -> np.ndarray:
+        """The proprioceptive state ``[J]`` that ``command`` asks for from ``current``: the inverse of
+        :meth:`command`, for a controller that gives the robot's commands themselves (``predicts``)."""
+        c = np.asarray(current, dtype=np.float64)
+        if self.kind == "joint_position":
+            return np.asarray(command, dtype=np.float64)
+        u, d, a = np.asarray(command, dtype=np.float64), list(self.delta_dims), list(self.absolute_dims)
+        if u.shape != (len(d) + len(a),):
+            raise UnsafeCommandError(f"command {u.tolist()}: expected {len(d) + len(a)} values")
+        t = c.copy()
+        t[d] = c[d] + u[: len(d)] * self.scale
+        t[a] = u[len(d) :]
+        return t
 
 
 @runtime_checkable

@@ -175,7 +175,7 @@ def cmd_serve_robot(args: argparse.Namespace) -> int:
 def cmd_run(argv: Sequence[str]) -> int:
     from visuomotor.cli import typed
     from visuomotor.cli.flags import RUN_ALIASES, RunOptions
-    from visuomotor.evaluation.run import RunConfig, run_episodes
+    from visuomotor.runtime.run import RunConfig, run_episodes
 
     config, opts = typed.parse(
         RunConfig,

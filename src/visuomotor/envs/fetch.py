@@ -259,6 +259,23 @@ class FetchTaskEnv(gym.Env):
         self.position = (0.0, 0.0)
 
     # ------------------------------------------------------------------ the robot's view
+    #: Where the grip site may be sent (table frame, m), the finger opening (m) and command: the
+    #: limits of the robot protocol (:class:`~visuomotor.robot.Robot`) that the runner clamps to.
+    LIMITS = (np.array([-0.25, -0.3, -0.03, 0.0, -1.0]), np.array([0.25, 0.25, 0.3, 0.11, 1.0]))
+
+    @property
+    def control_period(self) -> float:
+        return 1.0 / self.task.control_hz
+
+    @property
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.LIMITS[0].copy(), self.LIMITS[1].copy()
+
+    @property
+    def max_joint_step(self) -> float:
+        """Fetch moves its gripper at most 5 cm a step (a full displacement command)."""
+        return self.command_space.scale
+
     def gripper(self) -> np.ndarray:
         """The grip site in the table frame (z above the resting block's centre), metres."""
         p = np.array(self.fetch.data.site_xpos[self._grip_site])

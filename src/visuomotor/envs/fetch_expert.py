@@ -37,6 +37,9 @@ class _Waypoints:
     """``act()`` returns Fetch's next action ``[dx, dy, dz, fingers]``; ``units()`` labels the episode. A
     task's expert names the next unit (:meth:`_next_unit`) and plans it (``_plan_<unit>``)."""
 
+    #: ``act`` gives Fetch's displacement commands, not the next proprioceptive state (Policy).
+    predicts = "command"
+
     env: FetchTaskEnv
     seed: int = 0
     config: FetchExpertConfig = field(default_factory=FetchExpertConfig)

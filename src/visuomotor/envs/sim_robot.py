@@ -75,9 +75,6 @@ class FetchSimRobot:
     the task's (grip site xyz in the table frame, finger opening, last finger command), its commands
     Fetch's displacement actions, as its ``command_space`` declares."""
 
-    #: Where the grip site may be sent (table frame, m), the finger opening (m) and command.
-    LIMITS = (np.array([-0.25, -0.3, -0.03, 0.0, -1.0]), np.array([0.25, 0.25, 0.3, 0.11, 1.0]))
-
     def __init__(
         self,
         task: str = "fetch-pick-place",
@@ -101,16 +98,15 @@ class FetchSimRobot:
 
     @property
     def control_period(self) -> float:
-        return 1.0 / self.env.task.control_hz
+        return self.env.control_period
 
     @property
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.LIMITS
+        return self.env.joint_limits
 
     @property
     def max_joint_step(self) -> float:
-        """Fetch moves its gripper at most 5 cm a step (a full displacement command)."""
-        return self.command_space.scale
+        return self.env.max_joint_step
 
     def observe(self) -> dict[str, np.ndarray]:
         return self._obs

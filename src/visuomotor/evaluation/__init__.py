@@ -1,6 +1,6 @@
-"""Closed-loop evaluation, success statistics, videos."""
+"""Success statistics, episode summaries, attractor analysis, encoder evaluation."""
 
-from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
+from visuomotor.evaluation.results import EpisodeResult, success_summary
 from visuomotor.evaluation.stats import wilson_interval
 
-__all__ = ["EpisodeResult", "rollout", "success_summary", "wilson_interval"]
+__all__ = ["EpisodeResult", "success_summary", "wilson_interval"]

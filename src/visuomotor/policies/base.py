@@ -11,7 +11,10 @@ from visuomotor.envs.task_graph import UnitSegment
 
 @runtime_checkable
 class Policy(Protocol):
-    """``reset(seed)`` at the start of an episode, then ``act(observation) -> joint targets [J]``."""
+    """``reset(seed)`` at the start of an episode, then ``act(observation) -> joint targets [J]``: the
+    next proprioceptive state, which the runner turns into the robot's command. A controller that gives
+    the robot's commands themselves (a scripted expert of a Cartesian robot) says so with an attribute
+    ``predicts = "command"``."""
 
     def reset(self, seed: int) -> None: ...
 

@@ -19,7 +19,7 @@ from visuomotor.encoders import load_encoder
 from visuomotor.encoders.base import ImageEncoder
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.policies.attractor_lstm import AttractorLSTM, AttractorLSTMConfig
-from visuomotor.robot import CommandSpace, UnsafeCommandError
+from visuomotor.robot import UnsafeCommandError
 from visuomotor.training.checkpoint import (
     CheckpointError,
     build_and_load,
@@ -147,28 +147,6 @@ class AttractorPolicy:
     def state_sequence(self) -> list[str]:
         """Decoded states with repeats collapsed, e.g. ``HOME undefined READY undefined READY ...``."""
         return collapse_states(self.states)
-
-
-class CommandedPolicy:
-    """A policy that predicts the next proprioceptive state, commanding a robot through its
-    :class:`~visuomotor.robot.CommandSpace` (e.g. Cartesian displacements); the rest is the policy's."""
-
-    def __init__(self, policy: AttractorPolicy, space: CommandSpace) -> None:
-        self.policy, self.space = policy, space
-
-    def reset(self, seed: int) -> None:
-        self.policy.reset(seed)
-
-    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        target = self.policy.act(observation)
-        return self.space.command(target, observation["joints"]).astype(np.float32)
-
-    def units(self, total_steps: int) -> list[UnitSegment]:
-        return self.policy.units(total_steps)
-
-    @property
-    def states(self) -> list[str]:
-        return self.policy.states
 
 
 def load_policy_folder(folder: str | Path, max_step: float | np.ndarray) -> AttractorPolicy:

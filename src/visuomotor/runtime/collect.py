@@ -14,7 +14,7 @@ from visuomotor.data.episodes import Episode, EpisodeWriter
 from visuomotor.envs import CONDITIONS, make_expert, make_task_env, task_geometry
 from visuomotor.envs.geometry import check_shift
 from visuomotor.envs.names import TASKS, Condition, Task
-from visuomotor.evaluation.rollout import rollout
+from visuomotor.runtime.rollout import rollout
 from visuomotor.runtime.workers import worker_pool
 
 PositionSet = Literal["grid", "heldout"]

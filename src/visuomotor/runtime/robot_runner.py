@@ -1,8 +1,9 @@
 """Drive any :class:`~visuomotor.robot.Robot` with a policy, in real time, stopping it safely.
 
 The runner uses the protocol only (``observe``, ``command``, ``control_period``, ``joint_limits``,
-``max_joint_step``) and three optional hooks: ``reset(episode)`` (prepare the next episode; without it
-the operator is asked to), ``success()`` (whether the task was done) and ``stop()`` (after the safe stop).
+``max_joint_step``) and four optional hooks: ``reset(episode)`` (prepare the next episode; without it
+the operator is asked to), ``success()`` (whether the task was done), ``done()`` (whether the episode
+is over: a simulated task's end) and ``stop()`` (after the safe stop).
 
 Every step: observe (late past ``watchdog`` seconds: safe stop), check the observation's shapes and
 values, one policy step, :func:`~visuomotor.robot.clamp_command` against the measured joints, command,
@@ -10,8 +11,9 @@ then wait for the next tick of ``control_period``. A **safe stop** commands the 
 once (a hold), calls ``stop()`` when the robot has it, and commands nothing more; it follows a NaN or
 unsafe command, an exception in the policy or the robot, a late observation, SIGINT / SIGTERM.
 
-An episode ends when the policy's decoded state machine is back in its start state after at least one
-unit and has stayed there ``settle_steps`` steps, or after ``max_steps``. Each step goes to a live step
+An episode ends when the robot's ``done()`` says so, or, for a robot without it, when the policy's
+decoded state machine is back in its start state after at least one unit and has stayed there
+``settle_steps`` steps; or after ``max_steps``. Each step goes to a live step
 log as it happens (:mod:`visuomotor.runtime.step_log`); a finished episode goes to ``OUT/episodes.h5`` (the crash-safe
 episode writer) and ``OUT/results.json`` is rewritten after each.
 """
@@ -86,6 +88,8 @@ class RobotEpisode:
     success: bool | None = None
     #: The joints the safe stop held (``None``: not stopped, or the hold could not be sent).
     held_at: list[float] | None = None
+    #: What stopped it (``None``: not stopped, or stopped by a signal), for a caller that re-raises.
+    error: BaseException | None = field(default=None, repr=False)
 
     def summary(self) -> dict[str, Any]:
         from visuomotor.policies.runner import collapse_states
@@ -233,6 +237,8 @@ def run_robot_episode(
     period, space = float(robot.control_period), command_space_of(robot)
     bounds = space.step_bounds(len(lower), float(robot.max_joint_step))
     start = getattr(policy, "start", None)
+    gives_commands = getattr(policy, "predicts", "state") == "command"
+    robot_done = getattr(robot, "done", None)
     policy.reset(index)
     images: list[np.ndarray] = []
     joints: list[np.ndarray] = []
@@ -240,6 +246,7 @@ def run_robot_episode(
     latencies: list[float] = []
     overruns = 0
     stopped: str | None = None
+    error: BaseException | None = None
     fresh = True  # whether the robot still answers, so the safe stop can measure the joints again
     last_q: np.ndarray | None = None
     log: StepLogWriter | None = None
@@ -259,17 +266,19 @@ def run_robot_episode(
                         f"the observation came {waited:.3f} s late (watchdog {config.watchdog} s)"
                     )
                 obs = check_observation(raw, len(lower))
-                last_q = obs["joints"].astype(np.float64)
+                last_q = np.asarray(raw["joints"], dtype=np.float64)  # at the robot's precision, for the clamp
                 t1 = time.monotonic()
                 target = np.asarray(policy.act(obs), dtype=np.float64)
+                if gives_commands:
+                    target = space.target(target, last_q)
                 # The policy predicts the next joints; the robot takes them as its command space says.
                 safe = space.command(clamp_command(target, last_q, lower, upper, bounds)[0], last_q)
                 latencies.append(time.monotonic() - t1)
             except (UnsafeCommandError, LateObservationError) as exc:
-                stopped, fresh = str(exc), not isinstance(exc, LateObservationError)
+                stopped, fresh, error = str(exc), not isinstance(exc, LateObservationError), exc
                 break
             except Exception as exc:  # the policy or the robot failed: stop the robot before anything else
-                stopped = f"{type(exc).__name__}: {exc}"
+                stopped, error = f"{type(exc).__name__}: {exc}", exc
                 break
             if log is None and log_path is not None:
                 log = StepLogWriter(log_path, obs["image"].shape, len(lower), len(safe))
@@ -281,10 +290,11 @@ def run_robot_episode(
             try:
                 robot.command(safe)
             except Exception as exc:  # not known to have moved: its row is not recorded
-                stopped, fresh = f"the command failed: {type(exc).__name__}: {exc}", False
+                stopped, fresh, error = f"the command failed: {type(exc).__name__}: {exc}", False, exc
                 images.pop(), joints.pop(), commands.pop()
                 break
-            if _decoded_done(policy, start, config.settle_steps):
+            # A robot that knows when its task is over (a simulated one) ends the episode; else the policy.
+            if robot_done() if callable(robot_done) else _decoded_done(policy, start, config.settle_steps):
                 break
             next_tick += period
             now = time.monotonic()
@@ -294,13 +304,13 @@ def run_robot_episode(
                     next_tick = now  # late: start the next period now instead of bunching steps
                 else:
                     time.sleep(next_tick - now)
-    except KeyboardInterrupt:  # outside stop_signals (a thread, or a caller's own handler)
-        stopped = "KeyboardInterrupt"
+    except KeyboardInterrupt as exc:  # outside stop_signals (a thread, or a caller's own handler)
+        stopped, error = "KeyboardInterrupt", exc
     held: np.ndarray | None = None
     if stopped is not None:
-        held, error = safe_stop(robot, last_q, observe=fresh)
-        if error:
-            stopped += f"; {error}"
+        held, hold_error = safe_stop(robot, last_q, observe=fresh)
+        if hold_error:
+            stopped += f"; {hold_error}"
     if log is not None:
         log.close()
     states = list(getattr(policy, "states", []))
@@ -319,6 +329,7 @@ def run_robot_episode(
         stopped,
         success if stopped is None else False,
         None if held is None else [float(v) for v in held],
+        error,
     )
     episode = _recording(images, joints, commands, robot, stopped, index) if images else None
     return episode_result, episode

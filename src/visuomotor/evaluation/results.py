@@ -1,20 +1,16 @@
-"""Closed-loop episodes: run a policy on an environment, record it, summarise many of them."""
+"""The outcome of closed-loop episodes and their summary (the ``run --json`` document)."""
 
 from __future__ import annotations
 
 import functools
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from visuomotor.data.episodes import Episode
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 from visuomotor.evaluation.stats import wilson_interval
-from visuomotor.policies.base import Policy
-from visuomotor.robot import UnsafeCommandError
 
 
 @dataclass
@@ -79,82 +75,6 @@ class EpisodeResult:
         return [u.name for u in units_from_states(states[1:], self.graph, states[0])]
 
 
-def rollout(
-    env: gym.Env,
-    policy: Policy,
-    seed: int,
-    options: dict[str, Any],
-    record: bool = False,
-    keep_frames: bool = False,
-) -> EpisodeResult:
-    """Run one episode until success or the time limit.
-
-    With ``record``, the episode comes back as an :class:`Episode`: row t is the observation before
-    command t; one last row holds the final observation with the last command repeated (a hold).
-    """
-    obs, info = env.reset(seed=seed, options=options)
-    base: Any = env.unwrapped  # a task environment: get_state / set_state besides gymnasium's API
-    policy.reset(seed)
-    images, joints, actions, states = [], [], [], []
-    frames = [obs["image"]] if keep_frames else None
-    env_states = [info["attractor"]]
-    latencies: list[float] = []
-    terminated = truncated = False
-    stopped = None
-    action = obs["joints"]
-    while not (terminated or truncated):
-        if record:
-            images.append(obs["image"])
-            joints.append(obs["joints"])
-            states.append(base.get_state())
-        t0 = time.perf_counter()
-        try:
-            action = np.asarray(policy.act(obs), dtype=np.float32)
-        except UnsafeCommandError as exc:  # the robot is not commanded; the episode ends as a failure
-            stopped = str(exc)
-            if record:
-                images.pop(), joints.pop(), states.pop()
-            break
-        latencies.append(time.perf_counter() - t0)
-        if record:
-            actions.append(action)
-        obs, _, terminated, truncated, info = env.step(action)
-        env_states.append(info["attractor"])
-        if frames is not None:
-            frames.append(obs["image"])
-    steps = len(latencies)
-    episode = None
-    if record:
-        images.append(obs["image"])
-        joints.append(obs["joints"])
-        states.append(base.get_state())
-        actions.append(action)
-        episode = Episode(
-            images=np.stack(images),
-            joints=np.stack(joints).astype(np.float32),
-            actions=np.stack(actions).astype(np.float32),
-            states=np.stack(states),
-            seed=int(seed),
-            reset_options=_jsonable(options),
-            units=policy.units(steps + 1),
-        )
-    return EpisodeResult(
-        seed=int(seed),
-        position=(float(info["position"][0]), float(info["position"][1])),
-        success=bool(info["is_success"]) and stopped is None,
-        steps=steps,
-        units=policy.units(steps + 1 if record else steps),
-        final_info=info,
-        latencies=latencies,
-        episode=episode,
-        frames=frames,
-        env_states=env_states,
-        decoded=list(policy.states) if hasattr(policy, "states") else None,
-        stopped=stopped,
-        graph=getattr(base, "task_graph", None),
-    )
-
-
 def _distinct(results: list[EpisodeResult]) -> tuple[int, int]:
     """Episodes that differ from one another, and how many of them succeeded: a repeat of a deterministic
     start (the same position, steps, outcome and final block pose) adds no information, so it counts once."""
@@ -204,10 +124,3 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
         lat = np.concatenate([r.latencies for r in results]) * 1e3
         doc["control_latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
     return doc
-
-
-def _jsonable(options: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in options.items():
-        out[k] = [float(x) for x in v] if isinstance(v, (tuple, list, np.ndarray)) else v
-    return out

@@ -1,4 +1,5 @@
-"""``visuomotor run``: closed-loop evaluation episodes of a policy on a task condition.
+"""``visuomotor run``: closed-loop evaluation episodes of a policy on a task condition (the robot
+runner driving the task's env, :mod:`visuomotor.runtime.rollout`).
 
 Episode i of ``run --seed S`` uses seed ``S + i`` and the condition's i-th start position (cycling),
 so every figure is reproducible and covers all positions.
@@ -24,8 +25,9 @@ from visuomotor.envs import (
 )
 from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.envs.names import Condition, DistractorPart, Task
-from visuomotor.evaluation.rollout import EpisodeResult, rollout, success_summary
+from visuomotor.evaluation.results import EpisodeResult, success_summary
 from visuomotor.policies.base import Policy
+from visuomotor.runtime.rollout import rollout
 from visuomotor.training.checkpoint import atomic_write_json
 
 
@@ -102,7 +104,7 @@ def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
     """``"expert"`` gives the task's scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
     if spec == "expert":
         return make_expert(task, env.unwrapped)
-    from visuomotor.policies.runner import CommandedPolicy, load_policy_folder
+    from visuomotor.policies.runner import load_policy_folder
 
     if not Path(spec).is_dir():
         raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
@@ -110,8 +112,8 @@ def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
     space = getattr(base, "command_space", None)
     if space is None or space.kind == "joint_position":
         return load_policy_folder(spec, base.max_joint_step)
-    bounds = space.step_bounds(base.observation_space["joints"].shape[0], 1.0)
-    return CommandedPolicy(load_policy_folder(spec, bounds), space)
+    # The runner turns the predicted state into the robot's command; the policy's own check is per entry.
+    return load_policy_folder(spec, space.step_bounds(base.observation_space["joints"].shape[0], 1.0))
 
 
 def run_episodes(

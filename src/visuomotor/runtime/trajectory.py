@@ -19,8 +19,8 @@ import gymnasium as gym
 import numpy as np
 
 from visuomotor.envs import make_expert
-from visuomotor.evaluation.rollout import rollout
 from visuomotor.policies.base import Policy
+from visuomotor.runtime.rollout import rollout
 
 
 def _rmse(a: np.ndarray, ref: np.ndarray) -> float:
