@@ -383,6 +383,10 @@ def test_evaluation_is_the_runner_on_the_env_an_unsafe_command_a_failure_any_oth
 
     policy = FaultAtStep3()
     try:
+        policy.predicts = "commands"  # a misspelt declaration is refused, not read as the default
+        with pytest.raises(ValueError, match="predicts must be 'state' or 'command'"):
+            rollout(env, policy, 0, {"condition": "trained", "position": (0.0, 0.0)})
+        del policy.predicts
         if fault != "unsafe":
             with pytest.raises(type(raised[fault])):
                 rollout(env, policy, 0, {"condition": "trained", "position": (0.0, 0.0)})

@@ -237,7 +237,10 @@ def run_robot_episode(
     period, space = float(robot.control_period), command_space_of(robot)
     bounds = space.step_bounds(len(lower), float(robot.max_joint_step))
     start = getattr(policy, "start", None)
-    gives_commands = getattr(policy, "predicts", "state") == "command"
+    predicts = getattr(policy, "predicts", "state")
+    if predicts not in ("state", "command"):
+        raise ValueError(f"{type(policy).__name__}.predicts must be 'state' or 'command', got {predicts!r}")
+    gives_commands = predicts == "command"
     robot_done = getattr(robot, "done", None)
     policy.reset(index)
     images: list[np.ndarray] = []
