@@ -16,7 +16,7 @@ import numpy as np
 from visuomotor.data.episodes import Episode
 from visuomotor.evaluation.results import EpisodeResult
 from visuomotor.policies.base import Policy
-from visuomotor.robot import CommandSpace, UnsafeCommandError
+from visuomotor.robot import CommandSpace, UnsafeCommandError, command_space_of
 from visuomotor.runtime.robot_runner import RobotRunConfig, run_robot_episode
 
 
@@ -29,7 +29,8 @@ class EnvRobot:
     def __init__(self, env: gym.Env, obs: dict[str, np.ndarray], info: dict[str, Any], record: bool, frames: bool):
         self.env = env
         self.base: Any = env.unwrapped  # a task environment: the robot protocol and get_state besides gymnasium's API
-        self.command_space: CommandSpace = getattr(self.base, "command_space", None) or CommandSpace()
+        self.command_space: CommandSpace = command_space_of(self.base)
+        self._joints = getattr(self.base, "joints", None)  # the simulator's own reading, where it has one
         self._obs, self.info = obs, info
         self.terminated = self.truncated = False
         self.record = record
@@ -51,8 +52,7 @@ class EnvRobot:
         return float(self.base.max_joint_step)
 
     def observe(self) -> dict[str, np.ndarray]:
-        joints = getattr(self.base, "joints", None)
-        return {**self._obs, "joints": joints()} if callable(joints) else dict(self._obs)
+        return {**self._obs, "joints": self._joints()} if callable(self._joints) else dict(self._obs)
 
     def command(self, command: np.ndarray) -> np.ndarray:
         if self.record:
@@ -111,13 +111,13 @@ def rollout(
         position=(float(info["position"][0]), float(info["position"][1])),
         success=bool(result.success),
         steps=result.steps,
-        units=policy.units(result.steps + 1 if record else result.steps),
+        units=policy.units(result.steps + 1) if record else result.units,
         final_info=info,
         latencies=result.latencies,
         episode=episode,
         frames=robot.frames,
         env_states=robot.env_states,
-        decoded=list(policy.states) if hasattr(policy, "states") else None,
+        decoded=result.states if hasattr(policy, "states") else None,
         stopped=result.stopped,
         graph=getattr(robot.base, "task_graph", None),
     )

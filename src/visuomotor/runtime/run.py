@@ -27,6 +27,7 @@ from visuomotor.envs.geometry import DEFAULT_TASK
 from visuomotor.envs.names import Condition, DistractorPart, Task
 from visuomotor.evaluation.results import EpisodeResult, success_summary
 from visuomotor.policies.base import Policy
+from visuomotor.robot import command_space_of
 from visuomotor.runtime.rollout import rollout
 from visuomotor.training.checkpoint import atomic_write_json
 
@@ -109,8 +110,8 @@ def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
     if not Path(spec).is_dir():
         raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
     base = env.unwrapped
-    space = getattr(base, "command_space", None)
-    if space is None or space.kind == "joint_position":
+    space = command_space_of(base)
+    if space.kind == "joint_position":
         return load_policy_folder(spec, base.max_joint_step)
     # The runner turns the predicted state into the robot's command; the policy's own check is per entry.
     return load_policy_folder(spec, space.step_bounds(base.observation_space["joints"].shape[0], 1.0))
