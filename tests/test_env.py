@@ -103,6 +103,20 @@ def test_nan_action_is_refused_and_the_arm_does_not_move(env):
     assert np.array_equal(env.get_state(), before)
 
 
+def test_an_unstable_simulation_raises_instead_of_going_on_from_the_scene_mujoco_reset(env, tmp_path, monkeypatch):
+    from visuomotor.envs.compound_push import SimulationError
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
+
+    obs, _ = env.reset(seed=0)
+    env.step(obs["joints"])  # a normal step: no warning
+    env.data.qvel[:] = 1e30  # as a blown-up contact leaves it
+    with pytest.raises(SimulationError, match="went unstable"):
+        env.step(obs["joints"])
+    obs, _ = env.reset(seed=0)  # a reset clears MuJoCo's warnings
+    env.step(obs["joints"])
+
+
 def test_robot_interface(env):
     assert isinstance(env, Robot)
     env.reset(seed=0)

@@ -49,6 +49,18 @@ def condition_positions(condition: str, task: StartPositions = DEFAULT_TASK) -> 
     return task.heldout_positions() if condition == "heldout" else task.grid_positions()
 
 
+#: MuJoCo's warnings that it reset the simulation, and what was bad.
+UNSTABLE = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "positions",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "velocities",
+    mujoco.mjtWarning.mjWARN_BADQACC: "accelerations",
+}
+
+
+class SimulationError(RuntimeError):
+    """MuJoCo's simulation of the scene became unstable (it resets the scene when it does)."""
+
+
 class CompoundPushEnv(gym.Env):
     """MuJoCo arm, block, goal and a fixed top camera; implements :class:`visuomotor.robot.Robot`.
 
@@ -266,6 +278,14 @@ class CompoundPushEnv(gym.Env):
             # so the joints settle on the target by the end of it: the next measured joints match the command.
             self.data.ctrl[:] = start + (target - start) * min(1.0, 2.0 * k / n)
             mujoco.mj_step(self.model, self.data)
+        for kind in UNSTABLE:  # MuJoCo then resets the scene itself and writes only to MUJOCO_LOG.TXT
+            bad = self.data.warning[kind]
+            if bad.number:
+                raise SimulationError(
+                    f"the simulation went unstable (MuJoCo: NaN or huge {UNSTABLE[kind]} at degree of freedom "
+                    f"{bad.lastinfo}, step {self._steps}) and MuJoCo reset the scene; the episode cannot go on. "
+                    "A scene edit (friction, masses, gains) or a state set from outside is the usual cause"
+                )
         # mj_step leaves positions of bodies one substep stale; the camera and the tip must be current.
         mujoco.mj_forward(self.model, self.data)
         self._steps += 1
