@@ -92,8 +92,10 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
         assert (r.episodes, r.max_pushes) == (episodes, collect[2])
     assert full.policy_config("d", "e", "p") == PolicyTrainConfig(data="d", encoder="e", out="p", overwrite=True)
     assert DemoConfig(preset="quick").policy_config("d", "e", "p") == quick.policy_config("d", "e", "p")
+    assert (full.select_config().candidates, quick.select_config().candidates) == (3, 1)
     resolved = full.resolved(tmp_path)
     assert resolved["policy"]["lam"] == 0.1 and resolved["evaluate"]["episodes"] == 100
+    assert resolved["select"] == {"candidates": 3, "episodes": 25, "seed": 10000, "min_distance": 0.004}
     json.dumps(resolved)  # the run folder's config.json
     own = tmp_path / "mine.json"
     own.write_text(json.dumps({"policy": {"epochs": 7}, "evaluate": {"episodes": 3}}))
@@ -101,6 +103,8 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
     assert mine.policy_config("d", "e", "p").epochs == 7 and mine.episodes == 3
     with pytest.raises(ValueError, match="no attractor preset 'fast'"):
         DemoConfig(preset="fast")
+    with pytest.raises(ValueError, match="chosen on compound-push's starts"):
+        DemoConfig(task="fetch-pick-place", select={"candidates": 2})
     own.write_text(json.dumps({"polcy": {}}))
     with pytest.raises(ValueError, match="unknown sections"):
         DemoConfig(preset=str(own))

@@ -1,8 +1,9 @@
 """``visuomotor demo``: the main job on the built-in task, with a report.
 
-collect the default dataset -> train the spatial encoder -> train the multiple-attractor LSTM ->
-evaluate it closed loop on every condition -> analyse its hidden states -> ``OUT/report.md``.
-``OUT`` holds ``data.h5``, ``encoder/``, ``policy/``, ``results.json`` and the figures.
+collect the default dataset -> train the spatial encoder -> train the multiple-attractor LSTM (the
+full demo: the best of 3 by validation episodes, :mod:`visuomotor.runtime.select`) -> evaluate it closed
+loop on every condition -> analyse its hidden states -> ``OUT/report.md``. ``OUT`` holds ``data.h5``,
+``encoder/``, ``policy/`` (and ``policy.candidates/``), ``results.json`` and the figures.
 """
 
 from __future__ import annotations
@@ -24,23 +25,26 @@ from visuomotor.evaluation.analyze import analyze
 from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.runtime.collect import CollectConfig, collect
 from visuomotor.runtime.run import RunConfig, load_policy, run_episodes
+from visuomotor.runtime.select import PolicySelectConfig, train_and_select
 from visuomotor.runtime.trajectory import trajectory_rmse
 from visuomotor.runtime.workers import worker_pool
 from visuomotor.training.checkpoint import atomic_write_json, atomic_write_text
 from visuomotor.training.loop import one_torch_thread
 
 #: The sections of an attractor preset and the typed config each one fills.
-SECTIONS = ("collect", "encoder", "policy", "evaluate")
+SECTIONS = ("collect", "encoder", "policy", "select", "evaluate")
 
 
 @dataclass
 class DemoConfig:
     """``visuomotor demo``: a preset (``configs/attractor/<name>.json`` or a JSON file) gives, per stage,
     the settings in which the demo differs from that stage's command (``collect``, ``train-encoder``,
-    ``train-policy``, ``run``); the sections passed here override the preset's. ``default`` is the full
-    demo; ``quick`` (``--quick``) records 5 demos at each start position one stroke from the goal, trains
-    briefly and runs 5 episodes per condition (what CI runs). Another ``task`` has its own two presets,
-    ``<task>`` and ``<task>-quick``. ``OUT/config.json`` holds every resolved config."""
+    ``train-policy``, ``run``; ``select``: how many policy candidates, and their validation,
+    :class:`~visuomotor.runtime.select.PolicySelectConfig`); the sections passed here override the
+    preset's. ``default`` is the full demo; ``quick`` (``--quick``) records 5 demos at each start position
+    one stroke from the goal, trains briefly and runs 5 episodes per condition (what CI runs). Another
+    ``task`` has its own two presets, ``<task>`` and ``<task>-quick``. ``OUT/config.json`` holds every
+    resolved config."""
 
     #: The run folder (data.h5, encoder/, policy/, results.json, report.md).
     out: str = "runs/demo"
@@ -60,6 +64,7 @@ class DemoConfig:
     collect: dict[str, Any] = field(default_factory=dict)
     encoder: dict[str, Any] = field(default_factory=dict)
     policy: dict[str, Any] = field(default_factory=dict)
+    select: dict[str, Any] = field(default_factory=dict)
     evaluate: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -75,7 +80,8 @@ class DemoConfig:
         unknown = set(doc) - set(SECTIONS)
         if unknown:
             raise ValueError(f"attractor preset {self.preset!r}: unknown sections {sorted(unknown)}; use {SECTIONS}")
-        for name, cls in zip(SECTIONS, (CollectConfig, EncoderTrainConfig, PolicyTrainConfig, RunConfig), strict=True):
+        classes = (CollectConfig, EncoderTrainConfig, PolicyTrainConfig, PolicySelectConfig, RunConfig)
+        for name, cls in zip(SECTIONS, classes, strict=True):
             where = f"attractor preset {self.preset!r}, section {name!r}"
             section = check_fields(cls, doc.get(name, {}), where)
             setattr(self, name, {**section, **check_fields(cls, getattr(self, name), f"DemoConfig.{name}")})
@@ -88,9 +94,12 @@ class DemoConfig:
             self.collect_config("x")
             self.encoder_config("x", "x")
             self.policy_config("x", "x", "x")
+            select = self.select_config()
             self.run_config("x", CONDITIONS[0])
         except TypeError as exc:  # e.g. a field the demo sets itself (seed, out, data)
             raise ValueError(f"attractor preset {self.preset!r}: {exc}") from exc
+        if select.candidates > 1 and self.task != "compound-push":
+            raise ValueError(f"DemoConfig: policy candidates are chosen on compound-push's starts, not {self.task!r}'s")
 
     @property
     def episodes(self) -> int:
@@ -113,6 +122,9 @@ class DemoConfig:
         kw = {"overwrite": True, **self.policy}
         return PolicyTrainConfig(data=data, encoder=encoder, out=out, seed=self.seed, **kw)
 
+    def select_config(self) -> PolicySelectConfig:
+        return PolicySelectConfig(**self.select)
+
     def run_config(self, policy: str, condition: Condition) -> RunConfig:
         return RunConfig(
             policy=policy,
@@ -130,6 +142,7 @@ class DemoConfig:
             "collect": asdict(self.collect_config(data)),
             "encoder": asdict(self.encoder_config(data, enc)),
             "policy": asdict(self.policy_config(data, enc, pol)),
+            "select": asdict(self.select_config()),
             "evaluate": {k: v for k, v in asdict(self.run_config(pol, CONDITIONS[0])).items() if k != "condition"},
         }
 
@@ -160,7 +173,14 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
 
     t = time.perf_counter()
     pol_dir = out / "policy"
-    train_policy(config.policy_config(str(data), str(enc_dir), str(pol_dir)), progress=progress)
+    policy = config.policy_config(str(data), str(enc_dir), str(pol_dir))
+    select = config.select_config()
+    selection = None
+    if select.candidates > 1:
+        image_size = config.run_config(str(pol_dir), CONDITIONS[0]).image_size
+        selection = train_and_select(policy, select, config.task, image_size, config.workers, progress)
+    else:
+        train_policy(policy, progress=progress)
     times["policy"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -173,6 +193,8 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     analysis = analyze(str(pol_dir), str(data), str(out / "analysis"))
     times["total"] = time.perf_counter() - t0
     results["seconds"] = times
+    if selection is not None:
+        results["policy_candidates"] = selection
     atomic_write_json(out / "results.json", results)
     report = _report(config, collected, summary, results, analysis, times)
     atomic_write_text(out / "report.md", report)
@@ -246,6 +268,14 @@ def success_table(results: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def _selection_line(doc: dict[str, Any]) -> str:
+    scores = ", ".join(f"{c['successes']}" for c in doc["candidates"])
+    return (
+        f"The policy is candidate {doc['chosen']} of {len(doc['candidates'])} (validation successes per candidate: "
+        f"{scores}; `policy.candidates/candidates.json`)."
+    )
+
+
 def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, analysis: dict, times: dict) -> str:
     d = analysis["distances"]
     lat = next((v["control_latency_ms"] for v in results["conditions"].values() if v.get("control_latency_ms")), None)
@@ -258,6 +288,7 @@ def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, a
         "",
         success_table(results),
         "",
+        *([_selection_line(results["policy_candidates"]), ""] if "policy_candidates" in results else []),
         (f"Control step (encode + LSTM step): median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms." if lat else ""),
         "",
         "Closed-loop joint trajectory against the expert's from the same start (RMSE step by step over the "
