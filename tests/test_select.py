@@ -1,6 +1,7 @@
 """The demo's choice among policy candidates by closed-loop validation episodes (runtime/select.py)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ def test_validation_starts_are_seeded_inside_the_grid_and_off_every_evaluated_st
         assert np.min(np.linalg.norm(test - np.array(p), axis=1)) >= 0.004
     with pytest.raises(ValueError, match="candidates and episodes must be >= 1"):
         PolicySelectConfig(candidates=0)
+    with pytest.raises(ValueError, match="too few starts keep it"):  # no start is 1 cm from all: refused, not a hang
+        validation_positions(25, 10000, 0.01)
 
 
 def test_the_candidate_with_the_most_validation_successes_becomes_the_policy(small_dataset, small_encoder, tmp_path):
@@ -37,3 +40,10 @@ def test_the_candidate_with_the_most_validation_successes_becomes_the_policy(sma
     chosen = (root / str(doc["chosen"]) / "model.safetensors").read_bytes()
     assert (tmp_path / "policy" / "model.safetensors").read_bytes() == chosen
     assert json.loads((root / "1" / "config.json").read_text())["train"]["seed"] == 1003
+    with pytest.raises(FileExistsError, match="holds a finished checkpoint"):  # the policy is not replaced silently
+        train_and_select(policy, PolicySelectConfig(candidates=2, episodes=1), progress=False)
+    assert (tmp_path / "policy" / "model.safetensors").read_bytes() == chosen
+
+    one = train_and_select(replace(policy, out=str(tmp_path / "one")), PolicySelectConfig(), progress=False)
+    assert one is None and (tmp_path / "one" / "model.safetensors").is_file()  # one candidate: trained straight
+    assert not (tmp_path / "one.candidates").exists()

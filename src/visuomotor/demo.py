@@ -22,7 +22,7 @@ from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
 from visuomotor.envs import CONDITIONS, make_task_env
 from visuomotor.envs.names import Condition, Task
 from visuomotor.evaluation.analyze import analyze
-from visuomotor.policies.train import PolicyTrainConfig, train_policy
+from visuomotor.policies.train import PolicyTrainConfig
 from visuomotor.runtime.collect import CollectConfig, collect
 from visuomotor.runtime.run import RunConfig, load_policy, run_episodes
 from visuomotor.runtime.select import PolicySelectConfig, train_and_select
@@ -174,13 +174,8 @@ def run_demo(config: DemoConfig, progress: bool = True) -> str:
     t = time.perf_counter()
     pol_dir = out / "policy"
     policy = config.policy_config(str(data), str(enc_dir), str(pol_dir))
-    select = config.select_config()
-    selection = None
-    if select.candidates > 1:
-        image_size = config.run_config(str(pol_dir), CONDITIONS[0]).image_size
-        selection = train_and_select(policy, select, config.task, image_size, config.workers, progress)
-    else:
-        train_policy(policy, progress=progress)
+    image_size = config.run_config(str(pol_dir), CONDITIONS[0]).image_size
+    selection = train_and_select(policy, config.select_config(), config.task, image_size, config.workers, progress)
     times["policy"] = time.perf_counter() - t
 
     t = time.perf_counter()

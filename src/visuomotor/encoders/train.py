@@ -28,7 +28,7 @@ from visuomotor.encoders.cae import ConvAutoencoder
 from visuomotor.encoders.keypoints import SelectionConfig, select_points
 from visuomotor.encoders.spatial import SpatialAEConfig, SpatialAutoencoder
 from visuomotor.training.checkpoint import file_sha256, save_checkpoint
-from visuomotor.training.loop import TrainConfig, fit
+from visuomotor.training.loop import TrainConfig, candidate_seed, fit
 
 WINDOW = 3
 
@@ -214,7 +214,7 @@ def train_candidates(
     ``config.out``. The scores go to ``doc_path`` as each is known, so a killed run picks up where it
     was. Returns that document, ``{"candidates": [{"index", "seed", "epochs", "score"}], "chosen"}``, and
     the chosen encoder's :func:`train_encoder` result."""
-    from visuomotor.training.checkpoint import atomic_write_json, replace_folder
+    from visuomotor.training.checkpoint import atomic_write_json, replace_folder_with_copy
 
     def train(out: Path, seed: int, epochs: int) -> dict[str, Any]:
         one = replace(config, out=str(out), seed=seed, epochs=epochs, candidates=1, overwrite=False)
@@ -223,7 +223,7 @@ def train_candidates(
     short = min(config.candidate_epochs, config.epochs)
     doc: dict[str, Any] = json.loads(doc_path.read_text()) if doc_path.is_file() else {"candidates": []}
     for k in range(len(doc["candidates"]), config.candidates):
-        seed = config.seed + 1000 * k
+        seed = candidate_seed(config.seed, k)
         train(root / str(k), seed, short)
         score = candidate_score(json.loads((root / str(k) / "keypoints.json").read_text()))
         doc["candidates"].append({"index": k, "seed": seed, "epochs": short, "score": score})
@@ -233,12 +233,8 @@ def train_candidates(
     atomic_write_json(doc_path, doc)
     src = root / str(chosen["index"])
     result = train(src, chosen["seed"], config.epochs)
-    enc_dir = Path(config.out)
-    tmp = enc_dir.with_name(enc_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp)
-    replace_folder(tmp, enc_dir)
-    return doc, {**result, "out": str(enc_dir)}
+    replace_folder_with_copy(src, config.out)
+    return doc, {**result, "out": str(Path(config.out))}
 
 
 def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:

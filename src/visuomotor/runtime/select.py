@@ -24,10 +24,9 @@ from visuomotor.policies.train import PolicyTrainConfig, train_policy
 from visuomotor.runtime.rollout import rollout
 from visuomotor.runtime.run import load_policy
 from visuomotor.runtime.workers import worker_pool
-from visuomotor.training.checkpoint import atomic_write_json, replace_folder
+from visuomotor.training.checkpoint import atomic_write_json, replace_folder_with_copy
+from visuomotor.training.loop import candidate_seed
 
-#: Candidate k trains with seed ``seed + CANDIDATE_SEED_STRIDE * k``.
-CANDIDATE_SEED_STRIDE = 1000
 #: The validation conditions, each with the offset of its episodes' seeds from ``PolicySelectConfig.seed``.
 VALIDATION = (("trained", 0), ("disturbed", 10000))
 
@@ -43,7 +42,8 @@ class PolicySelectConfig:
     episodes: int = 25
     #: The first trained validation episode's seed (disturbed: 10000 more), apart from the evaluation's.
     seed: int = 10000
-    #: Each validation start keeps at least this distance (m) from every trained and held-out start.
+    #: Each validation start keeps at least this distance (m) from every trained and held-out start (on
+    #: compound-push's starts, just under 1 cm can be kept: halfway between a grid and a held-out cell).
     min_distance: float = 0.004
 
     def __post_init__(self) -> None:
@@ -53,8 +53,8 @@ class PolicySelectConfig:
             )
         if self.seed < 0:
             raise ValueError(f"PolicySelectConfig.seed must be >= 0, got {self.seed}")
-        if not 0.0 <= self.min_distance < 0.02:
-            raise ValueError(f"PolicySelectConfig.min_distance must lie in [0, 0.02) m, got {self.min_distance}")
+        if not 0.0 <= self.min_distance < float("inf"):
+            raise ValueError(f"PolicySelectConfig.min_distance must be finite and >= 0 m, got {self.min_distance}")
 
 
 def validation_positions(
@@ -67,11 +67,16 @@ def validation_positions(
     lo, hi = min(geometry.grid), max(geometry.grid)
     rng = np.random.default_rng(seed)
     out: list[tuple[float, float]] = []
-    while len(out) < n:
+    for _ in range(1000 * n):  # a distance no start can keep would otherwise draw forever
         p = rng.uniform(lo, hi, 2)
         if np.min(np.linalg.norm(test - p, axis=1)) >= min_distance:
             out.append((float(p[0]), float(p[1])))
-    return out
+            if len(out) == n:
+                return out
+    raise ValueError(
+        f"PolicySelectConfig.min_distance {min_distance} m: too few starts keep it from every trained and "
+        f"held-out start ({len(out)} of {n} in {1000 * n} draws); lower it"
+    )
 
 
 def validate_policy(
@@ -104,16 +109,24 @@ def train_and_select(
     image_size: int = 64,
     workers: int = 2,
     progress: bool = True,
-) -> dict[str, Any]:
+) -> dict[str, Any] | None:
     """Train ``config.candidates`` policies of ``policy`` into ``OUT.candidates/k``, validate each
     (:func:`validate_policy`, ``workers`` at a time in fresh processes) and put the one with the most
     successes in ``policy.out``. Returns ``candidates.json``'s document: ``{"candidates": [{"index",
-    "seed", "trained", "disturbed", "successes"}], "chosen"}``."""
+    "seed", "trained", "disturbed", "successes"}], "chosen"}``; with one candidate, ``None`` (the policy
+    trained straight into ``policy.out``, nothing validated)."""
+    if config.candidates == 1:
+        train_policy(policy, progress=progress)
+        return None
     out = Path(policy.out)
+    if (out / "config.json").is_file() and not policy.overwrite:
+        raise FileExistsError(
+            f"{out} holds a finished checkpoint; choose another --out, or pass --overwrite to replace it"
+        )
     root = out.with_name(out.name + ".candidates")
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    seeds = [policy.seed + CANDIDATE_SEED_STRIDE * k for k in range(config.candidates)]
+    seeds = [candidate_seed(policy.seed, k) for k in range(config.candidates)]
     for k, seed in enumerate(seeds):
         train_policy(replace(policy, out=str(root / str(k)), seed=seed, overwrite=False), progress=progress)
     with worker_pool(max(1, min(workers, config.candidates))) as pool:
@@ -127,10 +140,7 @@ def train_and_select(
     chosen = max(doc["candidates"], key=lambda c: (c["successes"], -c["index"]))
     doc["chosen"] = chosen["index"]
     atomic_write_json(root / "candidates.json", doc)
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(root / str(chosen["index"]), tmp)
-    replace_folder(tmp, out)
+    replace_folder_with_copy(root / str(chosen["index"]), out)
     if progress:
         print(
             f"policy: candidate {chosen['index']} of {len(seeds)} ({[c['successes'] for c in doc['candidates']]} "

@@ -56,6 +56,15 @@ def replace_folder(new: str | os.PathLike, folder: str | os.PathLike) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def replace_folder_with_copy(src: str | os.PathLike, folder: str | os.PathLike) -> None:
+    """Put a copy of the finished folder ``src`` in ``folder``'s place (:func:`replace_folder`), ``src`` kept."""
+    folder = Path(folder)
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    replace_folder(tmp, folder)
+
+
 def file_sha256(path: str | os.PathLike) -> str:
     """The content hash of a file (a data file's or a checkpoint's fingerprint)."""
     import hashlib

@@ -32,6 +32,11 @@ from visuomotor.training.checkpoint import (
 )
 
 
+def candidate_seed(seed: int, k: int) -> int:
+    """The seed of candidate ``k`` of a run seeded ``seed`` (encoder and policy candidates alike)."""
+    return seed + 1000 * k
+
+
 @contextlib.contextmanager
 def one_torch_thread() -> Iterator[None]:
     """PyTorch's intra-op pool on one thread, its previous size restored on exit (error or not).
