@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,6 +14,10 @@ from visuomotor.data.episodes import EpisodeWriter
 from visuomotor.envs import CompoundPushEnv, make_task_env
 from visuomotor.envs.expert import ScriptedExpert
 from visuomotor.runtime.rollout import rollout
+
+# The robot servers and clients of the tests share a token file of their own, never the user's.
+os.environ["VISUOMOTOR_ROBOT_TOKEN_FILE"] = str(Path(tempfile.mkdtemp(prefix="vm-token-")) / "robot_token")
+os.environ.pop("VISUOMOTOR_ROBOT_TOKEN", None)
 
 #: (condition, position): every unit of the graph appears, and 1, 2 and 3 pushes.
 SMALL_PLAN = [

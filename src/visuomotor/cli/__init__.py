@@ -162,13 +162,29 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_serve_robot(args: argparse.Namespace) -> int:
-    from visuomotor.runtime.socket_robot import serve_robot
+    from visuomotor.runtime.socket_robot import RobotServer, is_loopback, read_token
 
+    loopback = is_loopback(args.host)
+    if args.insecure and not loopback:
+        raise ValueError(f"--host {args.host}: --insecure serves on loopback only; a reachable robot needs the token")
+    token, where = (None, "") if args.insecure else read_token(args.token_file, create=True)
     robot = _make_robot(args.robot, args.robot_option or [])
     try:
-        serve_robot(robot, args.host, args.port, realtime=args.realtime, once=args.once)
+        notes = [f"serve-robot: clients authenticate with the token in {where}"] if token is not None else []
+        if not loopback:
+            notes.append(
+                f"serve-robot: warning: --host {args.host} is reachable from other machines; clients need the "
+                "token, which authenticates them but does not encrypt the connection (use a trusted network, "
+                "a VPN or an SSH tunnel)"
+            )
+        server = RobotServer(
+            robot, args.host, args.port, token, args.realtime, args.once, args.client_timeout, notes=notes
+        )
+        caught = server.serve()
     finally:
         _close(robot)
+    if caught:
+        print(f"serve-robot: {caught} received: the robot was held and stopped", file=sys.stderr)
     return 0
 
 
@@ -412,10 +428,22 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve-robot", help="serve a Robot over TCP for run --robot on another process or machine")
     sv.add_argument("--robot", metavar="MODULE:FACTORY", default="visuomotor.envs.sim_robot:SimRobot")
     sv.add_argument("--robot-option", metavar="KEY=VALUE", action="append")
-    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (127.0.0.1: this machine only; 0.0.0.0: all)"
+    )
     sv.add_argument("--port", type=int, default=5555)
     sv.add_argument("--realtime", action="store_true", help="carry each command out over the control period")
     sv.add_argument("--once", action="store_true", help="exit when the first client disconnects")
+    sv.add_argument(
+        "--token-file",
+        metavar="PATH",
+        help="the shared token clients must prove (default: $VISUOMOTOR_ROBOT_TOKEN, else "
+        "~/.config/visuomotor/robot_token, made with a random token when missing)",
+    )
+    sv.add_argument("--insecure", action="store_true", help="no token (loopback only)")
+    sv.add_argument(
+        "--client-timeout", type=float, default=60.0, metavar="S", help="close a connection silent for S seconds"
+    )
     sv.set_defaults(func=cmd_serve_robot)
 
     ee = sub.add_parser("evaluate-encoder", help="how well an encoder's features locate the block")
