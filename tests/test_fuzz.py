@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import socket
 import tempfile
 from pathlib import Path
 
@@ -286,3 +287,88 @@ def test_the_clamp_sends_only_finite_bounded_commands(n: int, data: st.DataObjec
     # Within one step of the measured joints, unless a limit had to win (a joint measured outside it).
     inside = (current >= lower) & (current <= upper)
     assert np.all(np.abs(safe - current)[inside] <= max_step + 1e-12)
+
+
+def _random_frame(rng: np.random.Generator) -> bytes:
+    """One random message for the robot server: raw bytes, a framed random JSON document, or a
+    request of the protocol with random (often hostile) values."""
+    from test_robot_server import _frame
+
+    kind = rng.integers(4)
+    if kind == 0:
+        return rng.bytes(int(rng.integers(0, 48)))
+    values = [
+        0,
+        -1,
+        1e300,
+        -3e38,
+        2**70,
+        True,
+        None,
+        "x",
+        [],
+        {},
+        [[[]]],
+        float(rng.normal()),
+        float(rng.normal() * 100),
+    ]
+    if kind == 1:
+        doc = {str(rng.choice(["op", "targets", "nbytes", "episode", "mac"])): values[rng.integers(len(values))]}
+        return _frame(json.dumps(doc).encode() if rng.random() < 0.8 else rng.bytes(int(rng.integers(1, 32))))
+    op = str(rng.choice(["info", "observe", "command", "command", "command", "reset", "success", "stop", "nope"]))
+    doc: dict = {"op": op}
+    if op == "command":
+        width = int(rng.choice([5, 5, 5, 4, 6, 0]))
+        scale = float(rng.choice([0.01, 0.2, 3.0, 1e6]))
+        targets: list = (rng.normal(size=width) * scale).tolist()
+        if width and rng.random() < 0.2:
+            targets[int(rng.integers(width))] = values[rng.integers(len(values))]
+        doc["targets"] = targets
+    if op == "reset":
+        doc["episode"] = int(rng.integers(0, 3)) if rng.random() < 0.7 else values[rng.integers(len(values))]
+    body = json.dumps(doc)
+    if rng.random() < 0.05:
+        body = body.replace("0.", "NaN, 0.", 1)  # Python's JSON extension, which no request may carry
+    return _frame(body.encode())
+
+
+def test_the_robot_server_survives_random_frames_and_never_passes_an_unbounded_command():
+    """A live loopback server under random frames (``make test``: 300; ``make test-all``: 10,000): it
+    never dies, and every command its robot receives lies within the limits and one step."""
+    from test_robot_server import TOKEN, check_within_bounds, serve_in_thread
+
+    from visuomotor.runtime.socket_robot import SocketRobot, _mac, recv_message, send_message
+
+    frames = 10_000 if os.environ.get("HYPOTHESIS_PROFILE") == "thorough" else 300
+    rng = np.random.default_rng(0)
+    srv, robot, thread = serve_in_thread(client_timeout=0.5)
+    assert srv.address is not None
+    sock = None
+    try:
+        for _ in range(frames):
+            if sock is None:
+                sock = socket.create_connection(srv.address, timeout=5)
+                hello, _ = recv_message(sock)
+                if rng.random() < 0.9:  # mostly past the handshake, where the robot can be reached
+                    send_message(sock, {"op": "auth", "mac": _mac(TOKEN, hello["challenge"])})
+                    recv_message(sock)
+            try:
+                sock.sendall(_random_frame(rng))
+                sock.settimeout(0.05)
+                sock.recv(1 << 20)  # whatever came back (part of a reply, an error, or the close)
+            except (TimeoutError, OSError):
+                pass
+            if rng.random() < 0.2:  # a fresh connection now and then, the old one left half-sent
+                sock.close()
+                sock = None
+            assert thread.is_alive()
+        check_within_bounds(robot)
+        assert robot.received, "no random command reached the robot: the fuzzer tested only refusals"
+        if sock is not None:
+            sock.close()
+        client = SocketRobot(port=srv.address[1], token=TOKEN)  # still serving, to a good client
+        assert client.observe()["joints"].shape == (5,)
+        client.close()
+    finally:
+        srv.shutdown()
+        thread.join(10)

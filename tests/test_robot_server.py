@@ -43,7 +43,7 @@ class LoggingSimRobot(SimRobot):
         self.stops = 0
 
     def command(self, targets: np.ndarray) -> np.ndarray:
-        self.received.append((np.asarray(self.env.observe()["joints"], np.float64), np.asarray(targets, np.float64)))
+        self.received.append((self.env.joints(), np.asarray(targets, np.float64)))
         return super().command(targets)
 
     def stop(self) -> None:

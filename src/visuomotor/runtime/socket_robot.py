@@ -446,6 +446,7 @@ class RobotServer:
         if hold and client.moved:
             try:
                 q = np.asarray(self.robot.observe()["joints"], dtype=np.float64)
+                self._fresh = False  # the arm moves again: the next command is clamped from a new reading
                 self.robot.command(self._space.hold(q))
             except Exception as exc:  # nothing more to do here; the next client finds out
                 print(f"serve-robot: holding after the client left failed: {exc}", file=sys.stderr)
@@ -543,8 +544,9 @@ class RobotServer:
             if not callable(hook):
                 return {} if op == "stop" else {"error": f"the robot has no {op} hook"}, b""
             value = hook(episode) if op == "reset" else hook()
+            self._fresh = False  # a hook may move the arm: the next command is clamped from a new reading
             if op == "reset":
-                self._stopped, self._fresh = None, False
+                self._stopped = None
             self._last_command = time.monotonic()
             return ({"success": bool(value)} if op == "success" else {}), b""
         raise ProtocolError(f"unknown op {op!r}")
