@@ -336,7 +336,6 @@ def test_the_robot_server_survives_random_frames_and_never_passes_an_unbounded_c
     """A live loopback server under random frames (``make test``: 300; ``make test-all``: 10,000): it
     never dies, and every command its robot receives lies within the limits and one step."""
     from test_robot_server import TOKEN, check_within_bounds, serve_in_thread
-
     from visuomotor.runtime.socket_robot import SocketRobot, _mac, recv_message, send_message
 
     frames = 10_000 if os.environ.get("HYPOTHESIS_PROFILE") == "thorough" else 300
