@@ -144,7 +144,9 @@ def test_a_fault_in_the_policy_stops_the_robot_holding_its_position(small_policy
     finally:
         robot.close()
     expected = {"nan": "NaN", "exception": "RuntimeError: the policy's GPU fell off", "sigterm": "SIGTERM received"}
-    assert expected[fault] in doc["stopped"] and doc["complete"]
+    # 1 of the 2 episodes asked for has its result: not complete, as run --task would say.
+    assert expected[fault] in doc["stopped"] and doc["complete"] is False
+    assert json.loads((tmp_path / "results.json").read_text())["complete"] is False
     ep = doc["per_episode"][0]
     assert doc["episodes"] == 1 and ep["success"] is False and ep["steps"] == (5 if fault != "sigterm" else 6)
     # The hold commanded the joints measured at the stop: the arm stays there.

@@ -101,6 +101,23 @@ def _close(robot: Any) -> None:
         close()
 
 
+def _check_not_finished(flag: str, path: str | None, overwrite: bool) -> None:
+    """Refuse to start a run that would replace the finished results file ``path`` (unless ``overwrite``)."""
+    if path is None or overwrite or not Path(path).is_file():
+        return
+    from visuomotor import jsonfile
+
+    try:
+        doc = jsonfile.read(path)
+    except (OSError, ValueError):
+        doc = None  # not a results file of a finished run: nothing is lost by writing it
+    if isinstance(doc, dict) and doc.get("complete") is True:
+        raise FileExistsError(
+            f"{flag} {path} holds the results of a finished run ({doc.get('episodes')} episodes); "
+            "pass --overwrite to replace it, or choose another file"
+        )
+
+
 def cmd_run_robot(config: Any, opts: Any) -> int:
     from visuomotor.policies.runner import load_policy_folder
     from visuomotor.runtime.robot_runner import run_robot
@@ -109,6 +126,7 @@ def cmd_run_robot(config: Any, opts: Any) -> int:
         raise ValueError("run --robot needs --out DIR (the run's episodes.h5, results.json and live step logs)")
     if not Path(config.policy).is_dir():
         raise FileNotFoundError(f"--policy {config.policy!r}: no such policy folder")
+    _check_not_finished("--json", opts.json, opts.overwrite)
     robot_config = opts.robot_config(config.episodes)
     robot = _make_robot(opts.robot, opts.robot_option)
     try:
@@ -117,6 +135,9 @@ def cmd_run_robot(config: Any, opts: Any) -> int:
         joints = len(robot.joint_limits[0])
         bounds = command_space_of(robot).step_bounds(joints, float(robot.max_joint_step))
         policy = load_policy_folder(config.policy, bounds)
+        image = robot.observe().get("image") if callable(getattr(robot, "observe", None)) else None
+        size = int(image.shape[0]) if image is not None and getattr(image, "ndim", 0) == 3 else None
+        policy.check_fits(joints, getattr(robot, "task_graph", None), size, f"--robot {opts.robot}")
         doc = run_robot(robot, policy, robot_config, opts.out, progress=not opts.quiet)
     finally:
         _close(robot)
@@ -206,6 +227,7 @@ def cmd_run(argv: Sequence[str]) -> int:
         return cmd_run_robot(config, opts)
     _check_writable("--json", opts.json)
     _check_writable("--video", opts.video)
+    _check_not_finished("--json", opts.json, opts.overwrite)
     doc = run_episodes(config, video=opts.video, progress=not opts.quiet, json_path=opts.json)
     lo, hi = doc["success_ci95"]
     print(
@@ -229,6 +251,11 @@ def cmd_run(argv: Sequence[str]) -> int:
     return 0
 
 
+def _loss_name(result: Mapping[str, Any]) -> str:
+    """What the best loss was measured on: the validation demos, or (none held out) the training ones."""
+    return "val loss" if result.get("validated", True) else "train loss (no validation split)"
+
+
 def cmd_train_encoder(argv: Sequence[str]) -> int:
     from visuomotor.cli import typed
     from visuomotor.encoders.train import EncoderTrainConfig, train_encoder
@@ -244,7 +271,7 @@ def cmd_train_encoder(argv: Sequence[str]) -> int:
     result = train_encoder(config, resume=opts.resume, progress=not opts.quiet)
     kept = f", kept points {result['kept_points']}" if result["kept_points"] else ""
     print(
-        f"{config.model} encoder -> {result['out']}: best epoch {result['best_epoch']}, val loss "
+        f"{config.model} encoder -> {result['out']}: best epoch {result['best_epoch']}, {_loss_name(result)} "
         f"{result['best_val_loss']:.5f}, {result['feature_dim']} features{kept}, {result['seconds']:.0f} s"
     )
     return 0
@@ -281,7 +308,7 @@ def cmd_train_policy(argv: Sequence[str]) -> int:
     config, opts = policy_config(argv)
     r = train_policy(config, resume=opts.resume, progress=not opts.quiet)
     print(
-        f"policy ({config.effective_constraint}) -> {r['out']}: best epoch {r['best_epoch']}, val loss "
+        f"policy ({config.effective_constraint}) -> {r['out']}: best epoch {r['best_epoch']}, {_loss_name(r)} "
         f"{r['best_val_loss']:.4f}, decoding threshold {r['decoding']['threshold']:.3f}, {r['seconds']:.0f} s"
     )
     return 0

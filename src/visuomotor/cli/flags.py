@@ -28,6 +28,8 @@ class RunOptions(Options):
     video: str | None = None
     #: No progress bar.
     quiet: bool = False
+    #: Replace a finished --json results file (without it, run refuses to).
+    overwrite: bool = False
     #: Drive this Robot (e.g. my_lab.arm:make_robot) instead of --task (docs/robot.md).
     robot: Annotated[str | None, tyro.conf.arg(metavar="MODULE:FACTORY")] = None
     #: A keyword for the robot's factory (VALUE as JSON, or a string); repeatable.

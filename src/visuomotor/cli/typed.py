@@ -6,13 +6,13 @@ defaults from a JSON object of fields (or from a run folder's ``config.json``) t
 from __future__ import annotations
 
 import dataclasses
-import json
 import typing
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 from typing import Annotated, Any
 
 import tyro
+
+from visuomotor import jsonfile
 
 #: The flag that names a JSON file of settings (read before the other flags, which override it).
 CONFIG_FLAG = "--config"
@@ -129,11 +129,11 @@ def load_config_file(path: str, cls: type) -> dict[str, Any]:
     """The settings in ``path``: a JSON object of ``cls``'s fields, or a run folder's ``config.json``
     (its ``train`` section); unknown fields are an error naming them."""
     try:
-        doc = json.loads(Path(path).read_text())
+        doc = jsonfile.read(path)
     except OSError as exc:
         raise ValueError(f"{CONFIG_FLAG} {path}: cannot read it ({exc.strerror or exc})") from exc
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{CONFIG_FLAG} {path}: not valid JSON ({exc})") from exc
+    except ValueError as exc:
+        raise ValueError(f"{CONFIG_FLAG} {exc}") from exc
     if isinstance(doc, dict) and "format_version" in doc and isinstance(doc.get("train"), dict):
         doc = doc["train"]
     if not isinstance(doc, dict):

@@ -8,11 +8,12 @@ every run folder stores the configs it resolved to.
 from __future__ import annotations
 
 import dataclasses
-import json
 import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from visuomotor import jsonfile
 
 HERE = Path(__file__).parent
 
@@ -52,10 +53,7 @@ def load_preset(pipeline: str, name: str) -> dict[str, Any]:
     path = Path(name) if name.endswith(".json") else HERE / pipeline / f"{name}.json"
     if not path.is_file():
         raise ValueError(f"no {pipeline} preset {name!r}; shipped: {preset_names(pipeline)}, or pass a .json file")
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    doc = jsonfile.read(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: a preset is a JSON object of sections, got {type(doc).__name__}")
     return doc

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -32,10 +33,13 @@ from typing import Any
 import h5py
 import numpy as np
 
+from visuomotor import jsonfile
 from visuomotor.data.files import fsync_file, process_running
 from visuomotor.envs.task_graph import TaskGraph, UnitSegment
 
 FORMAT_VERSION = 1
+#: Largest seed a run takes: every episode's seed (``seed + i``) is stored as an HDF5 integer attribute.
+MAX_SEED = 2**32 - 1
 #: Largest magnitude accepted in joints, actions and states: no robot reads a million in any unit, so a
 #: larger value is corrupt bytes (a finite float32 reaches 3.4e38).
 MAX_ABS_VALUE = 1e6
@@ -295,7 +299,7 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
 
 
 def _json_object(text: Any) -> dict[str, Any]:
-    value = json.loads(text)
+    value = jsonfile.loads(text, "the attribute")
     if not isinstance(value, dict):
         raise ValueError(f"a JSON object, got {type(value).__name__}")
     return value
@@ -343,11 +347,35 @@ def _check_storage(ds: h5py.Dataset) -> None:
         )
 
 
+_DEMO_NAME = re.compile(r"demo_(0|[1-9][0-9]*)")
+
+
 def _demo_index(key: str) -> int:
-    try:
-        return int(key.split("_", 1)[1])
-    except (IndexError, ValueError):
-        return -1
+    """``demo_<i>``'s i; -1 for any other spelling (``demo_1_0`` is not demo 10, ``demo_01`` not demo 1)."""
+    match = _DEMO_NAME.fullmatch(key)
+    return int(match.group(1)) if match else -1
+
+
+def _version(value: Any) -> int:
+    """A format version: an integer stored as one (not ``True``, ``1.9`` or the text ``"1"``)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"a whole number stored as an integer, got {value!r} ({type(value).__name__})")
+    return int(value)
+
+
+def _links_inside(path: Path, group: h5py.Group, where: str) -> None:
+    """Refuse what would read data from outside the file, past its checksums and fingerprint: external
+    and soft links, datasets with external storage, virtual datasets."""
+    for name in group:
+        link = group.get(name, getlink=True)
+        if isinstance(link, (h5py.ExternalLink, h5py.SoftLink)):
+            kind = "an external link" if isinstance(link, h5py.ExternalLink) else "a soft link"
+            raise DatasetError(path, f"{where}/{name} is {kind}: an episode file holds its own data", where)
+        item = group[name]
+        if isinstance(item, h5py.Group):
+            _links_inside(path, item, f"{where}/{name}")
+        elif isinstance(item, h5py.Dataset) and (item.external or item.is_virtual):
+            raise DatasetError(path, f"{where}/{name} stores its data outside the file", where)
 
 
 class EpisodeDataset:
@@ -378,7 +406,7 @@ class EpisodeDataset:
         attrs = f["data"].attrs
         if attrs.get("format_version") is None:
             raise DatasetError(self.path, "no format_version attribute on /data: not a visuomotor episode file")
-        version = self._attr(attrs, "format_version", int)
+        version = self._attr(attrs, "format_version", _version)
         if version != FORMAT_VERSION:
             raise DatasetError(
                 self.path,
@@ -400,6 +428,18 @@ class EpisodeDataset:
         if bad:
             raise DatasetError(self.path, f"demo groups with malformed names: {bad}")
         self.keys: list[str] = sorted(keys, key=_demo_index)
+        seen: dict[Any, str] = {}
+        for k in self.keys:
+            link = f["data"].get(k, getlink=True)
+            if not isinstance(link, h5py.HardLink):
+                raise DatasetError(self.path, "a link, not a demo group: an episode file holds its own data", k)
+            if not isinstance(f["data"][k], h5py.Group):
+                raise DatasetError(self.path, "a dataset where a demo group belongs", k)
+            address = h5py.h5o.get_info(f["data"][k].id).addr
+            if address in seen:
+                raise DatasetError(self.path, f"the same group as {seen[address]} (a hard link): counted twice", k)
+            seen[address] = k
+            _links_inside(self.path, f["data"][k], k)
         counted = 0
         for k in self.keys:
             if "num_samples" not in f["data"][k].attrs:
@@ -483,7 +523,7 @@ class EpisodeDataset:
                 actions=g["actions"][()],
                 states=g["states"][()],
                 seed=int(g.attrs["seed"]),
-                reset_options=json.loads(g.attrs["reset_options"]),
+                reset_options=_json_object(g.attrs["reset_options"]),
                 units=units,
             )
         except KeyError as exc:

@@ -237,6 +237,23 @@ def train_candidates(
     return doc, {**result, "out": str(Path(config.out))}
 
 
+def check_trainable_frames(frames: FrameSet, path: str) -> None:
+    """A ``ValueError`` naming ``path`` for training frames an encoder cannot learn from: no window of
+    :data:`WINDOW` consecutive frames of one demo (every demo too short), or one image repeated (all
+    black: a camera that was not on)."""
+    if not len(frames.windows(WINDOW)):
+        raise ValueError(
+            f"{path}: every training demo is shorter than {WINDOW} frames; train-encoder learns from windows of "
+            f"{WINDOW} consecutive frames"
+        )
+    if bool((frames.images == frames.images[:1]).all()):
+        level = int(frames.images.flatten()[0])
+        raise ValueError(
+            f"{path}: every training image is the same (each pixel {level}): no camera signal to learn from "
+            "(was the camera on?)"
+        )
+
+
 def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Train, select feature points (spatial), fit the normalisation and save the checkpoint folder.
     With ``config.candidates`` > 1 (spatial), the best of that many candidates (:func:`train_candidates`,
@@ -260,6 +277,9 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     train_ids, val_ids = split_demos(n_demos, config.val_share, config.seed)
     train = load_frames(config.data, train_ids, config.image_size)
     val = load_frames(config.data, val_ids, config.image_size) if val_ids else None
+    check_trainable_frames(train, config.data)
+    if val is not None and not len(val.windows(WINDOW)):  # validation demos too short to score: none
+        val = None
     torch.manual_seed(config.seed)
     encoder = build_encoder(config.model, config.model_config())
     if isinstance(encoder, SpatialAutoencoder):
@@ -303,6 +323,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
         },
         "best_epoch": result["best_epoch"],
         "best_val_loss": result["best_val"],
+        "validated": val is not None,
         "train_seconds": seconds,
         "feature_dim": encoder.feature_dim,
     }
@@ -312,7 +333,7 @@ def train_encoder(config: EncoderTrainConfig, resume: bool = False, progress: bo
     return {
         "out": str(out),
         "seconds": seconds,
-        **{k: extra[k] for k in ("best_epoch", "best_val_loss", "feature_dim")},
+        **{k: extra[k] for k in ("best_epoch", "best_val_loss", "validated", "feature_dim")},
         "kept_points": keypoints["kept"] if keypoints else [],
     }
 

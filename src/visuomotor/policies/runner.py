@@ -144,6 +144,31 @@ class AttractorPolicy:
     def units(self, total_steps: int) -> list[UnitSegment]:
         return units_from_states(self.states, self.graph, self.start)
 
+    def check_fits(self, joints: int, graph: TaskGraph | None, image_size: int | None, where: str) -> None:
+        """Refuse (``ValueError``) a robot or task this policy was not trained for: another joint (or
+        proprioceptive) count, another task graph (its name, states and units), another camera size."""
+        trained = self.model.config.joint_dim
+        if joints != trained:
+            raise ValueError(
+                f"the policy was trained on {trained} joints, {where} has {joints}: a policy of another robot or task"
+            )
+        if graph is not None:
+            mine = (
+                self.graph.name,
+                set(self.graph.states),
+                {(u.name, u.from_state, u.to_state) for u in self.graph.units},
+            )
+            theirs = (graph.name, set(graph.states), {(u.name, u.from_state, u.to_state) for u in graph.units})
+            if mine != theirs:
+                raise ValueError(
+                    f"the policy was trained for task graph {self.graph.name!r} (units {list(self.graph.unit_names)}), "
+                    f"{where} is {graph.name!r} (units {list(graph.unit_names)}): a policy of another task"
+                )
+        if image_size is not None and image_size != self.encoder.image_size:
+            raise ValueError(
+                f"the policy's encoder takes {self.encoder.image_size}-pixel images, {where} gives {image_size}"
+            )
+
     def state_sequence(self) -> list[str]:
         """Decoded states with repeats collapsed, e.g. ``HOME undefined READY undefined READY ...``."""
         return collapse_states(self.states)
@@ -159,6 +184,12 @@ def load_policy_folder(folder: str | Path, max_step: float | np.ndarray) -> Attr
         raise CheckpointError(
             f"{folder / 'encoder'}: not the encoder this policy was trained with (its weights changed since); "
             "restore it or retrain the policy"
+        )
+    expected = doc.get("encoder_config_sha256")  # folders written before it hold none
+    if expected is not None and file_sha256(folder / "encoder" / "config.json") != expected:
+        raise CheckpointError(
+            f"{folder / 'encoder' / 'config.json'}: not the encoder configuration this policy was trained with "
+            "(it changed since); restore it or retrain the policy"
         )
     model_config = typed_config(AttractorLSTMConfig, config, str(folder / "config.json"))
     model = build_and_load(lambda: AttractorLSTM(model_config), folder / "model.safetensors")

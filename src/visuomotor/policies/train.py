@@ -274,6 +274,37 @@ def demo_features(encoder: ImageEncoder, images: np.ndarray, batch: int = 256) -
     return torch.cat([encoder.encode(chw[i : i + batch]) for i in range(0, len(chw), batch)])
 
 
+#: The shortest demo train-policy takes: one step and the next, which the LSTM predicts from it.
+MIN_DEMO_STEPS = 2
+#: How far (rad) a recorded joint may lie past the task's limit: the simulated joints' limits are soft.
+LIMIT_TOLERANCE = 0.1
+
+
+def task_joint_limits(env_id: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The joint limits of the built-in task recorded as ``env_id`` (``None`` for another robot's data)."""
+    from visuomotor.envs import DEFAULT_ARM, ENV_ID
+
+    if env_id != ENV_ID:
+        return None
+    return np.asarray(DEFAULT_ARM.lower), np.asarray(DEFAULT_ARM.upper)
+
+
+def check_joint_limits(joints: np.ndarray, lower: np.ndarray, upper: np.ndarray, path: str, demo: str) -> None:
+    """A :class:`DatasetError` for joints ``[T, J]`` of another count than the task's, or beyond its limits
+    by more than :data:`LIMIT_TOLERANCE` (data of another robot, or degrees read as radians)."""
+    if joints.shape[1] != len(lower):
+        raise DatasetError(path, f"{joints.shape[1]} joints, the task's arm has {len(lower)}", demo)
+    beyond = (joints < lower - LIMIT_TOLERANCE) | (joints > upper + LIMIT_TOLERANCE)
+    if beyond.any():
+        t, j = (int(v) for v in np.argwhere(beyond)[0])
+        raise DatasetError(
+            path,
+            f"joint {j} = {float(joints[t, j]):.3f} rad at step {t} lies outside the task's limits "
+            f"[{lower[j]:.2f}, {upper[j]:.2f}]: data of another robot, or another unit (degrees?)",
+            demo,
+        )
+
+
 def load_demos(
     path: str, encoder: ImageEncoder, graph: TaskGraph | None = None
 ) -> tuple[list[dict[str, Any]], TaskGraph]:
@@ -286,10 +317,20 @@ def load_demos(
             raise DatasetError(path, "has no task graph; train-policy needs unit-labelled demos of a compound task")
         if len(ds) == 0:
             raise DatasetError(path, "holds no demos; record some with `visuomotor collect`")
+        limits = task_joint_limits(ds.env_id)
         for i in range(len(ds)):
             ep = ds.load(i)
             if not ep.units:
                 raise DatasetError(path, "has no unit labels; add them with `visuomotor label`", ds.keys[i])
+            if ep.num_samples < MIN_DEMO_STEPS:
+                raise DatasetError(
+                    path,
+                    f"{ep.num_samples} step(s): train-policy needs demos of at least {MIN_DEMO_STEPS} (a step and "
+                    "the next one the LSTM learns to predict)",
+                    ds.keys[i],
+                )
+            if limits is not None:
+                check_joint_limits(ep.joints, *limits, path, ds.keys[i])
             try:
                 check_units(ep.units, ep.num_samples, "units", graph)
             except ValueError as exc:
@@ -489,6 +530,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         "train": asdict(config),
         # Fingerprints: run refuses an encoder/ replaced after training; the data's, for the record.
         "encoder_sha256": hashlib.sha256(encoder_files["encoder/model.safetensors"]).hexdigest(),
+        "encoder_config_sha256": hashlib.sha256(encoder_files["encoder/config.json"]).hexdigest(),
         "data_sha256": data_sha256,
         "task_graph": graph.to_dict(),
         "decoding": decoding,
@@ -510,6 +552,7 @@ def train_policy(config: PolicyTrainConfig, resume: bool = False, progress: bool
         "seconds": seconds,
         "best_epoch": result["best_epoch"],
         "best_val_loss": result["best_val"],
+        "validated": bool(val_ids),
         "decoding": decoding,
     }
 

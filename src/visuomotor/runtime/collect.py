@@ -10,7 +10,7 @@ from typing import Any, Literal, get_args
 
 from tqdm import tqdm
 
-from visuomotor.data.episodes import Episode, EpisodeWriter
+from visuomotor.data.episodes import MAX_SEED, Episode, EpisodeWriter
 from visuomotor.envs import CONDITIONS, make_expert, make_task_env, task_geometry
 from visuomotor.envs.geometry import check_shift
 from visuomotor.envs.names import TASKS, Condition, Task
@@ -67,8 +67,10 @@ class CollectConfig:
             if self.task != "compound-push":
                 raise ValueError("CollectConfig.disturb_shift applies to compound-push only")
             self.disturb_shift = check_shift(self.disturb_shift)
-        if self.seed < 0:
-            raise ValueError(f"CollectConfig.seed must be >= 0 (episode i uses seed + i), got {self.seed}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(
+                f"CollectConfig.seed must lie in [0, {MAX_SEED}] (episode i uses seed + i), got {self.seed}"
+            )
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
 

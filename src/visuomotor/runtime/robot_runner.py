@@ -405,7 +405,8 @@ def run_robot(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run ``config.episodes`` episodes; write ``OUT/episodes.h5``, ``OUT/results.json`` (rewritten after
-    each episode, ``"complete": false`` until the last) and live step logs ``OUT/steps/episode_<i>.steps``
+    each episode, ``"complete": false`` until every episode asked for has its result) and live step logs
+    ``OUT/steps/episode_<i>.steps``
     (removed once the episode is in the HDF5 file). Stops at the first safe stop."""
     robot = check_robot(robot)
     out = Path(out)
@@ -431,14 +432,14 @@ def run_robot(
                     writer.append(recording)
                     log_path.unlink(missing_ok=True)
                 episodes.append(result)
-                atomic_write_json(out / "results.json", _results(config, episodes, done=i + 1 == config.episodes))
+                atomic_write_json(out / "results.json", _results(config, episodes))
                 if progress:
                     print(_line(result), file=sys.stderr)
                 if result.stopped:
                     break
     finally:
         writer.close()
-    doc = _results(config, episodes, done=True)
+    doc = _results(config, episodes)
     atomic_write_json(out / "results.json", doc)
     return doc
 
@@ -449,7 +450,9 @@ def _line(r: RobotEpisode) -> str:
     return f"episode {r.index}: {r.steps} steps, units {units}, success {r.success}{tail}"
 
 
-def _results(config: RobotRunConfig, episodes: list[RobotEpisode], done: bool) -> dict[str, Any]:
+def _results(config: RobotRunConfig, episodes: list[RobotEpisode]) -> dict[str, Any]:
+    """The ``results.json`` document; ``complete``: every episode asked for has its result (as in
+    ``run --task``), so a run a safe stop or a signal cut short says ``false``."""
     lat = np.concatenate([e.latencies for e in episodes]) * 1e3 if any(e.latencies for e in episodes) else np.zeros(0)
     known = [e.success for e in episodes if e.success is not None]
     return {
@@ -462,5 +465,5 @@ def _results(config: RobotRunConfig, episodes: list[RobotEpisode], done: bool) -
         else None,
         "overruns": sum(e.overruns for e in episodes),
         "per_episode": [e.summary() for e in episodes],
-        "complete": done,
+        "complete": len(episodes) == config.episodes,
     }

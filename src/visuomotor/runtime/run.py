@@ -13,6 +13,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from visuomotor.data.episodes import MAX_SEED
 from visuomotor.data.video import annotate, write_video
 from visuomotor.envs import (
     CONDITIONS,
@@ -73,8 +74,8 @@ class RunConfig:
             raise ValueError("RunConfig.distractor_parts applies to the distractor condition only")
         if self.episodes < 1:
             raise ValueError(f"RunConfig.episodes must be >= 1, got {self.episodes}")
-        if self.seed < 0:
-            raise ValueError(f"RunConfig.seed must be >= 0 (episode i uses seed + i), got {self.seed}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"RunConfig.seed must lie in [0, {MAX_SEED}] (episode i uses seed + i), got {self.seed}")
         if (self.min_pushes is not None or self.max_pushes is not None) and not self.positions():
             raise ValueError(
                 f"RunConfig.min_pushes / max_pushes: no {self.condition} start position needs between "
@@ -111,10 +112,14 @@ def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
         raise FileNotFoundError(f"--policy {spec!r}: no such policy folder (or pass --policy expert)")
     base = env.unwrapped
     space = command_space_of(base)
+    joints = int(base.observation_space["joints"].shape[0])
     if space.kind == "joint_position":
-        return load_policy_folder(spec, base.max_joint_step)
-    # The runner turns the predicted state into the robot's command; the policy's own check is per entry.
-    return load_policy_folder(spec, space.step_bounds(base.observation_space["joints"].shape[0], 1.0))
+        policy = load_policy_folder(spec, base.max_joint_step)
+    else:  # the runner turns the predicted state into the robot's command; the policy's own check is per entry
+        policy = load_policy_folder(spec, space.step_bounds(joints, 1.0))
+    image_size = int(base.observation_space["image"].shape[0])
+    policy.check_fits(joints, getattr(base, "task_graph", None), image_size, f"--task {task}")
+    return policy
 
 
 def run_episodes(

@@ -19,6 +19,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from visuomotor import jsonfile
 from visuomotor.configs import check_fields
 from visuomotor.data.files import fsync_file, process_running
 
@@ -82,7 +83,13 @@ def save_tensors(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
+    except Exception as exc:  # safetensors reports a full disk or a write error as its own SafetensorError
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(exc.errno, f"{path}: cannot write the weights ({exc.strerror or exc})") from exc
+        raise OSError(f"{path}: cannot write the weights ({exc}); is the disk full?") from exc
     os.replace(tmp, path)
 
 
@@ -122,22 +129,28 @@ def save_checkpoint(
     if staged.exists():
         shutil.rmtree(staged)
     staged.mkdir(parents=True)
-    save_tensors(staged / "model.safetensors", tensors)
-    for rel, content in (files or {}).items():
-        (staged / rel).parent.mkdir(parents=True, exist_ok=True)
-        (staged / rel).write_bytes(content)
-    doc = {
-        "format_version": CHECKPOINT_VERSION,
-        "kind": kind,
-        "model": model,
-        "config": config,
-        "weights_sha256": file_sha256(staged / "model.safetensors"),
-        **(extra or {}),
-    }
-    (staged / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
-    for path in staged.rglob("*"):
-        if path.is_file():
-            fsync_file(path)
+    try:
+        save_tensors(staged / "model.safetensors", tensors)
+        for rel, content in (files or {}).items():
+            (staged / rel).parent.mkdir(parents=True, exist_ok=True)
+            (staged / rel).write_bytes(content)
+        doc = {
+            "format_version": CHECKPOINT_VERSION,
+            "kind": kind,
+            "model": model,
+            "config": config,
+            "weights_sha256": file_sha256(staged / "model.safetensors"),
+            **(extra or {}),
+        }
+        (staged / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
+        for path in staged.rglob("*"):
+            if path.is_file():
+                fsync_file(path)
+    except BaseException as exc:  # before the commit point: the old checkpoint stays, nothing half-written
+        shutil.rmtree(staged, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise OSError(exc.errno, f"{folder}: the checkpoint could not be written ({exc.strerror or exc})") from exc
+        raise
     os.replace(staged / "model.safetensors", folder / "model.safetensors")  # the commit point
     _complete_staged(folder, staged)
     return folder
@@ -176,9 +189,9 @@ def read_checkpoint_config(folder: str | os.PathLike, kind: str) -> dict[str, An
     if not cfg_path.is_file():
         raise CheckpointError(f"{folder}: no config.json; not a visuomotor checkpoint folder")
     try:
-        doc = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{cfg_path}: not valid JSON ({exc})") from exc
+        doc = jsonfile.read(cfg_path)
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from exc
     if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict):
         raise CheckpointError(f"{cfg_path}: not a checkpoint configuration (a JSON object with a 'config' object)")
     version = doc.get("format_version")
