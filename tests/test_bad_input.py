@@ -101,7 +101,7 @@ def test_deeply_nested_json_in_an_attribute_a_config_file_or_a_checkpoint_is_a_c
     path = _copy(small_dataset, tmp_path / "d.h5")
     with h5py.File(path, "a") as f:
         f["data/demo_0"].attrs["reset_options"] = nested
-    with pytest.raises(DatasetError, match="reset_options.*nested too deeply"):
+    with pytest.raises(DatasetError, match=r"reset_options.*nested too deeply"):
         EpisodeDataset(path)
 
     config = tmp_path / "c.json"
@@ -113,7 +113,7 @@ def test_deeply_nested_json_in_an_attribute_a_config_file_or_a_checkpoint_is_a_c
     policy = tmp_path / "policy"
     shutil.copytree(small_policy, policy)
     (policy / "config.json").write_text(nested)
-    with pytest.raises(CheckpointError, match="config.json: JSON nested too deeply"):
+    with pytest.raises(CheckpointError, match=r"config\.json: JSON nested too deeply"):
         load_policy_folder(policy, 0.15)
 
 
@@ -167,6 +167,9 @@ def test_train_prints_a_train_loss_when_no_demo_is_held_out(small_dataset, small
     assert "train loss (no validation split)" in printed and "val loss" not in printed
 
 
+TRAIN_ENCODER = [sys.executable, "-m", "visuomotor.cli", "train-encoder"]
+
+
 def test_a_full_disk_while_saving_the_encoder_is_a_clear_error_and_leaves_no_checkpoint(small_dataset, tmp_path):
     out = tmp_path / "enc"
 
@@ -174,8 +177,7 @@ def test_a_full_disk_while_saving_the_encoder_is_a_clear_error_and_leaves_no_che
         resource.setrlimit(resource.RLIMIT_FSIZE, (64 << 10, 64 << 10))
 
     proc = subprocess.run(
-        [sys.executable, "-m", "visuomotor.cli", "train-encoder", "--data", str(small_dataset), "--out", str(out)]
-        + ["--epochs", "1", "--points", "8", "--quiet"],
+        [*TRAIN_ENCODER, "--data", str(small_dataset), "--out", str(out), "--epochs", "1", "--points", "8", "--quiet"],
         capture_output=True,
         text=True,
         timeout=300,
