@@ -263,6 +263,29 @@ def success_table(results: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def state_machine_table(results: dict[str, Any]) -> str:
+    """Per condition: strokes per episode (the expert's from the same starts beside, where measured), the
+    share of consecutive strokes with READY decoded between them and of steps decoded undefined."""
+    rows = [
+        "| condition | strokes per episode | strokes: episodes with 0 / 1 / 2 / 3+ | READY decoded between strokes "
+        "| steps decoded undefined |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for c, v in results["conditions"].items():
+        m = v.get("state_machine")
+        if not m or "strokes_per_episode" not in m:
+            continue
+        hist = m["strokes_histogram"]
+        spread = [hist.get(str(k), 0) for k in range(3)] + [sum(n for k, n in hist.items() if int(k) >= 3)]
+        share = m.get("ready_between_strokes_share")
+        between = "-" if share is None else f"{share * 100:.0f}%"
+        undefined = f"{m['undefined_share'] * 100:.0f}%" if "undefined_share" in m else "-"
+        rows.append(
+            f"| {c} | {m['strokes_per_episode']:.2f} | {' / '.join(map(str, spread))} | {between} | {undefined} |"
+        )
+    return "\n".join(rows) if len(rows) > 2 else ""
+
+
 def _selection_line(doc: dict[str, Any]) -> str:
     scores = ", ".join(f"{c['successes']}" for c in doc["candidates"])
     return (
@@ -284,6 +307,17 @@ def _report(config: DemoConfig, collected: dict, summary: dict, results: dict, a
         success_table(results),
         "",
         *([_selection_line(results["policy_candidates"]), ""] if "policy_candidates" in results else []),
+        *(
+            [
+                "The state machine in closed loop (strokes: the paddle's advances toward the goal, each after "
+                "backing off, counted from the simulator; the expert makes 2.2 per trained episode):",
+                "",
+                state_machine_table(results),
+                "",
+            ]
+            if state_machine_table(results)
+            else []
+        ),
         (f"Control step (encode + LSTM step): median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms." if lat else ""),
         "",
         "Closed-loop joint trajectory against the expert's from the same start (RMSE step by step over the "

@@ -32,6 +32,34 @@ class EpisodeResult:
     #: The task graph (``env.unwrapped.task_graph``): names the units ``env_states`` pass through.
     graph: TaskGraph | None = None
     stopped: str | None = None
+    #: The paddle's tip ``[steps, 3]`` after each command (compound-push), for the strokes.
+    tips: np.ndarray | None = None
+    #: The block's y ``[steps]`` after each command (compound-push): a stroke moves it.
+    block_y: np.ndarray | None = None
+
+    @functools.cached_property
+    def strokes(self) -> list[tuple[int, int]] | None:
+        """The paddle's strokes (:func:`~visuomotor.evaluation.state_machine.strokes`), where tips were kept."""
+        from visuomotor.envs.geometry import DEFAULT_TASK
+        from visuomotor.evaluation.state_machine import strokes
+
+        return None if self.tips is None else strokes(self.tips, DEFAULT_TASK.tip_low_z, self.block_y)
+
+    def state_machine(self) -> dict[str, Any]:
+        """The episode's state-machine figures: strokes; with a decoded state per step, the strokes with
+        ``READY`` decoded between them and the share of steps decoded ``undefined``."""
+        from visuomotor.evaluation.state_machine import ready_between
+        from visuomotor.policies.runner import UNDEFINED
+
+        doc: dict[str, Any] = {}
+        if self.strokes is not None:
+            doc["strokes"] = len(self.strokes)
+        if self.decoded:
+            if self.strokes is not None:
+                between = ready_between(self.strokes, self.decoded)
+                doc["ready_between_strokes"] = [sum(between), len(between)]
+            doc["undefined_share"] = round(sum(s == UNDEFINED for s in self.decoded) / len(self.decoded), 4)
+        return doc
 
     def summary(self) -> dict[str, Any]:
         doc: dict[str, Any] = {
@@ -62,6 +90,7 @@ class EpisodeResult:
                 doc["latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
         if self.stopped:
             doc["stopped"] = self.stopped
+        doc.update(self.state_machine())
         return doc
 
     @functools.cached_property
@@ -84,6 +113,25 @@ def _distinct(results: list[EpisodeResult]) -> tuple[int, int]:
         end = None if pose is None else tuple(np.round(np.asarray(pose, dtype=np.float64), 9).tolist())
         keys.add((r.position, r.success, r.steps, end))
     return len(keys), sum(key[1] for key in keys)
+
+
+def state_machine_summary(results: list[EpisodeResult]) -> dict[str, Any]:
+    """Over the episodes: strokes per episode (mean, and their distribution), the share of consecutive
+    strokes with ``READY`` decoded between them, and the share of steps decoded ``undefined``."""
+    rows = [r.state_machine() for r in results]
+    doc: dict[str, Any] = {}
+    counts = [row["strokes"] for row in rows if "strokes" in row]
+    if counts:
+        doc["strokes_per_episode"] = float(np.mean(counts))
+        doc["strokes_histogram"] = {str(k): int(v) for k, v in zip(*np.unique(counts, return_counts=True), strict=True)}
+    pairs = [row["ready_between_strokes"] for row in rows if "ready_between_strokes" in row]
+    if pairs:
+        total = sum(p[1] for p in pairs)
+        doc["ready_between_strokes_share"] = (sum(p[0] for p in pairs) / total) if total else None
+    steps = [(r.decoded, row["undefined_share"]) for r, row in zip(results, rows, strict=True) if r.decoded]
+    if steps:
+        doc["undefined_share"] = float(sum(len(d) * share for d, share in steps) / sum(len(d) for d, _ in steps))
+    return doc
 
 
 def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, Any]:
@@ -120,6 +168,9 @@ def success_summary(condition: str, results: list[EpisodeResult]) -> dict[str, A
             "regrasped": sum(r.final_info["grasps"]["regrasped"] > 0 for r in lost),
             "succeeded": sum(r.success for r in lost),
         }
+    machine = state_machine_summary(results)
+    if machine:
+        doc["state_machine"] = machine
     if results and results[0].decoded is not None and any(r.latencies for r in results):
         lat = np.concatenate([r.latencies for r in results]) * 1e3
         doc["control_latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}

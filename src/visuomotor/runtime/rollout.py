@@ -38,6 +38,9 @@ class EnvRobot:
         self.states: list[np.ndarray] = []
         self.env_states: list[str | None] = [info["attractor"]]
         self.frames: list[np.ndarray] | None = [obs["image"]] if frames else None
+        #: The paddle's tip after each command, where the task reports it (the strokes are counted from it).
+        self.tips: list[np.ndarray] = []
+        self.block_y: list[float] = []
 
     @property
     def control_period(self) -> float:
@@ -59,6 +62,9 @@ class EnvRobot:
             self.states.append(self.base.get_state())
         self._obs, _, self.terminated, self.truncated, self.info = self.env.step(command)
         self.env_states.append(self.info["attractor"])
+        if "tip" in self.info:
+            self.tips.append(np.asarray(self.info["tip"], dtype=np.float64))
+            self.block_y.append(float(self.info["block_pose"][1]))
         if self.frames is not None:
             self.frames.append(self._obs["image"])
         return command
@@ -120,6 +126,8 @@ def rollout(
         decoded=result.states if hasattr(policy, "states") else None,
         stopped=result.stopped,
         graph=getattr(robot.base, "task_graph", None),
+        tips=np.stack(robot.tips) if robot.tips else None,
+        block_y=np.asarray(robot.block_y) if robot.block_y else None,
     )
 
 

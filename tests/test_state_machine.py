@@ -1,0 +1,73 @@
+"""The closed-loop state-machine figures: strokes counted from the simulator's paddle, READY decoded
+between strokes, the undefined share, the edit distance; in ``run --json`` and the demo's report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from visuomotor.cli import main
+from visuomotor.envs import make_expert, make_task_env
+from visuomotor.evaluation.state_machine import edit_distance, ready_between, strokes
+from visuomotor.runtime.rollout import rollout
+
+
+@pytest.mark.parametrize(
+    ("condition", "position"),
+    [("trained", (0.0, 0.04)), ("trained", (0.0, 0.0)), ("trained", (-0.04, -0.04)), ("disturbed", (0.02, 0.02))],
+)
+def test_the_strokes_counted_from_the_paddle_are_the_experts_labelled_pushes(condition, position):
+    env = make_task_env()
+    try:
+        r = rollout(env, make_expert("compound-push", env.unwrapped), 1, {"condition": condition, "position": position})
+    finally:
+        env.close()
+    assert r.success and r.strokes is not None
+    pushes = [u for u in r.units if u.name == "push"]
+    assert len(r.strokes) == len(pushes) >= 1
+    for (first, last), unit in zip(r.strokes, pushes, strict=True):  # each stroke ends inside its push unit
+        assert first < last and unit.t_start <= last <= unit.t_end
+    assert r.summary()["strokes"] == len(pushes)
+
+
+def test_strokes_need_a_back_off_and_ignore_lifts_and_sideways_moves():
+    low, y = 0.02, np.r_[np.linspace(-0.08, -0.03, 10), np.full(3, -0.03)]
+    one = np.c_[np.zeros_like(y), y, np.full_like(y, low)]
+    assert strokes(one, low) == [(0, 9)]
+    jitter = one.copy()
+    jitter[10:, 1] -= 0.002  # backing off 2 mm and advancing again is not a new stroke
+    jitter = np.r_[jitter, jitter[-1:] + [0, 0.012, 0]]
+    assert len(strokes(jitter, low)) == 1
+    again = np.r_[one, one[-1:] + [0, -0.008, 0], one[-1:] + [0, 0.03, 0]]  # backs off 8 mm, pushes again
+    assert len(strokes(again, low)) == 2
+    lifted = again.copy()
+    lifted[-2:, 2] = 0.1  # the same motion in the air (the return home) is no stroke
+    assert len(strokes(lifted, low)) == 1
+    sideways = again.copy()
+    sideways[:, 0] = 0.05  # off the centre line (a relocation)
+    assert strokes(sideways, low) == []
+
+
+def test_ready_between_and_edit_distance():
+    decoded = ["HOME", "undefined", "READY", "undefined", "undefined", "READY", "undefined", "undefined", "HOME"]
+    assert ready_between([(2, 3), (5, 6)], decoded) == [True]  # READY at step 5, where the second begins
+    assert ready_between([(2, 3), (4, 4), (6, 7)], decoded) == [False, True]
+    assert edit_distance(["approach", "push", "push", "finish"], ["approach", "push", "finish"]) == 1
+    assert edit_distance([], ["a", "b"]) == 2 and edit_distance(["a", "b"], ["b", "a"]) == 2
+    assert edit_distance(["a", "b", "c"], ["a", "b", "c"]) == 0
+
+
+def test_run_json_has_the_state_machine_figures_for_a_learned_policy(small_policy, tmp_path):
+    out = tmp_path / "r.json"
+    assert main(["run", "--policy", str(small_policy), "--episodes", "2", "--json", str(out), "--quiet"]) in (0, 3)
+    doc = json.loads(out.read_text())
+    machine = doc["state_machine"]
+    assert {"strokes_per_episode", "strokes_histogram", "undefined_share"} <= set(machine)
+    assert 0.0 <= machine["undefined_share"] <= 1.0
+    assert sum(machine["strokes_histogram"].values()) == 2
+    for row in doc["per_episode"]:
+        assert row["strokes"] >= 0 and 0.0 <= row["undefined_share"] <= 1.0
+        done, pairs = row["ready_between_strokes"]
+        assert 0 <= done <= pairs == max(0, row["strokes"] - 1)
