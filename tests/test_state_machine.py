@@ -38,9 +38,11 @@ def test_strokes_need_a_back_off_and_ignore_lifts_and_sideways_moves():
     assert strokes(one, low) == [(0, 9)]
     jitter = one.copy()
     jitter[10:, 1] -= 0.002  # backing off 2 mm and advancing again is not a new stroke
-    jitter = np.r_[jitter, jitter[-1:] + [0, 0.012, 0]]
+    jitter = np.r_[jitter, jitter[-1:] + np.array([0, 0.012, 0])]
     assert len(strokes(jitter, low)) == 1
-    again = np.r_[one, one[-1:] + [0, -0.008, 0], one[-1:] + [0, 0.03, 0]]  # backs off 8 mm, pushes again
+    again = np.r_[
+        one, one[-1:] + np.array([0, -0.008, 0]), one[-1:] + np.array([0, 0.03, 0])
+    ]  # backs off 8 mm, pushes again
     assert len(strokes(again, low)) == 2
     lifted = again.copy()
     lifted[-2:, 2] = 0.1  # the same motion in the air (the return home) is no stroke
