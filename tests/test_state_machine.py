@@ -73,3 +73,26 @@ def test_run_json_has_the_state_machine_figures_for_a_learned_policy(small_polic
         assert row["strokes"] >= 0 and 0.0 <= row["undefined_share"] <= 1.0
         done, pairs = row["ready_between_strokes"]
         assert 0 <= done <= pairs == max(0, row["strokes"] - 1)
+
+
+def test_jittered_starts_make_every_episode_its_own_and_the_expert_still_succeeds(tmp_path):
+    env = make_task_env()
+    options = {"position": (0.0, 0.0), "position_jitter": 0.003, "joint_noise": 0.01}
+    try:
+        starts = []
+        for seed in (0, 1, 2, 0):
+            _, info = env.reset(seed=seed, options=options)
+            base = env.unwrapped
+            starts.append((tuple(base.block_pose()[:2]), tuple(base.joints())))
+            assert info["attractor"] == "HOME" and np.max(np.abs(base.block_pose()[:2])) <= 0.003
+            assert 0 < np.max(np.abs(base.joints() - base.home)) <= 0.02 + 1e-9  # clipped at 2 std
+        assert len(set(starts[:3])) == 3 and starts[3] == starts[0]  # its own per seed, the same again
+        with pytest.raises(ValueError, match="position_jitter"):
+            env.reset(seed=0, options={"position": (0.0, 0.0), "position_jitter": 0.01})
+    finally:
+        env.close()
+    out = tmp_path / "r.json"
+    varied = ["--position-jitter", "0.003", "--joint-noise", "0.01", "--episodes", "4", "--json", str(out)]
+    assert main(["run", "--policy", "expert", *varied, "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["success_rate"] == 1.0 and "distinct_episodes" not in doc  # 4 of 4 distinct, all solved

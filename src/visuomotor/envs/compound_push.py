@@ -147,11 +147,17 @@ class CompoundPushEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"condition", "position", "distractor_parts", "disturb_shift"}
+        allowed = {"condition", "position", "distractor_parts", "disturb_shift", "position_jitter", "joint_noise"}
+        unknown = set(options) - allowed
         if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {sorted(allowed)}")
+        jitter, noise = (float(options.get(k) or 0.0) for k in ("position_jitter", "joint_noise"))
+        max_jitter = self.task.centre_line_half - 0.001  # 1 mm short of the line's edge
+        if not (0.0 <= jitter <= max_jitter and 0.0 <= noise <= self.task.home_tol / 4):
             raise ValueError(
-                f"unknown reset options {sorted(unknown)}; allowed: 'condition', 'position', 'distractor_parts', "
-                "'disturb_shift'"
+                f"reset options position_jitter {jitter} (at most {max_jitter:.3f} m, so a start "
+                f"keeps its side of the centre line) and joint_noise {noise} (at most {self.task.home_tol / 4} "
+                "rad, so the arm starts at HOME) must be >= 0"
             )
         parts = options.get("distractor_parts") or "both"
         if parts not in DISTRACTOR_PARTS:
@@ -181,6 +187,15 @@ class CompoundPushEnv(gym.Env):
                 "shift": float(self.np_random.uniform(slo, shi)) * float(self.np_random.choice([-1.0, 1.0])),
                 "y0": py,
             }
+        if jitter > 0 or noise > 0:  # this episode's own variation of its start, drawn from its seed
+            shift = self.np_random.uniform(-jitter, jitter, 2) if jitter > 0 else np.zeros(2)
+            self.data.qpos[self._block_qpos : self._block_qpos + 2] = [px + shift[0], py + shift[1]]
+            if self._disturb is not None:
+                self._disturb["y0"] = py + float(shift[1])
+            if noise > 0:
+                q = self.home + np.clip(self.np_random.normal(0.0, noise, len(self.home)), -2 * noise, 2 * noise)
+                self.data.qpos[self._arm_qpos] = q
+                self.data.ctrl[:] = q
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
         self._prev_tip = self.tip().copy()

@@ -58,6 +58,11 @@ class RunConfig:
     max_pushes: int | None = None
     #: The distractor condition's parts shown (``object``, ``table`` or ``both``; a diagnostic).
     distractor_parts: DistractorPart = "both"
+    #: compound-push: each episode's block starts up to this far (m, uniform in x and y) from its cell's
+    #: position, drawn from the episode's seed, so no two episodes repeat (0: the deterministic starts).
+    position_jitter: float = 0.0
+    #: compound-push: noise (std, rad, clipped at 2 std) on each joint of the arm's HOME start posture.
+    joint_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -70,6 +75,10 @@ class RunConfig:
             raise ValueError(
                 f"RunConfig.distractor_parts must be one of {list(DISTRACTOR_PARTS)}, got {self.distractor_parts!r}"
             )
+        if (self.position_jitter or self.joint_noise) and self.task != "compound-push":
+            raise ValueError(f"RunConfig.position_jitter / joint_noise: compound-push's, not {self.task!r}'s")
+        if not (0.0 <= self.position_jitter < float("inf") and 0.0 <= self.joint_noise < float("inf")):
+            raise ValueError("RunConfig.position_jitter and joint_noise must be finite and >= 0")
         if self.distractor_parts != "both" and self.condition != "distractor":
             raise ValueError("RunConfig.distractor_parts applies to the distractor condition only")
         if self.episodes < 1:
@@ -99,6 +108,10 @@ class RunConfig:
         options: dict[str, Any] = {"condition": self.condition, "position": (float(x), float(y))}
         if self.distractor_parts != "both":
             options["distractor_parts"] = self.distractor_parts
+        if self.position_jitter > 0:
+            options["position_jitter"] = self.position_jitter
+        if self.joint_noise > 0:
+            options["joint_noise"] = self.joint_noise
         return options
 
 
