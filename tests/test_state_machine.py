@@ -96,3 +96,37 @@ def test_jittered_starts_make_every_episode_its_own_and_the_expert_still_succeed
     assert main(["run", "--policy", "expert", *varied, "--quiet"]) == 0
     doc = json.loads(out.read_text())
     assert doc["success_rate"] == 1.0 and "distinct_episodes" not in doc  # 4 of 4 distinct, all solved
+
+
+def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tmp_path):
+    from visuomotor.runtime.probe import branch_scenes, closed_loop_analysis, format_probe, probe_unit
+    from visuomotor.runtime.run import load_policy
+
+    from visuomotor.training.loop import one_torch_thread
+
+    env = make_task_env()
+    try:
+        scenes = branch_scenes(env, per_condition=1)
+        # Every branch of the graph appears, each scene with the arm at rest in its unit's start state.
+        assert {(s.at, s.expected) for s in scenes} >= {
+            ("HOME", "approach"),
+            ("HOME", "approach_relocate"),
+            ("AT_BLOCK", "relocate"),
+            ("READY", "push"),
+            ("READY", "finish"),
+        }
+        policy = load_policy(str(small_policy), env)
+        with one_torch_thread():
+            started = probe_unit(policy, env, scenes[0], policy.graph)
+        assert started in {*policy.graph.unit_names, "stays", "none", "stopped"}
+    finally:
+        env.close()
+    doc = closed_loop_analysis(str(small_policy), str(tmp_path), probe_starts=1, episodes=1)
+    probe = doc["vision_probe"]
+    assert sum(sum(r.values()) for rows in probe["confusion"].values() for r in rows.values()) == len(scenes)
+    assert all(0.0 <= v["follows_scene"] <= 1.0 for v in probe["per_attractor"].values())
+    cl = doc["closed_loop_attractors"]
+    assert cl["episodes"] == 1 and cl["steps_at_rest"] >= 1 and cl["in_E"] >= 0
+    assert json.loads((tmp_path / "closed_loop.json").read_text()) == json.loads(json.dumps(doc))
+    assert (tmp_path / "pca_closed_loop.png").stat().st_size > 1000
+    assert "follows the scene" in format_probe(doc)

@@ -323,6 +323,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         f"mean ||H_p(T) - H_q(0)||: pairs in E {d['in_E']:.3f}, pairs not in E {d['not_in_E']:.3f} "
         f"(ratio {d['ratio']:.2f}); figures in {args.out}"
     )
+    if args.probe_starts > 0 or args.closed_loop_episodes > 0:
+        from visuomotor.runtime.probe import closed_loop_analysis, format_probe
+
+        print(format_probe(closed_loop_analysis(args.policy, args.out, args.probe_starts, args.closed_loop_episodes)))
     return 0
 
 
@@ -485,6 +489,20 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--policy", required=True)
     an.add_argument("--data", required=True)
     an.add_argument("--out", required=True)
+    an.add_argument(
+        "--probe-starts",
+        type=int,
+        default=10,
+        metavar="N",
+        help="the vision probe: scenes from N expert episodes per condition (0: no probe; compound-push)",
+    )
+    an.add_argument(
+        "--closed-loop-episodes",
+        type=int,
+        default=10,
+        metavar="N",
+        help="hidden states at rest in N closed-loop episodes against their attractors (0: none)",
+    )
     an.set_defaults(func=cmd_analyze)
 
     return p

@@ -110,6 +110,14 @@ class AttractorPolicy:
         self.distances: list[float] = []
         self.hidden: list[np.ndarray] = []
 
+    def set_state(self, state: str) -> None:
+        """Put the hidden state at ``state``'s attractor (its learned initial state), as after a unit that
+        ended there (the vision probe)."""
+        idx = torch.tensor([self.model.state_index(state)])
+        with torch.no_grad():
+            h, c = self.model.initial_state(idx)
+            self.hc = (h.clone(), c.clone())
+
     @torch.no_grad()
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         image = torch.from_numpy(np.ascontiguousarray(observation["image"])).permute(2, 0, 1)[None]

@@ -1,0 +1,243 @@
+"""Does vision choose the next unit? And do closed-loop hidden states sit at their attractors?
+
+**The vision probe** (docs/policy.md, "Vision chooses the next unit"). A scene is a state of the task at a
+boundary between two of the expert's units: the arm at rest in an attractor state (``HOME``, ``READY``,
+``AT_BLOCK``) and the block where that expert episode left it, so the scene itself shows which unit comes
+next (at ``READY``: the block short of the goal -> ``push``, in the goal -> ``finish``, shoved off the line
+-> ``recover``; at ``HOME``: on the line -> ``approach``, off it -> ``approach_relocate``). The policy's
+hidden state is set to that state's attractor — the state every unit arriving there is trained to end in,
+so it carries nothing of the scene — and the policy runs closed loop from the scene until the arm comes to
+rest in an attractor state again. The unit it started is named by the simulator's account of those rests
+(the task graph's unit between the two states: decoder-independent), ``stays`` when the arm never leaves
+its state, ``none`` when it reaches no attractor state in the horizon. The confusion table per attractor
+counts, for each unit the scene calls for, the units the policy started.
+
+**Closed-loop attractor figures.** Over closed-loop episodes, at every step where the simulator says the
+arm rests in a state q, the hidden state's distance to q's attractor (in E: where the constraint ties it)
+against its distance to the other attractors (not in E): the per-unit figure of ``analyze`` measured on
+the states the policy actually visits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from visuomotor.envs import CONDITIONS, condition_positions, make_expert
+from visuomotor.envs.task_graph import TaskGraph
+from visuomotor.policies.runner import UNDEFINED, AttractorPolicy, units_from_states
+from visuomotor.robot import UnsafeCommandError
+from visuomotor.runtime.rollout import rollout
+from visuomotor.training.loop import one_torch_thread
+
+#: Steps a probe trial may take to reach the next attractor state (the expert's longest unit is ~30).
+PROBE_HORIZON = 60
+
+
+@dataclass
+class Scene:
+    """A boundary of an expert episode: reset with ``seed`` / ``options``, then ``state``."""
+
+    seed: int
+    options: dict[str, Any]
+    state: np.ndarray
+    at: str
+    expected: str
+
+
+def branch_scenes(env: gym.Env, per_condition: int = 10, seed: int = 20_000) -> list[Scene]:
+    """The unit boundaries of expert episodes (``per_condition`` starts of each condition, on and off the
+    centre line in turn; seeds from ``seed``, off the evaluated ones') where the arm rests in the unit's
+    start state."""
+    base: Any = env.unwrapped  # the task env: set_state, observe, attractor
+    expert = make_expert("compound-push", base)
+    scenes: list[Scene] = []
+    k = 0
+    for condition in CONDITIONS:
+        positions = condition_positions(condition)
+        on = [p for p in positions if base.task.on_line(p[0])]
+        off = [p for p in positions if not base.task.on_line(p[0])]
+        for i in range(per_condition):
+            pool = on if (i % 2 == 0 and on) or not off else off
+            options = {"condition": condition, "position": pool[(5 * (i // 2)) % len(pool)]}
+            r = rollout(env, expert, seed + k, options, record=True)
+            k += 1
+            if not r.success or r.episode is None or r.episode.units is None:
+                continue
+            # The scene is replayed without the shove (it already happened, or it would happen again).
+            replay = {**options, "condition": "trained" if condition == "disturbed" else condition}
+            for unit in r.episode.units:
+                state = r.episode.states[unit.t_start]
+                env.reset(seed=seed + k - 1, options=replay)
+                base.set_state(state)
+                if base.attractor() == unit.from_state:
+                    scenes.append(Scene(seed + k - 1, replay, state, unit.from_state, unit.name))
+    return scenes
+
+
+def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskGraph) -> str:
+    """The unit the policy starts from ``scene`` with its hidden state at the scene's attractor."""
+    base: Any = env.unwrapped  # the task env: set_state, observe, attractor
+    env.reset(seed=scene.seed, options=scene.options)
+    base.set_state(scene.state)
+    obs = base.observe()
+    policy.reset(scene.seed)
+    policy.set_state(scene.at)
+    states: list[str] = []
+    for _ in range(PROBE_HORIZON):
+        try:
+            action = policy.act(obs)
+        except UnsafeCommandError:
+            return "stopped"
+        obs, _, terminated, truncated, info = env.step(action)
+        states.append(info["attractor"] or UNDEFINED)
+        units = units_from_states(states, graph, scene.at)
+        if units:
+            return units[0].name
+        if terminated or truncated:
+            break
+    return "stays" if all(s in (scene.at, UNDEFINED) for s in states) and states.count(scene.at) else "none"
+
+
+def vision_probe(policy: AttractorPolicy, env: gym.Env, scenes: list[Scene]) -> dict[str, Any]:
+    """The confusion table per attractor: ``{state: {expected unit: {started unit: count}}}``, and the
+    share of trials per attractor whose started unit is the one the scene calls for."""
+    graph = policy.graph
+    table: dict[str, dict[str, dict[str, int]]] = {}
+    for scene in scenes:
+        started = probe_unit(policy, env, scene, graph)
+        row = table.setdefault(scene.at, {}).setdefault(scene.expected, {})
+        row[started] = row.get(started, 0) + 1
+    follows = {}
+    for state, rows in table.items():
+        total = sum(sum(r.values()) for r in rows.values())
+        right = sum(r.get(expected, 0) for expected, r in rows.items())
+        follows[state] = {"trials": total, "follows_scene": right / total if total else None}
+    return {"confusion": table, "per_attractor": follows, "horizon": PROBE_HORIZON}
+
+
+@torch.no_grad()
+def closed_loop_attractors(
+    policy: AttractorPolicy, env: gym.Env, episodes: int = 10, seed: int = 0
+) -> tuple[dict[str, Any], np.ndarray, list[str]]:
+    """Over ``episodes`` trained-condition episodes: at every step the simulator has the arm at rest in a
+    state q, the hidden state's mean distance to q's attractor (in E) and to the others (not in E).
+    Returns the figures, and those hidden states ``[N, 2H]`` with their states (for a plot)."""
+    attractors = policy.decoder.attractors
+    names = list(policy.decoder.names)
+    positions = condition_positions("trained")
+    in_e: list[float] = []
+    not_e: list[float] = []
+    per_state: dict[str, list[float]] = {}
+    hidden_at: list[np.ndarray] = []
+    labels: list[str] = []
+    for i in range(episodes):
+        r = rollout(env, policy, seed + i, {"condition": "trained", "position": positions[i % len(positions)]})
+        for h, q in zip(policy.hidden, r.env_states, strict=False):  # hidden[t]: after seeing observation t
+            if q is None or q not in names:
+                continue
+            d = np.linalg.norm(attractors - h[None], axis=1)
+            own = names.index(q)
+            in_e.append(float(d[own]))
+            not_e.extend(float(v) for j, v in enumerate(d) if j != own)
+            per_state.setdefault(q, []).append(float(d[own]))
+            hidden_at.append(h)
+            labels.append(q)
+    mean_in = float(np.mean(in_e)) if in_e else float("nan")
+    mean_not = float(np.mean(not_e)) if not_e else float("nan")
+    doc = {
+        "episodes": episodes,
+        "steps_at_rest": len(in_e),
+        "in_E": mean_in,
+        "not_in_E": mean_not,
+        "ratio": mean_in / mean_not if not_e and mean_not > 0 else float("nan"),
+        "per_state": {q: {"steps": len(v), "mean_distance": float(np.mean(v))} for q, v in sorted(per_state.items())},
+        "threshold": float(policy.decoder.threshold),
+    }
+    return doc, np.asarray(hidden_at), labels
+
+
+def _closed_loop_figures(policy: AttractorPolicy, env: gym.Env, probe_starts: int, episodes: int) -> dict[str, Any]:
+    doc: dict[str, Any] = {}
+    if probe_starts > 0:
+        doc["vision_probe"] = vision_probe(policy, env, branch_scenes(env, probe_starts))
+    if episodes > 0:
+        doc["closed_loop_attractors"], points, labels = closed_loop_attractors(policy, env, episodes)
+        doc["_points"] = (points, labels)
+    return doc
+
+
+def closed_loop_analysis(
+    policy_dir: str, out: str, probe_starts: int = 10, episodes: int = 10, image_size: int = 64
+) -> dict[str, Any]:
+    """The vision probe (``probe_starts`` expert episodes per condition make its scenes) and the
+    closed-loop attractor figures (``episodes`` episodes) of a compound-push policy; written to
+    ``OUT/closed_loop.json`` and ``OUT/pca_closed_loop.png``."""
+    from pathlib import Path
+
+    from visuomotor.envs import make_task_env
+    from visuomotor.evaluation.analyze import pca
+    from visuomotor.runtime.run import load_policy
+    from visuomotor.training.checkpoint import atomic_write_json
+
+    env = make_task_env("compound-push", image_size=image_size)
+    try:
+        policy = load_policy(policy_dir, env)
+        if not isinstance(policy, AttractorPolicy):
+            raise ValueError("the vision probe and the closed-loop figures need a multiple-attractor LSTM policy")
+        with one_torch_thread():  # one small step at a time: a second thread only waits (as the demo's runs)
+            doc = _closed_loop_figures(policy, env, probe_starts, episodes)
+    finally:
+        env.close()
+    points, labels = doc.pop("_points", (np.zeros((0, 1)), []))
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out_dir / "closed_loop.json", doc)
+    if episodes > 0 and len(points):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        att = policy.decoder.attractors
+        mean, axes, ratio = pca(np.concatenate([points, att]), 2)
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for q in sorted(set(labels)):
+            sel = (points[np.array(labels) == q] - mean) @ axes.T
+            ax.scatter(sel[:, 0], sel[:, 1], s=6, label=f"at rest in {q} (closed loop)")
+        a = (att - mean) @ axes.T
+        ax.scatter(a[:, 0], a[:, 1], marker="*", s=160, c="k", label="attractors")
+        for name, (x, y) in zip(policy.decoder.names, a, strict=True):
+            ax.annotate(name, (x, y))
+        ax.set_xlabel(f"PC1 ({ratio[0]:.0%})")
+        ax.set_ylabel(f"PC2 ({ratio[1]:.0%})")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / "pca_closed_loop.png", dpi=100)
+        plt.close(fig)
+    return doc
+
+
+def format_probe(doc: dict[str, Any]) -> str:
+    """The confusion tables and the closed-loop distances as text."""
+    lines = []
+    probe = doc.get("vision_probe")
+    if probe:
+        for state, rows in sorted(probe["confusion"].items()):
+            share = probe["per_attractor"][state]["follows_scene"]
+            lines.append(f"at {state}: the started unit follows the scene in {share:.0%} of trials")
+            for expected, started in sorted(rows.items()):
+                counts = ", ".join(f"{u} {n}" for u, n in sorted(started.items(), key=lambda kv: -kv[1]))
+                lines.append(f"  scene calls for {expected}: started {counts}")
+    cl = doc.get("closed_loop_attractors")
+    if cl:
+        lines.append(
+            f"closed loop, {cl['steps_at_rest']} steps at rest: hidden state to its state's attractor "
+            f"{cl['in_E']:.3f}, to the others {cl['not_in_E']:.3f} (ratio {cl['ratio']:.2f}; decoding "
+            f"threshold {cl['threshold']:.3f})"
+        )
+    return "\n".join(lines)
