@@ -101,7 +101,6 @@ def test_jittered_starts_make_every_episode_its_own_and_the_expert_still_succeed
 def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tmp_path):
     from visuomotor.runtime.probe import branch_scenes, closed_loop_analysis, format_probe, probe_unit
     from visuomotor.runtime.run import load_policy
-
     from visuomotor.training.loop import one_torch_thread
 
     env = make_task_env()
