@@ -213,14 +213,7 @@ class SocketRobot:
                 raise RobotConnectionError(f"the robot server's command_space {space!r}: {exc}") from exc
 
     def _greet(self, token: str | None, token_file: str | None) -> None:
-        try:
-            hello, _ = recv_message(self._sock)
-        except TimeoutError as exc:
-            raise RobotConnectionError(
-                f"the robot server at {self.address} did not greet (a server of protocol 1?)"
-            ) from exc
-        except (OSError, ValueError) as exc:
-            raise RobotConnectionError(f"the robot server at {self.address} failed: {exc}") from exc
+        hello, _ = self._reply("did not greet (a server of protocol 1?)")
         if "error" in hello:
             raise RobotConnectionError(f"robot server at {self.address}: {hello['error']}")
         if hello.get("version") != PROTOCOL_VERSION:
@@ -239,18 +232,23 @@ class SocketRobot:
                 f"{exc} (the token is not the server's: copy its token file, or pass token=... / token_file=...)"
             ) from exc
 
+    def _reply(self, late: str) -> tuple[dict[str, Any], bytes]:
+        """The server's next message; a :class:`RobotConnectionError` saying ``late`` after the timeout."""
+        try:
+            return recv_message(self._sock)
+        except TimeoutError as exc:
+            raise RobotConnectionError(f"the robot server at {self.address} {late}") from exc
+        except RobotConnectionError:
+            raise
+        except (OSError, ValueError) as exc:
+            raise RobotConnectionError(f"the robot server at {self.address} failed: {exc}") from exc
+
     def _call(self, request: dict[str, Any]) -> tuple[dict[str, Any], bytes]:
         try:
             send_message(self._sock, request)
-            reply, payload = recv_message(self._sock)
-        except TimeoutError as exc:
-            raise RobotConnectionError(
-                f"the robot server at {self.address} did not answer {request['op']!r} in time"
-            ) from exc
-        except (OSError, ValueError) as exc:
-            if isinstance(exc, RobotConnectionError):
-                raise
+        except OSError as exc:
             raise RobotConnectionError(f"the robot server at {self.address} failed: {exc}") from exc
+        reply, payload = self._reply(f"did not answer {request['op']!r} in time")
         if "error" in reply:
             raise RobotConnectionError(f"robot server: {reply['error']}")
         return reply, payload
@@ -418,6 +416,8 @@ class RobotServer:
             return False
         conn.settimeout(5.0)  # sends; a client that stops reading its replies is dropped
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self._client is not None and self._client_left():
+            self._drop(selector, None)  # it closed before this one connected: not busy
         if self._client is not None:
             with conn:
                 _send_quietly(conn, {"error": "busy: the robot is serving another client"})
@@ -432,6 +432,21 @@ class RobotServer:
         self._client = _Client(conn, challenge, authed=self.token is None, last=time.monotonic())
         selector.register(conn, selectors.EVENT_READ)
         return True
+
+    def _client_left(self) -> bool:
+        """Whether the current client has closed its end (its goodbye not read yet)."""
+        assert self._client is not None
+        sock = self._client.sock
+        timeout = sock.gettimeout()
+        sock.setblocking(False)  # a look, not a wait (a socket with a timeout would wait for data)
+        try:
+            return sock.recv(1, socket.MSG_PEEK) == b""
+        except BlockingIOError:
+            return False
+        except OSError:
+            return True
+        finally:
+            sock.settimeout(timeout)
 
     def _drop(self, selector: selectors.BaseSelector, why: str | None, hold: bool = True) -> None:
         """End the connection (answering ``why`` first); a client that commanded the robot and left
