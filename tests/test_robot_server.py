@@ -258,3 +258,10 @@ def test_insecure_is_refused_beyond_loopback():
         timeout=60,
     )
     assert proc.returncode == 2 and "loopback only" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_only_loopback_addresses_count_as_this_machine_only():
+    from visuomotor.runtime.socket_robot import is_loopback
+
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("127.0.0.2")
+    assert not is_loopback("0.0.0.0") and not is_loopback("no-such-host.invalid")
