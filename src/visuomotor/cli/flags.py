@@ -67,5 +67,5 @@ class DemoOptions(Options):
     pipeline: Literal["attractor", "spatial-rl"] = "attractor"
 
 
-#: ``--position X,Y`` as DESIGN.md spells it (the generated flag takes ``X Y``).
+#: ``--position X,Y`` as the README spells it (the generated flag takes ``X Y``).
 RUN_ALIASES = (Alias("--position", ("--position",), split=","),)

@@ -2,7 +2,7 @@
 
 ``encode(images) -> features [B, D]``: images ``[B, 3, H, W]`` (uint8 0-255 or float 0-1) become ``D``
 features normalised to [-1, 1] by per-feature minima and maxima over the training set, which are stored
-with the weights (Kase et al. 2019 normalise the CAE features before the LSTM; METHODS A2). Both the
+with the weights (Kase et al. 2019 normalise the CAE features before the LSTM; docs/methods.md A2). Both the
 attractor LSTM and the RL learner take any encoder through this contract.
 """
 

@@ -1,4 +1,4 @@
-"""Convolutional autoencoder (Kase et al. 2019, sec. III-B; METHODS A2).
+"""Convolutional autoencoder (Kase et al. 2019, sec. III-B; docs/methods.md A2).
 
 Strided convolutions without pooling (positions matter), a fully connected bottleneck of a few
 features, a mirrored transposed-convolution decoder, trained on the mean squared reconstruction error.

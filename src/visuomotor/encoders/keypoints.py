@@ -1,4 +1,4 @@
-"""Feature points as state: presence-based selection and a constant-velocity Kalman filter (METHODS B1).
+"""Feature points as state: presence-based selection and a constant-velocity Kalman filter (docs/methods.md B1).
 
 Selection **(design choice)**: a point is kept when it is consistently present (mean softmax mass near
 its expectation >= ``min_presence``), moves (position standard deviation over the training frames >=
@@ -87,7 +87,7 @@ def select_points(
 
 
 class KalmanFilter:
-    """Constant-velocity Kalman filter per feature point and axis (METHODS B1).
+    """Constant-velocity Kalman filter per feature point and axis (docs/methods.md B1).
 
     State per point and axis ``[position, velocity]``; ``F = [[1, dt], [0, 1]]``; white-noise acceleration
     ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``; measurement of the position with variance ``r``. A point

@@ -1,4 +1,4 @@
-"""Deep spatial autoencoder (Finn et al. 2016, sec. IV-A; METHODS B1).
+"""Deep spatial autoencoder (Finn et al. 2016, sec. IV-A; docs/methods.md B1).
 
 Convolutions -> a spatial softmax per channel with a learnable temperature,
 ``s_cij = exp(a_cij / alpha) / sum_ij exp(a_cij / alpha)``, and its expectation

@@ -48,7 +48,7 @@ class EncoderTrainConfig:
     #: Images are resized to this many pixels square.
     image_size: int = 64
     seed: int = 0
-    #: Spatial: the smoothness penalty g_slow on the feature points' acceleration (METHODS B1);
+    #: Spatial: the smoothness penalty g_slow on the feature points' acceleration (docs/methods.md B1);
     #: ``--no-smoothness`` drops it.
     smoothness: bool = True
     smoothness_weight: float = 1.0

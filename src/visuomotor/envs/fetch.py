@@ -1,6 +1,6 @@
 """Gymnasium-Robotics' Fetch tasks (their MuJoCo models, dynamics and success test) as compound tasks.
 
-The wrappers add what the project's contract asks of a task (DESIGN.md): a fixed close camera with shadows
+The wrappers add what the project's contract asks of a task (docs/task.md): a fixed close camera with shadows
 and reflections off, ``{"image", "joints"}`` observations (``joints``: the gripper's position in the table
 frame, its finger opening in metres and the last finger command), the conditions, and ``info`` with
 ``block_pose``, ``attractor``, ``in_goal`` and ``is_success``. The action is Fetch's own: a Cartesian gripper
@@ -117,7 +117,7 @@ COMMAND_SPACE = CommandSpace("cartesian_delta", delta_dims=(0, 1, 2), scale=0.05
 CAMERA = {"distance": 0.6, "azimuth": 180.0, "elevation": -50.0, "lookat": np.array([1.34, 0.70, 0.44])}
 
 
-#: The distractor condition's extra object (DESIGN.md): one of these block-sized shapes (MuJoCo geom type,
+#: The distractor condition's extra object (docs/task.md): one of these block-sized shapes (MuJoCo geom type,
 #: half-sizes), on the table beside the block's path: |x| and y in these ranges (m, table frame).
 DISTRACTOR_SHAPES: dict[str, tuple[int, tuple[float, float, float]]] = {
     "box": (int(mujoco.mjtGeom.mjGEOM_BOX), (0.025, 0.025, 0.025)),

@@ -17,7 +17,7 @@ TASKS: dict[str, str] = {
     "fetch-pick-place": FETCH_PICK_PLACE_ID,
     "fetch-push": FETCH_PUSH_ID,
 }
-#: Evaluation conditions of ``compound-push`` (DESIGN.md).
+#: Evaluation conditions of ``compound-push`` (docs/task.md).
 Condition = Literal["trained", "heldout", "distractor", "disturbed"]
 CONDITIONS: tuple[Condition, ...] = get_args(Condition)
 #: What the distractor condition changes (reset option ``distractor_parts``, default ``both``): the extra

@@ -90,7 +90,7 @@ class TaskGraph:
         return tuple(u for u in self.units if u.from_state == state)
 
     def constraint_pairs(self) -> tuple[tuple[str, str], ...]:
-        """The set E of ``(p, q)`` with unit p ending where unit q starts (METHODS A1, A4)."""
+        """The set E of ``(p, q)`` with unit p ending where unit q starts (docs/methods.md A1, A4)."""
         return tuple((p.name, q.name) for p in self.units for q in self.units if p.to_state == q.from_state)
 
     def to_dict(self) -> dict:
@@ -141,7 +141,7 @@ class TaskGraph:
             raise ValueError(f"--task-graph {path}: {exc}") from exc
 
 
-#: States and units of ``compound-push`` (DESIGN.md; the towel-rolling task of Kase et al. 2019).
+#: States and units of ``compound-push`` (docs/task.md; the towel-rolling task of Kase et al. 2019).
 COMPOUND_PUSH_GRAPH = TaskGraph(
     name="compound-push",
     states=("HOME", "AT_BLOCK", "READY"),

@@ -1,5 +1,5 @@
 """The state machine a closed-loop episode went through, measured without the policy's decoder where it
-can be (docs/methods.md, "the state machine in closed loop").
+can be (docs/methods.md A7).
 
 - **Strokes** (compound-push): advances of the paddle toward the goal, low on the table and on the centre
   line, each begun after the paddle backed off (or first arrived). A push unit of the expert is one

@@ -1,4 +1,4 @@
-"""The multiple-attractor predictive LSTM (Kase et al. 2019, sec. III-C/D; METHODS A3-A4).
+"""The multiple-attractor predictive LSTM (Kase et al. 2019, sec. III-C/D; docs/methods.md A3-A4).
 
 Notation (paper -> code): ``x_t = [f_t, j_t]`` -> ``x [B, T, D]`` (image features then joints, both
 normalised to [-1, 1]); ``H_q(0)`` -> :meth:`initial_state` (learnable, one per attractor state);
@@ -94,7 +94,7 @@ def last_steps(seq: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
 class ClosedLoopUnroll(torch.autograd.Function):
     """The LSTM over its own joint predictions, with the backward pass written out (BPTT by hand).
 
-    Per step ``k`` (the equations of :class:`torch.nn.LSTMCell`, gates ``i, f, g, o``; METHODS A3):
+    Per step ``k`` (the equations of :class:`torch.nn.LSTMCell`, gates ``i, f, g, o``; docs/methods.md A3):
 
     ``j_k = a m_k + (1 - a) jhat_{k-1} + n_k`` (``j_0 = m_0``: measured joints ``m``, blend ``a``, noise
     ``n``), ``z_k = G_k + j_k W_j + h_{k-1} W_hh``, ``c_k = sig(z_f) c_{k-1} + sig(z_i) tanh(z_g)``,
@@ -288,7 +288,7 @@ class AttractorLSTM(nn.Module):
         noise: torch.Tensor | None = None,
         joint_noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Unroll over padded sequences with the per-modality blend (METHODS A3).
+        """Unroll over padded sequences with the per-modality blend (docs/methods.md A3).
 
         ``x [B, T, D]`` measured inputs, ``start [B]`` initial-state indices, ``lengths [B]`` valid steps.
         Returns predictions ``[B, T, D]``, hidden+cell states ``[B, T, 2H]`` and the final state of each

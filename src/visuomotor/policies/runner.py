@@ -1,4 +1,4 @@
-"""Closed-loop generation with the attractor LSTM (Kase et al. 2019, sec. III-E; METHODS A5).
+"""Closed-loop generation with the attractor LSTM (Kase et al. 2019, sec. III-E; docs/methods.md A5).
 
 Each control tick: camera image -> encoder -> features; with the measured joints -> one LSTM step ->
 predicted next joints -> command (the robot clamps it) -> next tick. The hidden state starts at the

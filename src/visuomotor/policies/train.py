@@ -1,4 +1,4 @@
-"""``visuomotor train-policy``: train the attractor LSTM on labelled unit segments (METHODS A3-A4).
+"""``visuomotor train-policy``: train the attractor LSTM on labelled unit segments (docs/methods.md A3-A4).
 
 Image features are computed once per dataset with the (frozen) encoder, not per epoch. Each unit
 segment becomes one sequence: inputs ``x[t_start .. t_end - 1]``, targets ``x[t_start + 1 .. t_end]``
@@ -45,7 +45,7 @@ class PolicyTrainConfig:
     data: str
     encoder: str
     out: str
-    #: The unit-boundary constraint (METHODS A4): ``multi``, one attractor per state between
+    #: The unit-boundary constraint (docs/methods.md A4): ``multi``, one attractor per state between
     #: units; ``single``, one for them all (the paper's baseline); ``none``.
     constraint: Constraint = "multi"
     #: Train on whole demos, no segmentation and no constraint (the paper's whole-episode baseline).

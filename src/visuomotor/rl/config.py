@@ -1,4 +1,4 @@
-"""The typed settings of ``visuomotor rl`` (METHODS B2): the run, its cost weights and the GPS policy.
+"""The typed settings of ``visuomotor rl`` (docs/methods.md B2): the run, its cost weights and the GPS policy.
 
 :class:`RLConfig` holds them all (the learner's own, :class:`~visuomotor.rl.learner.LearnerConfig`,
 nested); ``rl --GROUP.FIELD VALUE`` reaches every field.
@@ -78,7 +78,7 @@ class CostWeights:
 
 @dataclass
 class RLConfig:
-    """Everything ``rl`` needs (METHODS B2); the environment's preset (``configs/rl/<env>.json``) sets
+    """Everything ``rl`` needs (docs/methods.md B2); the environment's preset (``configs/rl/<env>.json``) sets
     what differs for it."""
 
     #: The Gymnasium task.
@@ -106,7 +106,7 @@ class RLConfig:
     kd: float = 0.5
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     costs: CostWeights = field(default_factory=CostWeights)
-    #: Guided policy search (``rl --gps``, :mod:`visuomotor.rl.gps`; METHODS B2 step 5): after the
+    #: Guided policy search (``rl --gps``, :mod:`visuomotor.rl.gps`; docs/methods.md B2 step 5): after the
     #: learner's controllers (for ``vision``, stage 4's) a last stage of ``gps_iterations`` trains one
     #: neural-network policy over the conditions from them.
     gps: bool = False

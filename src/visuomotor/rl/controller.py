@@ -1,5 +1,5 @@
 """Time-varying linear-Gaussian controllers and trajectory distributions (Finn et al. 2016, sec. IV;
-METHODS B2).
+docs/methods.md B2).
 
 Notation (paper -> code): ``p(u_t | x_t) = N(K_t x_t + k_t, S_t)`` -> :class:`LinearGaussianController`
 with ``K [T, du, dx]``, ``k [T, du]``, ``cov [T, du, du]``; fitted dynamics

@@ -1,4 +1,4 @@
-"""Costs with analytic first and second derivatives (Finn et al. 2016, sec. V; METHODS B2).
+"""Costs with analytic first and second derivatives (Finn et al. 2016, sec. V; docs/methods.md B2).
 
 A cost term maps a trajectory ``x [T, dx]``, ``u [T, du]`` to ``l [T]`` and its derivatives
 ``lx [T, dx]``, ``lu [T, du]``, ``lxx [T, dx, dx]``, ``luu [T, du, du]``, ``lux [T, du, dx]``; terms add.

@@ -1,5 +1,5 @@
 """Linear-Gaussian dynamics fitted per time step with a GMM prior (Finn et al. 2016, sec. IV-A;
-METHODS B2; the prior of Levine et al.'s guided policy search).
+docs/methods.md B2; the prior of Levine et al.'s guided policy search).
 
 Per time step t the samples' tuples ``z = [x_t, u_t, x_{t+1}]`` give an empirical mean and covariance;
 a normal-inverse-Wishart prior ``(mu0, Phi, m, n0)`` read off a Gaussian mixture over *all* tuples seen

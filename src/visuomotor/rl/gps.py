@@ -1,4 +1,4 @@
-"""Mirror-descent guided policy search (METHODS B2 step 5; Montgomery & Levine 2016, as used after
+"""Mirror-descent guided policy search (docs/methods.md B2 step 5; Montgomery & Levine 2016, as used after
 Finn et al. 2016): one neural-network policy ``pi_theta(u | x)`` trained over all initial conditions
 from the learner's linear-Gaussian controllers (``rl --gps``: a stage after the controllers' own, which
 it starts from).

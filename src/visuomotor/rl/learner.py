@@ -1,4 +1,4 @@
-"""Trajectory-centric RL with local linear models (Finn et al. 2016, sec. IV; METHODS B2).
+"""Trajectory-centric RL with local linear models (Finn et al. 2016, sec. IV; docs/methods.md B2).
 
 Per initial condition and iteration: run N rollouts of the current linear-Gaussian controller -> refit
 the GMM dynamics prior on every tuple so far (warm start) -> fit per-step linear-Gaussian dynamics under
@@ -49,7 +49,7 @@ def one_thread() -> Iterator[None]:
 class LearnerConfig:
     """Settings of the learner (defaults follow the guided-policy-search code's where it has them)."""
 
-    #: The KL bound per iteration before its multiplier (METHODS B2: ``KL(p_new || p_old) <= eps``).
+    #: The KL bound per iteration before its multiplier (docs/methods.md B2: ``KL(p_new || p_old) <= eps``).
     kl_step: float = 1.0
     #: The bounds of the step multiplier that :func:`adapt_step` adapts.
     min_step_mult: float = 0.01

@@ -1,4 +1,4 @@
-"""KL-constrained LQR on fitted linear-Gaussian dynamics (Finn et al. 2016, sec. IV-A; METHODS B2).
+"""KL-constrained LQR on fitted linear-Gaussian dynamics (Finn et al. 2016, sec. IV-A; docs/methods.md B2).
 
 The update solves ``min_p E_p[sum_t l(x_t, u_t)]  s.t.  sum_t KL(p(u_t|x_t) || p_old(u_t|x_t)) <= eps``
 through its Lagrangian: the LQR backward pass runs on the augmented cost ``l / eta - log p_old(u | x)``,

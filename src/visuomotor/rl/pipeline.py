@@ -1,4 +1,4 @@
-"""The spatial-autoencoder RL pipeline (Finn et al. 2016, sec. V; METHODS B2 steps 1-4).
+"""The spatial-autoencoder RL pipeline (Finn et al. 2016, sec. V; docs/methods.md B2 steps 1-4).
 
 ``OUT/oracle/`` (1) controllers without vision (object position given) -> ``OUT/images.h5`` (2) their
 rollouts with camera images, stored as episodes -> ``OUT/encoder/`` (3) the encoder trained on them with
@@ -71,7 +71,7 @@ def gps_stage(
     controllers: list[LinearGaussianController],
     **kw: Any,
 ) -> tuple[dict[str, Any], list[Any]]:
-    """The optional last stage (METHODS B2 step 5): guided policy search in ``OUT/gps/`` for
+    """The optional last stage (docs/methods.md B2 step 5): guided policy search in ``OUT/gps/`` for
     ``config.gps_iterations``, started from the previous stage's controllers (``before`` its results,
     ``before_dir`` its folder; with ``config.gps_samples="previous"`` its last rollouts seed GPS's priors
     and first S-step).

@@ -1,4 +1,4 @@
-"""``visuomotor rl``: the learner on a Gymnasium task with an oracle, vision or blind state (METHODS B2).
+"""``visuomotor rl``: the learner on a Gymnasium task with an oracle, vision or blind state (docs/methods.md B2).
 
 The stage loop and its evaluation; the settings are in :mod:`~visuomotor.rl.config`, the rollouts in
 :mod:`~visuomotor.rl.rollout`, the costs in :mod:`~visuomotor.rl.task_cost`, the files in

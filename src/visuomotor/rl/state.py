@@ -1,4 +1,4 @@
-"""State vectors of ``visuomotor rl`` (METHODS B2): what the learner sees at each step."""
+"""State vectors of ``visuomotor rl`` (docs/methods.md B2): what the learner sees at each step."""
 
 from __future__ import annotations
 

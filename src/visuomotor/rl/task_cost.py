@@ -1,4 +1,4 @@
-"""The cost of each state kind on a task (sec. V of the paper; METHODS B2), built from the cost terms of
+"""The cost of each state kind on a task (sec. V of the paper; docs/methods.md B2), built from the cost terms of
 :mod:`visuomotor.rl.costs`."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def make_cost(
     T: int,
     feature_target: np.ndarray | None,
 ) -> SumCost:
-    """The cost of one condition and state kind (sec. V of the paper; METHODS B2):
+    """The cost of one condition and state kind (sec. V of the paper; docs/methods.md B2):
 
     - oracle: tip to object + object to goal (Reacher: tip to target) + torque;
     - vision: feature points to their goal-image values + tip to the push-end position + torque;

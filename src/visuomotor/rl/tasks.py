@@ -1,5 +1,5 @@
 """Gymnasium's ``Pusher-v5`` and ``Reacher-v5`` and Gymnasium-Robotics' FetchPush (``fetch-push``) as
-trajectory-optimisation tasks (METHODS B2).
+trajectory-optimisation tasks (docs/methods.md B2).
 
 The environments are used as they are (``gymnasium.make``); this module only reads their MuJoCo state,
 places the object (Pusher) or target (Reacher) at a fixed *initial condition* perturbed by up to 2 cm

@@ -30,7 +30,7 @@ class CollectConfig:
 
     out: str
     task: Task = "compound-push"
-    #: The evaluation condition whose scenes are recorded (DESIGN.md).
+    #: The evaluation condition whose scenes are recorded (docs/task.md).
     condition: Condition = "trained"
     #: Start positions: the 5 x 5 training grid or the held-out positions between its points.
     positions: PositionSet = "grid"

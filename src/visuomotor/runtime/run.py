@@ -41,7 +41,7 @@ class RunConfig:
     policy: str = "expert"
     #: The task (its Gymnasium environment).
     task: Task = "compound-push"
-    #: The condition the episodes are drawn from (DESIGN.md).
+    #: The condition the episodes are drawn from (docs/task.md).
     condition: Condition = "trained"
     #: Episodes; episode i uses seed + i and the condition's i-th start position (cycling).
     episodes: int = 100
