@@ -54,6 +54,7 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     assert rc == 0
     doc = json.loads(run_json.read_text())
     keys = {"condition", "episodes", "success_rate", "success_ci95", "per_episode", "complete", "units_taken"}
+    keys |= {"state_machine"}
     assert set(doc) == keys
     assert doc["complete"] is True
     assert doc["condition"] == "heldout" and doc["episodes"] == 3 and doc["success_rate"] == 1.0
@@ -63,7 +64,7 @@ def test_collect_inspect_run_end_to_end(tmp_path, capsys):
     held = condition_positions("heldout")
     assert [tuple(e["position"]) for e in doc["per_episode"]] == [tuple(np.round(p, 5)) for p in held[:3]]
     final = {"final_block_xy", "final_tip", "final_in_goal"}
-    rows = {"seed", "position", "success", "units", "steps", "env_units"}
+    rows = {"seed", "position", "success", "units", "steps", "env_units", "strokes"}
     assert all(set(e) == rows | final for e in doc["per_episode"])
     for e in doc["per_episode"]:  # the expert succeeds: the block ends in the goal, the paddle at HOME
         assert e["final_in_goal"] and e["final_block_xy"][1] >= 0.08

@@ -37,6 +37,9 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     assert sum(e["final_in_goal"] for e in trained) >= 3, [(e["units"], e["final_in_goal"]) for e in trained]
     report = (out / "report.md").read_text()
     assert "| trained |" in report and "pairs in E" in report
+    machine = results["conditions"]["trained"]["state_machine"]  # the state machine beside the success
+    assert sum(machine["strokes_histogram"].values()) == 5 and 0.0 <= machine["undefined_share"] <= 1.0
+    assert "strokes per episode" in report
     assert "| trained |" in capsys.readouterr().out
 
     # The evaluation ran in two worker processes; in this process the same episodes come out the same

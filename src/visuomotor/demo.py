@@ -149,7 +149,14 @@ class DemoConfig:
 
 #: What ``results.json`` keeps of each condition's ``run --json`` document (the distinct ones where
 #: episodes repeat a deterministic start).
-RESULT_KEYS = ("success_rate", "success_ci95", "episodes", "distinct_episodes", "success_ci95_distinct")
+RESULT_KEYS = (
+    "success_rate",
+    "success_ci95",
+    "episodes",
+    "distinct_episodes",
+    "success_ci95_distinct",
+    "state_machine",
+)
 
 
 def run_demo(config: DemoConfig, progress: bool = True) -> str:
