@@ -99,7 +99,7 @@ def test_jittered_starts_make_every_episode_its_own_and_the_expert_still_succeed
 
 
 def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tmp_path):
-    from visuomotor.runtime.probe import branch_scenes, closed_loop_analysis, format_probe, probe_unit
+    from visuomotor.runtime.probe import branch_scenes, closed_loop_analysis, format_probe, vision_probe
     from visuomotor.runtime.run import load_policy
     from visuomotor.training.loop import one_torch_thread
 
@@ -115,17 +115,19 @@ def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tm
             ("READY", "finish"),
         }
         policy = load_policy(str(small_policy), env)
+        some = [next(s for s in scenes if s.expected == u) for u in ("approach", "push", "finish")]
         with one_torch_thread():
-            started = probe_unit(policy, env, scenes[0], policy.graph)
-        assert started in {*policy.graph.unit_names, "stays", "none", "stopped"}
+            probe = vision_probe(policy, env, some)
     finally:
         env.close()
-    doc = closed_loop_analysis(str(small_policy), str(tmp_path), probe_starts=1, episodes=1)
-    probe = doc["vision_probe"]
-    assert sum(sum(r.values()) for rows in probe["confusion"].values() for r in rows.values()) == len(scenes)
+    started = [u for rows in probe["confusion"].values() for r in rows.values() for u in r]
+    assert set(started) <= {*policy.graph.unit_names, "stays", "none", "stopped"}
+    assert sum(sum(r.values()) for rows in probe["confusion"].values() for r in rows.values()) == 3
+    assert set(probe["per_attractor"]) == {"HOME", "READY"}
     assert all(0.0 <= v["follows_scene"] <= 1.0 for v in probe["per_attractor"].values())
+    doc = closed_loop_analysis(str(small_policy), str(tmp_path), probe_starts=0, episodes=1)
     cl = doc["closed_loop_attractors"]
     assert cl["episodes"] == 1 and cl["steps_at_rest"] >= 1 and cl["in_E"] >= 0
     assert json.loads((tmp_path / "closed_loop.json").read_text()) == json.loads(json.dumps(doc))
     assert (tmp_path / "pca_closed_loop.png").stat().st_size > 1000
-    assert "follows the scene" in format_probe(doc)
+    assert "follows the scene" in format_probe({**doc, "vision_probe": probe})

@@ -8,8 +8,9 @@ next (at ``READY``: the block short of the goal -> ``push``, in the goal -> ``fi
 hidden state is set to that state's attractor — the state every unit arriving there is trained to end in,
 so it carries nothing of the scene — and the policy runs closed loop from the scene until the arm comes to
 rest in an attractor state again. The unit it started is named by the simulator's account of those rests
-(the task graph's unit between the two states: decoder-independent), ``stays`` when the arm never leaves
-its state, ``none`` when it reaches no attractor state in the horizon. The confusion table per attractor
+(the task graph's unit between the two states: decoder-independent; a unit back into the same state
+counts only with a stroke, :mod:`~visuomotor.evaluation.state_machine`), ``stays`` when the arm never
+leaves its state, ``none`` when it reaches no other state in the horizon. The confusion table per attractor
 counts, for each unit the scene calls for, the units the policy started.
 
 **Closed-loop attractor figures.** Over closed-loop episodes, at every step where the simulator says the
@@ -29,13 +30,14 @@ import torch
 
 from visuomotor.envs import CONDITIONS, condition_positions, make_expert
 from visuomotor.envs.task_graph import TaskGraph
+from visuomotor.evaluation.state_machine import strokes
 from visuomotor.policies.runner import UNDEFINED, AttractorPolicy, units_from_states
 from visuomotor.robot import UnsafeCommandError
 from visuomotor.runtime.rollout import rollout
 from visuomotor.training.loop import one_torch_thread
 
-#: Steps a probe trial may take to reach the next attractor state (the expert's longest unit is ~30).
-PROBE_HORIZON = 60
+#: Steps a probe trial may take to reach the next attractor state (about twice the expert's longest unit).
+PROBE_HORIZON = 100
 
 
 @dataclass
@@ -88,6 +90,9 @@ def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskG
     policy.reset(scene.seed)
     policy.set_state(scene.at)
     states: list[str] = []
+    tips: list[np.ndarray] = []
+    block_y: list[float] = []
+    since = 0  # where the current try at a unit began (a return to the same state without a stroke is none)
     for _ in range(PROBE_HORIZON):
         try:
             action = policy.act(obs)
@@ -95,12 +100,19 @@ def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskG
             return "stopped"
         obs, _, terminated, truncated, info = env.step(action)
         states.append(info["attractor"] or UNDEFINED)
-        units = units_from_states(states, graph, scene.at)
+        tips.append(np.asarray(info["tip"], dtype=np.float64))
+        block_y.append(float(info["block_pose"][1]))
+        units = units_from_states(states[since:], graph, scene.at)
         if units:
-            return units[0].name
+            unit = units[0]
+            if unit.from_state != unit.to_state or strokes(
+                np.stack(tips[since:]), base.task.tip_low_z, np.asarray(block_y[since:])
+            ):
+                return unit.name
+            since = len(states)  # back at rest in the same state without pushing: not a unit yet
         if terminated or truncated:
             break
-    return "stays" if all(s in (scene.at, UNDEFINED) for s in states) and states.count(scene.at) else "none"
+    return "stays" if all(s == scene.at for s in states) else "none"
 
 
 def vision_probe(policy: AttractorPolicy, env: gym.Env, scenes: list[Scene]) -> dict[str, Any]:
