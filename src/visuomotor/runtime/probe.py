@@ -9,7 +9,8 @@ hidden state is set to that state's attractor — the state every unit arriving 
 so it carries nothing of the scene — and the policy runs closed loop from the scene until the arm comes to
 rest in an attractor state again. The unit it started is named by the simulator's account of those rests
 (the task graph's unit between the two states: decoder-independent; a unit back into the same state
-counts only with a stroke, :mod:`~visuomotor.evaluation.state_machine`), ``stays`` when the arm never
+counts only with a stroke, :mod:`~visuomotor.evaluation.state_machine`, and an arrival in ``READY`` only
+with the block on the centre line), ``stays`` when the arm never
 leaves its state, ``none`` when it reaches no other state in the horizon. The confusion table per attractor
 counts, for each unit the scene calls for, the units the policy started.
 
@@ -105,6 +106,11 @@ def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskG
         units = units_from_states(states[since:], graph, scene.at)
         if units:
             unit = units[0]
+            if unit.to_state == "READY" and not base.task.on_line(float(info["block_pose"][0])):
+                # The paddle low and still behind an off-line block (passing the centre line on its way
+                # to the block's side): not READY, which is behind the block on the line.
+                since = len(states)
+                continue
             if unit.from_state != unit.to_state or strokes(
                 np.stack(tips[since:]), base.task.tip_low_z, np.asarray(block_y[since:])
             ):
