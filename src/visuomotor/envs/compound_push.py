@@ -258,18 +258,19 @@ class CompoundPushEnv(gym.Env):
         """Whether this episode's sideways shove has happened."""
         return self._disturbed
 
-    def attractor(self) -> str | None:
+    def attractor(self, at_rest: bool = True) -> str | None:
         """Which attractor state the arm rests in now (``HOME``, ``AT_BLOCK``, ``READY``), else ``None``.
 
         HOME: every joint within ``home_tol`` of HOME. READY: paddle low and at rest, on the centre line,
         just behind the block (which may have been knocked off the line). AT_BLOCK: paddle low and at
-        rest beside an off-line block, on its outer side (where relocation pushes from).
+        rest beside an off-line block, on its outer side (where relocation pushes from). With
+        ``at_rest=False`` the pose alone decides (an arm passing through a state's pose without stopping).
         """
         t = self.task
         if np.max(np.abs(self.joints() - self.home)) <= t.home_tol:
             return "HOME"
         tip = self.tip()
-        if tip[2] > t.tip_low_z + 0.015 or np.linalg.norm(tip - self._prev_tip) > 0.002:
+        if tip[2] > t.tip_low_z + 0.015 or (at_rest and np.linalg.norm(tip - self._prev_tip) > 0.002):
             return None
         bx, by = self.block_pose()[:2]
         reach = t.block_half + self.arm.paddle_half

@@ -6,12 +6,13 @@ boundary between two of the expert's units: the arm at rest in an attractor stat
 next (at ``READY``: the block short of the goal -> ``push``, in the goal -> ``finish``, shoved off the line
 -> ``recover``; at ``HOME``: on the line -> ``approach``, off it -> ``approach_relocate``). The policy's
 hidden state is set to that state's attractor — the state every unit arriving there is trained to end in,
-so it carries nothing of the scene — and the policy runs closed loop from the scene until the arm comes to
-rest in an attractor state again. The unit it started is named by the simulator's account of those rests
-(the task graph's unit between the two states: decoder-independent; a unit back into the same state
-counts only with a stroke, :mod:`~visuomotor.evaluation.state_machine`, and an arrival in ``READY`` only
-with the block on the centre line), ``stays`` when the arm never
-leaves its state, ``none`` when it reaches no other state in the horizon. The confusion table per attractor
+so it carries nothing of the scene — and the policy runs closed loop from the scene until the arm reaches
+another state's pose (at rest or passing through: a policy trained without the demonstrator's rests flows
+from unit to unit). The unit it started is the task graph's unit between the two states, named by the
+simulator (decoder-independent); from ``READY``, ``push`` once a stroke moved the block
+(:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block on the centre line;
+``stays`` when the arm never leaves its state's pose, ``none`` when it reaches no other state in the
+horizon. The confusion table per attractor
 counts, for each unit the scene calls for, the units the policy started.
 
 **Closed-loop attractor figures.** Over closed-loop episodes, at every step where the simulator says the
@@ -32,7 +33,7 @@ import torch
 from visuomotor.envs import CONDITIONS, condition_positions, make_expert
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.evaluation.state_machine import strokes
-from visuomotor.policies.runner import UNDEFINED, AttractorPolicy, units_from_states
+from visuomotor.policies.runner import AttractorPolicy
 from visuomotor.robot import UnsafeCommandError
 from visuomotor.runtime.rollout import rollout
 from visuomotor.training.loop import one_torch_thread
@@ -83,42 +84,38 @@ def branch_scenes(env: gym.Env, per_condition: int = 10, seed: int = 20_000) -> 
 
 
 def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskGraph) -> str:
-    """The unit the policy starts from ``scene`` with its hidden state at the scene's attractor."""
-    base: Any = env.unwrapped  # the task env: set_state, observe, attractor
+    """The unit the policy starts from ``scene`` with its hidden state at the scene's attractor: the
+    first state whose pose the arm reaches after leaving the scene's (at rest or passing through; ``READY``
+    only with the block on the centre line), or ``push`` once a stroke has moved the block."""
+    base: Any = env.unwrapped
     env.reset(seed=scene.seed, options=scene.options)
     base.set_state(scene.state)
     obs = base.observe()
     policy.reset(scene.seed)
     policy.set_state(scene.at)
-    states: list[str] = []
     tips: list[np.ndarray] = []
     block_y: list[float] = []
-    since = 0  # where the current try at a unit began (a return to the same state without a stroke is none)
+    left = False  # the arm has left the scene's pose
     for _ in range(PROBE_HORIZON):
         try:
             action = policy.act(obs)
         except UnsafeCommandError:
             return "stopped"
-        obs, _, terminated, truncated, info = env.step(action)
-        states.append(info["attractor"] or UNDEFINED)
-        tips.append(np.asarray(info["tip"], dtype=np.float64))
-        block_y.append(float(info["block_pose"][1]))
-        units = units_from_states(states[since:], graph, scene.at)
-        if units:
-            unit = units[0]
-            if unit.to_state == "READY" and not base.task.on_line(float(info["block_pose"][0])):
-                # The paddle low and still behind an off-line block (passing the centre line on its way
-                # to the block's side): not READY, which is behind the block on the line.
-                since = len(states)
-                continue
-            if unit.from_state != unit.to_state or strokes(
-                np.stack(tips[since:]), base.task.tip_low_z, np.asarray(block_y[since:])
-            ):
-                return unit.name
-            since = len(states)  # back at rest in the same state without pushing: not a unit yet
+        obs, _, terminated, truncated, _info = env.step(action)
+        pose = base.attractor(at_rest=False)
+        if pose == "READY" and not base.task.on_line(float(base.block_pose()[0])):
+            pose = None  # behind an off-line block: not READY, which is behind the block on the line
+        tips.append(base.tip())
+        block_y.append(float(base.block_pose()[1]))
+        if scene.at == "READY" and strokes(np.stack(tips), base.task.tip_low_z, np.asarray(block_y)):
+            return "push"
+        left = left or pose != scene.at
+        if left and pose is not None and pose != scene.at:
+            unit = next((u.name for u in graph.units if (u.from_state, u.to_state) == (scene.at, pose)), None)
+            return unit or f"{scene.at}->{pose}"
         if terminated or truncated:
             break
-    return "stays" if all(s == scene.at for s in states) else "none"
+    return "stays" if not left else "none"
 
 
 def vision_probe(policy: AttractorPolicy, env: gym.Env, scenes: list[Scene]) -> dict[str, Any]:
