@@ -10,7 +10,7 @@ so it carries nothing of the scene — and the policy runs closed loop from the 
 another state's pose (at rest or passing through: a policy trained without the demonstrator's rests flows
 from unit to unit). The unit it started is the task graph's unit between the two states, named by the
 simulator (decoder-independent); from ``READY``, ``push`` once a stroke moved the block
-(:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block on the centre line;
+(:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block within the expert's 1 cm of the centre line;
 ``stays`` when the arm never leaves its state's pose, ``none`` when it reaches no other state in the
 horizon. The confusion table per attractor
 counts, for each unit the scene calls for, the units the policy started.
@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from visuomotor.envs import CONDITIONS, condition_positions, make_expert
+from visuomotor.envs.expert import ExpertConfig
 from visuomotor.envs.task_graph import TaskGraph
 from visuomotor.evaluation.state_machine import strokes
 from visuomotor.policies.runner import AttractorPolicy
@@ -38,6 +39,9 @@ from visuomotor.robot import UnsafeCommandError
 from visuomotor.runtime.rollout import rollout
 from visuomotor.training.loop import one_torch_thread
 
+#: READY is behind a block this close to the centre line (m): the expert's own limit, beyond which a block
+#: at READY needs ``recover``.
+READY_BLOCK_X = ExpertConfig().off_line
 #: Steps a probe trial may take to reach the next attractor state (about twice the expert's longest unit).
 PROBE_HORIZON = 100
 
@@ -103,7 +107,7 @@ def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskG
             return "stopped"
         obs, _, terminated, truncated, _info = env.step(action)
         pose = base.attractor(at_rest=False)
-        if pose == "READY" and not base.task.on_line(float(base.block_pose()[0])):
+        if pose == "READY" and abs(float(base.block_pose()[0])) > READY_BLOCK_X:
             pose = None  # behind an off-line block: not READY, which is behind the block on the line
         tips.append(base.tip())
         block_y.append(float(base.block_pose()[1]))
