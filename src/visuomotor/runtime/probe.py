@@ -10,8 +10,8 @@ so it carries nothing of the scene — and the policy runs closed loop from the 
 another state's pose (at rest or passing through: a policy trained without the demonstrator's rests flows
 from unit to unit). The unit it started is the task graph's unit between the two states, named by the
 simulator (decoder-independent); from ``READY``, ``push`` once a stroke moved the block
-(:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block within the expert's 1 cm of the centre line;
-``stays`` when the arm never leaves its state's pose, ``none`` when it reaches no other state in the
+(:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block within the expert's
+1 cm of the centre line; ``stays`` when the arm never leaves its state's pose, ``none`` when it reaches no other state in the
 horizon. The confusion table per attractor
 counts, for each unit the scene calls for, the units the policy started.
 
