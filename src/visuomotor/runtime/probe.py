@@ -11,9 +11,9 @@ another state's pose (at rest or passing through: a policy trained without the d
 from unit to unit). The unit it started is the task graph's unit between the two states, named by the
 simulator (decoder-independent); from ``READY``, ``push`` once a stroke moved the block
 (:mod:`~visuomotor.evaluation.state_machine`); ``READY`` counts only with the block within the expert's
-1 cm of the centre line; ``stays`` when the arm never leaves its state's pose, ``none`` when it reaches no other state in the
-horizon. The confusion table per attractor
-counts, for each unit the scene calls for, the units the policy started.
+1 cm of the centre line; ``stays`` when the arm never leaves its state's pose, ``none`` when it reaches
+no other state in the horizon. The confusion table per attractor counts, for each unit the scene calls
+for, the units the policy started.
 
 **Closed-loop attractor figures.** Over closed-loop episodes, at every step where the simulator says the
 arm rests in a state q, the hidden state's distance to q's attractor (in E: where the constraint ties it)
