@@ -224,3 +224,21 @@ def test_positions_of_the_conditions():
         assert abs(abs(x) - DEFAULT_TASK.centre_line_half) >= DEFAULT_TASK.heldout_margin - 1e-9
     assert held == condition_positions("heldout")  # fixed list
     assert [DEFAULT_TASK.pushes_needed(y) for y in DEFAULT_TASK.grid] == [3, 3, 2, 2, 1]
+
+
+def test_a_run_goes_on_from_a_set_state_without_a_jump(env):
+    """The physics state holds no servo set point: after set_state the arm holds where the state put it
+    (a probe or a replay that continues from a recorded state), instead of sweeping back to where the
+    reset left the set point."""
+    from visuomotor.envs import make_expert
+    from visuomotor.runtime.rollout import rollout
+
+    r = rollout(env, make_expert("compound-push", env), 0, {"position": (-0.04, -0.04)}, record=True)
+    assert r.episode is not None and r.episode.units is not None
+    t = r.episode.units[1].t_start  # the arm at rest at AT_BLOCK, far from HOME
+    env.reset(seed=0, options={"position": (-0.04, -0.04)})
+    env.set_state(r.episode.states[t])
+    before = env.joints()
+    env.step(before.astype(np.float32))  # hold
+    assert np.max(np.abs(env.joints() - before)) < 0.01
+    assert np.linalg.norm(env.block_pose()[:2] - r.episode.states[t][1:3]) < 0.002

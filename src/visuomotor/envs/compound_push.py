@@ -249,6 +249,9 @@ class CompoundPushEnv(gym.Env):
         if state.shape != (expected,):
             raise ValueError(f"state has shape {state.shape}, this scene's state has ({expected},)")
         mujoco.mj_setState(self.model, self.data, state, STATE_SPEC)
+        # The physics state holds no set point: the servos hold the arm where the state puts it (not where
+        # the reset left their targets), so a run goes on from the state without a jump.
+        self.data.ctrl[:] = self.data.qpos[self._arm_qpos]
         mujoco.mj_forward(self.model, self.data)
         self._prev_tip = self.tip().copy()
         self._obs = self._make_obs()
