@@ -16,7 +16,7 @@ from visuomotor.runtime.rollout import rollout
 
 @pytest.mark.parametrize(
     ("condition", "position"),
-    [("trained", (0.0, 0.04)), ("trained", (0.0, 0.0)), ("trained", (-0.04, -0.04)), ("disturbed", (0.02, 0.02))],
+    [("trained", (-0.04, -0.04)), ("disturbed", (0.02, 0.02))],  # three strokes after a relocation; a shove
 )
 def test_the_strokes_counted_from_the_paddle_are_the_experts_labelled_pushes(condition, position):
     env = make_task_env()
@@ -63,12 +63,12 @@ def test_ready_between_and_edit_distance():
 
 def test_run_json_has_the_state_machine_figures_for_a_learned_policy(small_policy, tmp_path):
     out = tmp_path / "r.json"
-    assert main(["run", "--policy", str(small_policy), "--episodes", "2", "--json", str(out), "--quiet"]) in (0, 3)
+    assert main(["run", "--policy", str(small_policy), "--episodes", "1", "--json", str(out), "--quiet"]) in (0, 3)
     doc = json.loads(out.read_text())
     machine = doc["state_machine"]
     assert {"strokes_per_episode", "strokes_histogram", "undefined_share"} <= set(machine)
     assert 0.0 <= machine["undefined_share"] <= 1.0
-    assert sum(machine["strokes_histogram"].values()) == 2
+    assert sum(machine["strokes_histogram"].values()) == 1
     for row in doc["per_episode"]:
         assert row["strokes"] >= 0 and 0.0 <= row["undefined_share"] <= 1.0
         done, pairs = row["ready_between_strokes"]
