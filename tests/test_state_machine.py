@@ -63,10 +63,15 @@ def test_ready_between_and_edit_distance():
 
 def test_run_json_has_the_state_machine_figures_for_a_learned_policy(small_policy, tmp_path):
     out = tmp_path / "r.json"
-    assert main(["run", "--policy", str(small_policy), "--episodes", "1", "--json", str(out), "--quiet"]) in (0, 3)
+    flags = ["--episodes", "1", "--json", str(out), "--expert-reference", "--quiet"]
+    assert main(["run", "--policy", str(small_policy), *flags]) in (0, 3)
     doc = json.loads(out.read_text())
     machine = doc["state_machine"]
-    assert {"strokes_per_episode", "strokes_histogram", "undefined_share"} <= set(machine)
+    assert {"strokes_per_episode", "strokes_histogram", "undefined_share", "edit_distance"} <= set(machine)
+    (row,) = doc["per_episode"]  # the expert from the same start: its labelled units, and the distances to them
+    assert row["expert_units"][0] in ("approach", "approach_relocate") and row["expert_units"][-1] == "finish"
+    assert row["edit_distance"]["units"] == edit_distance(row["units"], row["expert_units"])
+    assert row["edit_distance"]["env_units"] == edit_distance(row["env_units"], row["expert_units"])
     assert 0.0 <= machine["undefined_share"] <= 1.0
     assert sum(machine["strokes_histogram"].values()) == 1
     for row in doc["per_episode"]:

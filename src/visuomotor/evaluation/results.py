@@ -36,6 +36,8 @@ class EpisodeResult:
     tips: np.ndarray | None = None
     #: The block's y ``[steps]`` after each command (compound-push): a stroke moves it.
     block_y: np.ndarray | None = None
+    #: The units the task's expert labelled from the same start (``run --expert-reference``).
+    expert_units: list[str] | None = None
 
     @functools.cached_property
     def strokes(self) -> list[tuple[int, int]] | None:
@@ -54,6 +56,13 @@ class EpisodeResult:
         doc: dict[str, Any] = {}
         if self.strokes is not None:
             doc["strokes"] = len(self.strokes)
+        if self.expert_units is not None:
+            from visuomotor.evaluation.state_machine import edit_distance
+
+            doc["expert_units"] = list(self.expert_units)
+            doc["edit_distance"] = {"units": edit_distance([u.name for u in self.units], self.expert_units)}
+            if self.graph is not None and self.env_states:
+                doc["edit_distance"]["env_units"] = edit_distance(self.env_units, self.expert_units)
         if self.decoded:
             if self.strokes is not None:
                 between = ready_between(self.strokes, self.decoded)
@@ -128,6 +137,9 @@ def state_machine_summary(results: list[EpisodeResult]) -> dict[str, Any]:
     if pairs:
         total = sum(p[1] for p in pairs)
         doc["ready_between_strokes_share"] = (sum(p[0] for p in pairs) / total) if total else None
+    distances = [row["edit_distance"] for row in rows if "edit_distance" in row]
+    if distances:
+        doc["edit_distance"] = {k: float(np.mean([d[k] for d in distances if k in d])) for k in distances[0]}
     steps = [(r.decoded, row["undefined_share"]) for r, row in zip(results, rows, strict=True) if r.decoded]
     if steps:
         doc["undefined_share"] = float(sum(len(d) * share for d, share in steps) / sum(len(d) for d, _ in steps))

@@ -63,6 +63,9 @@ class RunConfig:
     position_jitter: float = 0.0
     #: compound-push: noise (std, rad, clipped at 2 std) on each joint of the arm's HOME start posture.
     joint_noise: float = 0.0
+    #: Also run the task's expert from each episode's start (its seed and options) and report the edit
+    #: distance of the policy's units, decoded and by the simulator, to the expert's labelled ones.
+    expert_reference: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -148,10 +151,14 @@ def run_episodes(
     try:
         policy = load_policy(config.policy, env, config.task)
         bar = tqdm(range(config.episodes), desc=f"run {config.condition}", unit="ep", disable=not progress)
+        expert = make_expert(config.task, env.unwrapped) if config.expert_reference else None
         for i in bar:
             r = rollout(
                 env, policy, config.seed + i, config.episode_options(i), keep_frames=video is not None and i == 0
             )
+            if expert is not None:
+                reference = rollout(env, expert, config.seed + i, config.episode_options(i))
+                r.expert_units = [u.name for u in reference.units]
             results.append(r)
             bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
             if json_path is not None:
