@@ -85,6 +85,10 @@ class TaskGraph:
                 return u
         raise KeyError(f"task graph {self.name!r} has no unit {name!r}; units: {list(self.unit_names)}")
 
+    def unit_between(self, a: str, b: str) -> str:
+        """The name of the unit from state ``a`` to state ``b`` (``"a->b"`` when the graph has none)."""
+        return next((u.name for u in self.units if u.from_state == a and u.to_state == b), f"{a}->{b}")
+
     def units_from(self, state: str) -> tuple[Unit, ...]:
         """Units that may start in ``state``."""
         return tuple(u for u in self.units if u.from_state == state)

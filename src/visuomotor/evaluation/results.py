@@ -47,9 +47,11 @@ class EpisodeResult:
 
         return None if self.tips is None else strokes(self.tips, DEFAULT_TASK.tip_low_z, self.block_y)
 
+    @functools.cached_property
     def state_machine(self) -> dict[str, Any]:
-        """The episode's state-machine figures: strokes; with a decoded state per step, the strokes with
-        ``READY`` decoded between them and the share of steps decoded ``undefined``."""
+        """The episode's state-machine figures (once, for its row and the run's summary): strokes; with a
+        decoded state per step, the strokes with ``READY`` decoded between them and the share of steps
+        decoded ``undefined``; with the expert's units, the edit distances to them."""
         from visuomotor.evaluation.state_machine import ready_between
         from visuomotor.policies.runner import UNDEFINED
 
@@ -99,7 +101,7 @@ class EpisodeResult:
                 doc["latency_ms"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))}
         if self.stopped:
             doc["stopped"] = self.stopped
-        doc.update(self.state_machine())
+        doc.update(self.state_machine)
         return doc
 
     @functools.cached_property
@@ -127,7 +129,7 @@ def _distinct(results: list[EpisodeResult]) -> tuple[int, int]:
 def state_machine_summary(results: list[EpisodeResult]) -> dict[str, Any]:
     """Over the episodes: strokes per episode (mean, and their distribution), the share of consecutive
     strokes with ``READY`` decoded between them, and the share of steps decoded ``undefined``."""
-    rows = [r.state_machine() for r in results]
+    rows = [r.state_machine for r in results]
     doc: dict[str, Any] = {}
     counts = [row["strokes"] for row in rows if "strokes" in row]
     if counts:

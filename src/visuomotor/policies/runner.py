@@ -77,8 +77,7 @@ def units_from_states(states: list[str], graph: TaskGraph, start: str) -> list[U
             visits.append((s, t, t))
     segments = []
     for (a, _, a_last), (b, b_first, _) in itertools.pairwise(visits):
-        unit = next((u.name for u in graph.units if u.from_state == a and u.to_state == b), f"{a}->{b}")
-        segments.append(UnitSegment(unit, a, b, a_last + 1, b_first + 1))
+        segments.append(UnitSegment(graph.unit_between(a, b), a, b, a_last + 1, b_first + 1))
     return segments
 
 

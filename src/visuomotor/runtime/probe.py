@@ -72,18 +72,18 @@ def branch_scenes(env: gym.Env, per_condition: int = 10, seed: int = 20_000) -> 
         for i in range(per_condition):
             pool = on if (i % 2 == 0 and on) or not off else off
             options = {"condition": condition, "position": pool[(5 * (i // 2)) % len(pool)]}
-            r = rollout(env, expert, seed + k, options, record=True)
-            k += 1
+            episode_seed, k = seed + k, k + 1
+            r = rollout(env, expert, episode_seed, options, record=True)
             if not r.success or r.episode is None or r.episode.units is None:
                 continue
             # The scene is replayed without the shove (it already happened, or it would happen again).
             replay = {**options, "condition": "trained" if condition == "disturbed" else condition}
             for unit in r.episode.units:
                 state = r.episode.states[unit.t_start]
-                env.reset(seed=seed + k - 1, options=replay)
+                env.reset(seed=episode_seed, options=replay)
                 base.set_state(state)
                 if base.attractor() == unit.from_state:
-                    scenes.append(Scene(seed + k - 1, replay, state, unit.from_state, unit.name))
+                    scenes.append(Scene(episode_seed, replay, state, unit.from_state, unit.name))
     return scenes
 
 
@@ -114,9 +114,8 @@ def probe_unit(policy: AttractorPolicy, env: gym.Env, scene: Scene, graph: TaskG
         if scene.at == "READY" and strokes(np.stack(tips), base.task.tip_low_z, np.asarray(block_y)):
             return "push"
         left = left or pose != scene.at
-        if left and pose is not None and pose != scene.at:
-            unit = next((u.name for u in graph.units if (u.from_state, u.to_state) == (scene.at, pose)), None)
-            return unit or f"{scene.at}->{pose}"
+        if pose is not None and pose != scene.at:
+            return graph.unit_between(scene.at, pose)
         if terminated or truncated:
             break
     return "stays" if not left else "none"

@@ -461,8 +461,7 @@ class RobotServer:
         if hold and client.moved:
             try:
                 q = np.asarray(self.robot.observe()["joints"], dtype=np.float64)
-                self._fresh = False  # the arm moves again: the next command is clamped from a new reading
-                self.robot.command(self._space.hold(q))
+                self._move(self._space.hold(q))
             except Exception as exc:  # nothing more to do here; the next client finds out
                 print(f"serve-robot: holding after the client left failed: {exc}", file=sys.stderr)
 
@@ -585,9 +584,13 @@ class RobotServer:
             if wait > 0:
                 time.sleep(wait)
             self._last_command = time.monotonic()
-        sent = self.robot.command(command)
-        self._fresh = False
+        sent = self._move(command)
         return {"sent": np.asarray(sent, np.float64).tolist(), "clamped": clamped}
+
+    def _move(self, command: np.ndarray) -> np.ndarray:
+        """Command the robot; the arm moves, so the next command is clamped from a new reading."""
+        self._fresh = False
+        return np.asarray(self.robot.command(command))
 
 
 def _send_quietly(conn: socket.socket, header: dict[str, Any]) -> None:
