@@ -96,7 +96,18 @@ def test_the_demo_presets_resolve_to_the_settings_its_figures_were_measured_with
     resolved = full.resolved(tmp_path)
     assert resolved["policy"]["lam"] == 0.1 and resolved["evaluate"]["episodes"] == 100
     assert resolved["select"] == {"candidates": 3, "episodes": 25, "seed": 10000, "min_distance": 0.004}
-    json.dumps(resolved)  # the run folder's config.json
+    # The run folder's config.json replays the run: read back, it resolves to itself (a JSON round trip),
+    # and it never replaces a finished run unless asked.
+    stored = json.loads(json.dumps(resolved))
+    assert stored["overwrite"] is False
+    assert json.loads(json.dumps(DemoConfig(**stored).resolved(tmp_path))) == stored
+    moved = DemoConfig(**{**stored, "out": str(tmp_path / "again")}).resolved(tmp_path / "again")
+    assert moved["policy"]["data"] == str(tmp_path / "again" / "data.h5") and moved["policy"]["lam"] == 0.1
+    again = DemoConfig(**{**stored, "seed": 1}).resolved(tmp_path)  # the same run with another seed
+    assert {again[s]["seed"] for s in ("collect", "encoder", "policy", "evaluate")} == {1}
+    assert again["select"]["seed"] == stored["select"]["seed"]  # the validation episodes' own seed
+    with pytest.raises(ValueError, match="sets max_pushes 2, the collection's is None"):
+        DemoConfig(evaluate={"max_pushes": 2})
     own = tmp_path / "mine.json"
     own.write_text(json.dumps({"policy": {"epochs": 7}, "evaluate": {"episodes": 3}}))
     mine = DemoConfig(preset=str(own))

@@ -33,6 +33,17 @@ from visuomotor.training.loop import one_torch_thread
 
 #: The sections of an attractor preset and the typed config each one fills.
 SECTIONS = ("collect", "encoder", "policy", "select", "evaluate")
+#: The fields of each section that the demo sets itself: the stages' files (in ``out``), the seed (the
+#: demo's ``seed``), ``overwrite`` (each stage writes afresh into the demo's folder), the evaluated
+#: policy and condition, and the evaluation's ``max_pushes`` (the collection's). A run folder's
+#: ``config.json`` holds them; read back, the demo's own replace them.
+DERIVED = {
+    "collect": ("out", "seed", "overwrite"),
+    "encoder": ("data", "out", "seed", "overwrite"),
+    "policy": ("data", "encoder", "out", "seed", "overwrite"),
+    "select": (),
+    "evaluate": ("policy", "condition", "seed", "max_pushes"),
+}
 
 
 @dataclass
@@ -85,6 +96,7 @@ class DemoConfig:
             where = f"attractor preset {self.preset!r}, section {name!r}"
             section = check_fields(cls, doc.get(name, {}), where)
             setattr(self, name, {**section, **check_fields(cls, getattr(self, name), f"DemoConfig.{name}")})
+        self._drop_derived()
         for name in ("collect", "evaluate"):  # the demo's task is every stage's
             section = getattr(self, name)
             if section.setdefault("task", self.task) != self.task:
@@ -100,6 +112,21 @@ class DemoConfig:
             raise ValueError(f"attractor preset {self.preset!r}: {exc}") from exc
         if select.candidates > 1 and self.task != "compound-push":
             raise ValueError(f"DemoConfig: policy candidates are chosen on compound-push's starts, not {self.task!r}'s")
+
+    def _drop_derived(self) -> None:
+        """Remove from each section the fields the demo sets itself (:data:`DERIVED`): a run folder's
+        ``config.json`` read back with another ``out`` or ``seed`` replays the run there, with that seed
+        in every stage. An evaluation ``max_pushes`` other than the collection's is refused."""
+        for name, fields in DERIVED.items():
+            for key in fields:
+                if key != "max_pushes":
+                    getattr(self, name).pop(key, None)
+        pushes = self.evaluate.pop("max_pushes", self.collect.get("max_pushes"))
+        if pushes != self.collect.get("max_pushes"):
+            raise ValueError(
+                f"DemoConfig: section 'evaluate' sets max_pushes {pushes}, the collection's is "
+                f"{self.collect.get('max_pushes')}: the demo evaluates on the starts it recorded"
+            )
 
     @property
     def episodes(self) -> int:
@@ -138,7 +165,9 @@ class DemoConfig:
         """Every config the run uses, in full (``OUT/config.json``)."""
         data, enc, pol = str(out / "data.h5"), str(out / "encoder"), str(out / "policy")
         return {
-            **{k: getattr(self, k) for k in ("out", "preset", "seed", "task", "workers", "overwrite")},
+            **{k: getattr(self, k) for k in ("out", "preset", "seed", "task", "workers")},
+            # Read back with --config, the file replays the run; it replaces a finished one only when asked.
+            "overwrite": False,
             "collect": asdict(self.collect_config(data)),
             "encoder": asdict(self.encoder_config(data, enc)),
             "policy": asdict(self.policy_config(data, enc, pol)),
