@@ -427,7 +427,7 @@ def test_encoder_folders_from_before_an_option_was_removed(small_encoder, tmp_pa
         if loads:
             assert torch.equal(load_encoder(folder).encode(images), load_encoder(small_encoder).encode(images))
         else:
-            with pytest.raises(CheckpointError, match=r"readout_window.*lab-v23"):
+            with pytest.raises(CheckpointError, match=r"readout_window.*f1b886c"):
                 load_encoder(folder)
 
 

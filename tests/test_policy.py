@@ -313,7 +313,7 @@ def test_train_policy_save_load_resume_run_and_analyze(small_dataset, small_enco
         if loads:
             load_policy_folder(tmp_path / "resumed", 0.15)
         else:
-            with pytest.raises(CheckpointError, match=r"arrival_weight.*lab-v23"):
+            with pytest.raises(CheckpointError, match=r"arrival_weight.*f1b886c"):
                 load_policy_folder(tmp_path / "resumed", 0.15)
     old["config"]["arrival_weight"] = 0.0
     old["decoding"]["threshold"] = float("nan")  # every state would decode as undefined, silently

@@ -399,3 +399,34 @@ def test_evaluation_is_the_runner_on_the_env_an_unsafe_command_a_failure_any_oth
         np.testing.assert_allclose(env.unwrapped.joints(), policy.at, atol=2e-3)  # held, not moved on
     finally:
         env.close()
+
+
+def test_a_prompt_without_a_terminal_is_refused_before_the_robot_moves(tmp_path, small_policy, monkeypatch):
+    """A robot with no ``reset`` hook makes the run prompt the operator; with standard input not a
+    terminal (a script, a service) that is a clear error naming ``--no-prompt``, and nothing moved."""
+    import io
+
+    class NoResetHook:
+        def __init__(self) -> None:
+            self.inner = SimRobot(seed=0)
+            self.commands = 0
+
+        def __getattr__(self, name):  # everything the Robot protocol needs, except reset
+            if name == "reset":
+                raise AttributeError(name)
+            return getattr(self.inner, name)
+
+        def command(self, command):
+            self.commands += 1
+            return self.inner.command(command)
+
+    robot = NoResetHook()
+    policy = load_policy_folder(small_policy, robot.max_joint_step)
+    monkeypatch.setattr(sys, "stdin", io.StringIO(""))
+    config = RobotRunConfig(episodes=1, max_steps=STEPS, realtime=False, prompt=True)
+    try:
+        with pytest.raises(ValueError, match="--no-prompt"):
+            run_robot(robot, policy, config, tmp_path / "out", progress=False)
+    finally:
+        robot.inner.close()
+    assert robot.commands == 0 and not (tmp_path / "out").exists()

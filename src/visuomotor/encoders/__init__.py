@@ -26,7 +26,7 @@ ENCODERS: dict[str, tuple[type, Callable[[Any], ImageEncoder]]] = {
     "spatial": (SpatialAEConfig, SpatialAutoencoder),
 }
 
-#: Spatial-encoder options removed after lab-v23, with the value a folder written before stores for them.
+#: Spatial-encoder options removed after commit f1b886c, with the value a folder written before stores for them.
 RETIRED_SPATIAL_FIELDS = {"readout_window": 0, "readout_sharpness": 1.0, "consistency": 0.0}
 #: Spatial-encoder options added later, with the value that means what a folder written before did.
 INTRODUCED_SPATIAL_FIELDS = {"sprite_kernel": 0}

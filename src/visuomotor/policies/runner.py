@@ -29,7 +29,7 @@ from visuomotor.training.checkpoint import (
     typed_config,
 )
 
-#: Model options removed after lab-v23, with the value a policy folder written before stores for them.
+#: Model options removed after commit f1b886c, with the value a policy folder written before stores for them.
 RETIRED_MODEL_FIELDS = {"arrival_weight": 0.0}
 
 UNDEFINED = "undefined"

@@ -409,6 +409,13 @@ def run_robot(
     ``OUT/steps/episode_<i>.steps``
     (removed once the episode is in the HDF5 file). Stops at the first safe stop."""
     robot = check_robot(robot)
+    if config.prompt and not callable(getattr(robot, "reset", None)) and not sys.stdin.isatty():
+        # Before the robot moves: a prompt nobody can answer would end the run in an EOFError.
+        raise ValueError(
+            f"{type(robot).__name__} has no reset(episode) hook, so the run asks the operator to reset the scene "
+            "before each episode, but standard input is not a terminal; pass --no-prompt (RobotRunConfig.prompt=False) "
+            "to run without asking"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if (out / "results.json").exists() or (out / "episodes.h5").exists():

@@ -220,7 +220,8 @@ def retire_fields(config: dict[str, Any], retired: dict[str, Any], where: str) -
     on = {k: config[k] for k in retired if k in config and config[k] != retired[k]}
     if on:
         raise CheckpointError(
-            f"{where}: trained with {on}, options this visuomotor no longer has; the release tagged lab-v23 reads it"
+            f"{where}: trained with {on}, options this visuomotor no longer has; commit f1b886c, the last with "
+            "them, reads it"
         )
     return {k: v for k, v in config.items() if k not in retired}
 
