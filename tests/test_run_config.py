@@ -184,3 +184,20 @@ def test_the_fetch_preset_records_distractor_scenes_and_its_encoder_trains_on_th
     )
     assert demo.encoder_config("d.h5", "e").candidates == 3
     assert demo.run_config("p", "distractor").episodes == 100
+
+
+def test_every_task_the_demo_offers_has_both_presets():
+    """``demo --task T`` and ``demo --task T --quick`` resolve for every task the flag offers (fetch-push's
+    presets are pick-and-place's with its own task), each stage on that task."""
+    from typing import get_args
+
+    from visuomotor.demo import DemoConfig
+    from visuomotor.envs.names import Task
+
+    for task in get_args(Task):
+        for quick in (False, True):
+            demo = DemoConfig(task=task, quick=quick)
+            assert demo.collect_config("d.h5").task == task and demo.run_config("p", "trained").task == task
+    push, pick = DemoConfig(task="fetch-push"), DemoConfig(task="fetch-pick-place")
+    assert push.encoder_config("d", "e") == pick.encoder_config("d", "e")
+    assert push.policy_config("d", "e", "p") == pick.policy_config("d", "e", "p")
