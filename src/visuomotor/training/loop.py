@@ -218,7 +218,7 @@ def fit(
                 loss, metrics = _loss(model, batch)
                 if not torch.isfinite(loss):
                     raise NonFiniteLossError(
-                        f"non-finite training loss ({float(loss)}) at epoch {epoch}, step {step}; "
+                        f"non-finite training loss ({float(loss.detach())}) at epoch {epoch}, step {step}; "
                         f"the last good checkpoint (epoch {state['epoch']}) is kept in {state_dir}. "
                         "Lower the learning rate or check the data for NaN."
                     )
