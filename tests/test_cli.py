@@ -1,9 +1,10 @@
 import json
+import re
 
 import numpy as np
 import pytest
 
-from visuomotor.cli import main
+from visuomotor.cli import TYPED, main
 from visuomotor.data.episodes import EpisodeDataset
 
 
@@ -343,3 +344,33 @@ def test_every_command_and_flag_the_readme_lists_exists(capsys):
             command,
             set(re.findall(r"--[a-z0-9-]+", row)) - offered,
         )
+
+
+def _flags_without_help(text: str) -> tuple[int, list[str]]:
+    """How many flags a ``--help`` text lists, and those whose entry says nothing but its default (tyro's
+    layout, boxed on a terminal or plain)."""
+    blocks: list[list[str]] = []
+    for line in text.splitlines():
+        inner = line.removeprefix("│").rstrip().rstrip("│").rstrip()
+        body = inner.lstrip()
+        if not body or set(body) <= {"-", "─", "╭", "╮", "╰", "╯", " "}:
+            continue
+        if re.match(r"^--?[a-zA-Z]", body) and len(inner) - len(body) <= 3:  # a flag, not a wrapped line
+            flag = body.split()[0]
+            rest = re.sub(r"^(\{[^ ]*|[A-Z][A-Z ]*[A-Z]|[A-Z]+|--[a-z-]+)\s*", "", body[len(flag) :].strip())
+            blocks.append([flag, rest])
+        elif blocks:
+            blocks[-1][1] += " " + body
+    bare = [f for f, t in blocks if f != "-h," and not re.sub(r"\((default|required)[^)]*\)", "", t).strip(" ,")]
+    return len(blocks), bare
+
+
+@pytest.mark.parametrize("command", sorted(TYPED))
+def test_every_flag_of_a_generated_command_has_a_help_line(command, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0
+    flags, bare = _flags_without_help(capsys.readouterr().out)
+    assert flags >= 8  # the layout this check reads
+    assert bare == [], f"visuomotor {command}: flags without a help line"

@@ -44,13 +44,16 @@ class EncoderTrainConfig:
     #: ``spatial``: the deep spatial autoencoder (Finn et al. 2016); ``cae``: the convolutional
     #: autoencoder of Kase et al. 2019.
     model: Literal["cae", "spatial"] = "spatial"
+    #: Passes over the training images.
     epochs: int = 10
     #: Images are resized to this many pixels square.
     image_size: int = 64
+    #: The seed of the weights, the split and the batches.
     seed: int = 0
     #: Spatial: the smoothness penalty g_slow on the feature points' acceleration (docs/methods.md B1);
     #: ``--no-smoothness`` drops it.
     smoothness: bool = True
+    #: The smoothness penalty's weight against the reconstruction loss.
     smoothness_weight: float = 1.0
     #: Windows of three consecutive frames per batch (the smoothness term needs three).
     batch_windows: int = 21

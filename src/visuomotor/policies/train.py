@@ -42,8 +42,11 @@ ENCODER_FILES = ("config.json", "model.safetensors", "keypoints.json")
 class PolicyTrainConfig:
     """Everything ``train-policy`` needs; saved in the policy's ``config.json``."""
 
+    #: The episode file (.h5) of labelled demonstrations.
     data: str
+    #: The trained encoder's folder (its features are the network's image input; copied into ``out``).
     encoder: str
+    #: The policy folder to write.
     out: str
     #: The unit-boundary constraint (docs/methods.md A4): ``multi``, one attractor per state between
     #: units; ``single``, one for them all (the paper's baseline); ``none``.
@@ -68,6 +71,7 @@ class PolicyTrainConfig:
     lam: float = AttractorLSTMConfig.lam
     #: LSTM hidden units.
     hidden: int = 64
+    #: Passes over the training sequences.
     epochs: int = 300
     #: Sequences per batch.
     batch_size: int = 8
@@ -85,6 +89,7 @@ class PolicyTrainConfig:
     task_graph: str | None = None
     #: Save the weights every N epochs as ``train_state/epoch_NNNN.safetensors`` (0: none).
     snapshot_every: int = 0
+    #: The seed of the weights, the validation split, the batches and their noise.
     seed: int = 0
     #: Share of the demos (whole demos) held out for the validation loss.
     val_share: float = 0.1

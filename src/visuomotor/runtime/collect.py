@@ -28,21 +28,30 @@ class CollectConfig:
     of the task graph, ``recover`` included, is demonstrated. ``distractor_share`` adds episodes with a
     random extra object (the distractor condition's scenes, new objects every episode) the same way."""
 
+    #: The episode file (.h5) to write.
     out: str
+    #: The task whose expert is recorded.
     task: Task = "compound-push"
     #: The evaluation condition whose scenes are recorded (docs/task.md).
     condition: Condition = "trained"
     #: Start positions: the 5 x 5 training grid or the held-out positions between its points.
     positions: PositionSet = "grid"
+    #: Demonstrations recorded at each start position (each with its own seed).
     demos_per_position: int = 3
+    #: Share of the file made of disturbed episodes (the block shoved mid-push), so the recovery is shown.
     recover_share: float = 0.2
+    #: Share of the file made of episodes with a random extra object in the scene.
     distractor_share: float = 0.0
     #: Shove lengths (lo, hi) in metres of the recorded disturbed episodes (compound-push); None: the
     #: disturbed condition's own. Wider than the condition's, the recoveries show every relocation length.
     disturb_shift: tuple[float, float] | None = None
+    #: compound-push: keep only the start positions that need at most this many strokes (None: all).
     max_pushes: int | None = None
+    #: Camera image side (pixels) recorded.
     image_size: int = 64
+    #: The first episode's seed: episode i of the plan uses seed + i.
     seed: int = 0
+    #: Replace an existing file at ``out`` (otherwise refused).
     overwrite: bool = False
 
     def __post_init__(self) -> None:
