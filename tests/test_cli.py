@@ -96,7 +96,9 @@ def test_train_policy_flags_default_to_the_config_and_override_it(tmp_path):
         [*base, "--no-chain", "--feature-hold", "0", "--batch-size", "32", "--constraint", "single", "--resume"]
     )
     assert not cfg.chain and cfg.feature_hold == 0 and cfg.batch_size == 32 and cfg.constraint == "single"
-    assert opts.resume and policy_config([*base, "--lambda", "0.25"])[0].lam == 0.25  # DESIGN.md's spelling
+    assert (
+        opts.resume and policy_config([*base, "--lambda", "0.25"])[0].lam == 0.25
+    )  # the documented spelling (docs/policy.md)
     assert policy_config([*base, "--lambda=0.5"])[0].lam == 0.5
     with pytest.raises(SystemExit):  # an option removed with its experiment is refused, not ignored
         policy_config([*base, "--chain-units", "2"])
@@ -186,7 +188,7 @@ def test_generated_help_lists_every_field_with_its_doc_and_default(capsys):
 
 def test_run_flags_come_from_its_configs_and_keep_the_documented_spellings(tmp_path):
     """``run``'s flags are RunConfig's and RobotRunConfig's (one default each), ``--position X,Y`` as
-    DESIGN.md spells it, ``--robot-option`` repeatable, ``--config`` a JSON object of RunConfig's fields."""
+    the README spells it, ``--robot-option`` repeatable, ``--config`` a JSON object of RunConfig's fields."""
     from visuomotor.cli.flags import RUN_ALIASES, RunOptions
     from visuomotor.cli.typed import parse
     from visuomotor.runtime.robot_runner import RobotRunConfig

@@ -71,7 +71,7 @@ def test_the_camera_sees_the_block_at_every_start_and_at_the_goal(env):
 
 
 def test_the_distractor_condition_adds_one_object_beside_the_path(env):
-    """DESIGN.md's distractor: one extra object of a random shape and colour (the block's colour on
+    """The distractor condition (docs/fetch.md): one extra object of a random shape and colour (the block's colour on
     another shape included) beside the block's path, and the table in another colour; none otherwise."""
     from visuomotor.envs.fetch import DISTRACTOR_SHAPES, DISTRACTOR_X, DISTRACTOR_Y, PARKED
 

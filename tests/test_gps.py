@@ -1,4 +1,4 @@
-"""Mirror-descent guided policy search (METHODS B2 step 5): policy linearisation, S-step, checkpoints,
+"""Mirror-descent guided policy search (docs/methods.md B2, step 5): policy linearisation, S-step, checkpoints,
 the GPS stage end to end, and the held-out object positions."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The trajectory-centric learner (METHODS B2): LQR, KL bound, dynamics with GMM prior, costs."""
+"""The trajectory-centric learner (docs/methods.md B2): LQR, KL bound, dynamics with GMM prior, costs."""
 
 from __future__ import annotations
 
