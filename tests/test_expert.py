@@ -130,3 +130,35 @@ def test_an_expert_line_that_cannot_meet_the_step_limit_raises_instead_of_spinni
     expert._q_cmd = env.home + np.array([0.0, 0.0, 0.0, 0.0, 0.5])  # FK ignores the last joint
     with pytest.raises(ExpertPlanningError, match="keeps joint steps under"):
         expert._line(expert._tip_cmd() + np.array([0.0, 0.01, 0.0]), "contact")
+
+
+def test_stroke_settings_give_strokes_of_one_duration_and_a_longer_back_off(task_env):
+    """``push_time_jitter=(1, 1)``: a stroke's advance lasts ``ceil(distance / push_speed)`` steps on
+    every draw (the default scales it by 0.85-1.2); ``back_off=0.02``: the paddle backs off 2 cm after
+    each stroke, and the simulator's stroke count still equals the labelled pushes. Out-of-range
+    settings are refused, and only compound-push's expert takes them."""
+    from visuomotor.envs import expert_config, make_expert
+    from visuomotor.envs.expert import ExpertConfig
+    from visuomotor.evaluation.state_machine import strokes
+    from visuomotor.runtime.collect import CollectConfig
+
+    fixed = ExpertConfig(push_time_jitter=(1.0, 1.0), back_off=0.02)
+    start = {"condition": "trained", "position": (0.0, -0.02)}  # a three-stroke start
+    for seed in (1, 2):
+        expert = make_expert("compound-push", task_env.unwrapped, fixed)
+        r = rollout(task_env, expert, seed, start, record=True)
+        spans = strokes(r.tips, task_env.unwrapped.task.tip_low_z, r.block_y)
+        assert r.success and len(spans) == sum(u.name == "push" for u in r.units) == 3
+        backs = [r.tips[b, 1] - r.tips[b : b + 8, 1].min() for _, b in spans[:-1]]
+        assert min(backs) > 0.017, backs  # 2 cm, less the servo's lag
+    durations = {expert._steps_for(0.053, 0.004, fixed.push_time_jitter) for _ in range(20)}
+    assert durations == {14}
+    default = make_expert("compound-push", task_env.unwrapped)
+    assert len({default._steps_for(0.053, 0.004) for _ in range(20)}) > 2
+    with pytest.raises(ValueError, match="back_off"):
+        ExpertConfig(back_off=0.1)
+    with pytest.raises(ValueError, match="push_time_jitter"):
+        ExpertConfig(push_time_jitter=(1.2, 1.0))
+    with pytest.raises(ValueError, match="compound-push"):
+        CollectConfig(out="x.h5", task="fetch-push", back_off=0.02)
+    assert expert_config("compound-push", None, None, "X") is None

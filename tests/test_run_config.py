@@ -201,3 +201,31 @@ def test_every_task_the_demo_offers_has_both_presets():
     push, pick = DemoConfig(task="fetch-push"), DemoConfig(task="fetch-pick-place")
     assert push.encoder_config("d", "e") == pick.encoder_config("d", "e")
     assert push.policy_config("d", "e", "p") == pick.policy_config("d", "e", "p")
+
+
+def test_the_units_preset_trains_units_on_strokes_a_network_can_end():
+    """``configs/attractor/units.json``: the demo's data with strokes of one duration and a 2 cm back-off,
+    each unit trained as its own sequence (``chain`` off), one LSTM; its evaluation's expert (for
+    ``--expert-reference``) is the one its demos came from, and the flags reach the same settings."""
+    from dataclasses import replace
+
+    from visuomotor.cli import typed
+    from visuomotor.demo import DemoConfig
+    from visuomotor.runtime.collect import CollectConfig
+
+    units, default = DemoConfig(preset="units"), DemoConfig()
+    c = units.collect_config("d.h5")
+    assert c.push_time_jitter == (1.0, 1.0) and c.back_off == 0.02
+    assert c.expert_config().push_time_jitter == (1.0, 1.0) and c.expert_config().back_off == 0.02
+    assert units.run_config("p", "trained").expert_config() == c.expert_config()
+    assert default.collect_config("d.h5").expert_config() is None
+    assert default.run_config("p", "trained").expert_config() is None
+    p = units.policy_config("d", "e", "p")
+    assert p.chain is False and replace(p, chain=True) == default.policy_config("d", "e", "p")
+    assert units.select_config().candidates == 1
+    assert {k: v for k, v in vars(c).items() if k not in ("push_time_jitter", "back_off")} == {
+        k: v for k, v in vars(default.collect_config("d.h5")).items() if k not in ("push_time_jitter", "back_off")
+    }
+    argv = ["--out", "d.h5", "--push-time-jitter", "1", "1", "--back-off", "0.02"]
+    flags, _ = typed.parse(CollectConfig, typed.CollectOptions, argv, prog="collect", description="")
+    assert flags.push_time_jitter == (1.0, 1.0) and flags.back_off == 0.02

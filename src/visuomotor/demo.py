@@ -153,12 +153,15 @@ class DemoConfig:
         return PolicySelectConfig(**self.select)
 
     def run_config(self, policy: str, condition: Condition) -> RunConfig:
+        # The expert an evaluation compares with (--expert-reference) is the one the demos came from.
+        collect = self.collect_config("x")
+        expert = {"push_time_jitter": collect.push_time_jitter, "back_off": collect.back_off}
         return RunConfig(
             policy=policy,
             condition=condition,
             seed=self.seed,
             max_pushes=self.max_pushes,
-            **self.evaluate,
+            **{**expert, **self.evaluate},
         )
 
     def resolved(self, out: Path) -> dict[str, Any]:
@@ -269,9 +272,11 @@ def trajectory_check(pol_dir: str, config: DemoConfig, episodes: int = 3) -> dic
     env = make_task_env(run.task)
     try:
         policy = load_policy(pol_dir, env, run.task)
+        expert = run.expert_config()
+        starts = [run.episode_options(i)["position"] for i in range(min(episodes, run.episodes))]
         rows = [
-            trajectory_rmse(env, policy, config.seed + i, run.episode_options(i)["position"], task=run.task)
-            for i in range(min(episodes, run.episodes))
+            trajectory_rmse(env, policy, config.seed + i, start, task=run.task, expert=expert)
+            for i, start in enumerate(starts)
         ]
     finally:
         env.close()

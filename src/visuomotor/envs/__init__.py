@@ -73,8 +73,11 @@ def make_task_env(task: str = "compound-push", image_size: int = 64) -> Any:
     return gym.make(TASKS[task], image_size=image_size)
 
 
-def make_expert(task: str, env: Any) -> Any:
-    """The scripted demonstrator of ``task`` for its (unwrapped) environment ``env``."""
+def make_expert(task: str, env: Any, config: Any = None) -> Any:
+    """The scripted demonstrator of ``task`` for its (unwrapped) environment ``env``; ``config``: a
+    compound-push :class:`~visuomotor.envs.expert.ExpertConfig` (None: its defaults)."""
+    if config is not None and task != "compound-push":
+        raise ValueError(f"an expert config is compound-push's; {task!r}'s expert has its own settings")
     if task == "fetch-pick-place":
         from visuomotor.envs.fetch_expert import FetchExpert
 
@@ -83,9 +86,22 @@ def make_expert(task: str, env: Any) -> Any:
         from visuomotor.envs.fetch_expert import FetchPushExpert
 
         return FetchPushExpert(env)
-    from visuomotor.envs.expert import ScriptedExpert
+    from visuomotor.envs.expert import ExpertConfig, ScriptedExpert
 
-    return ScriptedExpert(env)
+    return ScriptedExpert(env, config=config if config is not None else ExpertConfig())
+
+
+def expert_config(task: str, push_time_jitter: tuple[float, float] | None, back_off: float | None, where: str) -> Any:
+    """The compound-push expert's :class:`~visuomotor.envs.expert.ExpertConfig` with these stroke
+    settings (None each: its default), or None when both are None; ``where`` names the config in errors."""
+    if push_time_jitter is None and back_off is None:
+        return None
+    if task != "compound-push":
+        raise ValueError(f"{where}.push_time_jitter / back_off set the compound-push expert's strokes, not {task!r}'s")
+    from visuomotor.envs.expert import ExpertConfig
+
+    jitter = None if push_time_jitter is None else (float(push_time_jitter[0]), float(push_time_jitter[1]))
+    return ExpertConfig(push_time_jitter=jitter, back_off=back_off)
 
 
 def task_geometry(task: str) -> Any:

@@ -43,11 +43,21 @@ class ExpertConfig:
     #: the demonstrations ended within 0.6 cm of the goal's edge, and a policy's slightly short last
     #: stroke (a few mm) left the block outside (docs/policy.md).
     goal_margin: float = 0.01
+    #: The time jitter of a push stroke's advance (its duration's factor, lo and hi); None: ``time_jitter``.
+    #: (1, 1) gives every stroke of a length one duration, so a network can end it on its own clock.
+    push_time_jitter: tuple[float, float] | None = None
+    #: How far (m) the paddle backs off after a stroke; None: the task's standoff (8 mm), where the
+    #: ``READY`` pose after a stroke looks like the stroke's end. 0.02 sets the two apart.
+    back_off: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("transit_speed", "contact_speed", "push_speed", "max_joint_rate"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ExpertConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.push_time_jitter is not None and not 0 < self.push_time_jitter[0] <= self.push_time_jitter[1]:
+            raise ValueError(f"ExpertConfig.push_time_jitter must be (lo > 0, hi >= lo), got {self.push_time_jitter}")
+        if self.back_off is not None and not 0 < self.back_off < 0.05:
+            raise ValueError(f"ExpertConfig.back_off must lie in (0, 0.05) m, got {self.back_off}")
         if self.hold_steps[0] < 1 or self.hold_steps[1] < self.hold_steps[0]:
             raise ValueError(f"ExpertConfig.hold_steps must be (lo >= 1, hi >= lo), got {self.hold_steps}")
 
@@ -195,10 +205,11 @@ class ScriptedExpert:
             gap = (by - self._reach()) - tip[1]
             goal_y = self.env.task.goal_min_y
             length = stroke if by + stroke < goal_y else max(stroke, goal_y + self.config.goal_margin - by)
-            return self._line(np.array([bx, tip[1] + gap + length, tip[2]]), "push")
+            return self._line(np.array([bx, tip[1] + gap + length, tip[2]]), "push", self.config.push_time_jitter)
 
         def back_off() -> list[np.ndarray]:
-            return self._line(self._tip_cmd() - np.array([0, self.env.task.standoff, 0]), "contact")
+            distance = self.env.task.standoff if self.config.back_off is None else self.config.back_off
+            return self._line(self._tip_cmd() - np.array([0, distance, 0]), "contact")
 
         return [forward, back_off, self._hold]
 
@@ -256,19 +267,20 @@ class ScriptedExpert:
         )
 
     # ------------------------------------------------------------------ trajectories
-    def _steps_for(self, distance: float, speed: float) -> int:
-        jitter = self.rng.uniform(*self.config.time_jitter) if self.config.noise else 1.0
+    def _steps_for(self, distance: float, speed: float, jitter_range: tuple[float, float] | None = None) -> int:
+        jitter = self.rng.uniform(*(jitter_range or self.config.time_jitter)) if self.config.noise else 1.0
         return max(2, math.ceil(distance / speed * jitter))
 
-    def _line(self, target: np.ndarray, kind: str) -> list[np.ndarray]:
-        """Straight tip line from the last command to ``target`` with a minimum-jerk profile."""
+    def _line(self, target: np.ndarray, kind: str, jitter_range: tuple[float, float] | None = None) -> list[np.ndarray]:
+        """Straight tip line from the last command to ``target`` with a minimum-jerk profile; its duration's
+        jitter from ``jitter_range`` (default: ``time_jitter``)."""
         speed = {
             "transit": self.config.transit_speed,
             "contact": self.config.contact_speed,
             "push": self.config.push_speed,
         }[kind]
         start = self._tip_cmd()
-        n = self._steps_for(float(np.linalg.norm(target - start)), speed)
+        n = self._steps_for(float(np.linalg.norm(target - start)), speed, jitter_range)
         for attempt in range(40):  # 1.3^40: a line that still jumps is not a matter of its duration
             qs = [inverse_kinematics(start + (target - start) * s, self.env.arm) for s in min_jerk(n)]
             steps = np.abs(np.diff(np.vstack([self._q_cmd, *qs]), axis=0))

@@ -11,7 +11,7 @@ from typing import Any, Literal, get_args
 from tqdm import tqdm
 
 from visuomotor.data.episodes import MAX_SEED, Episode, EpisodeWriter
-from visuomotor.envs import CONDITIONS, make_expert, make_task_env, task_geometry
+from visuomotor.envs import CONDITIONS, expert_config, make_expert, make_task_env, task_geometry
 from visuomotor.envs.geometry import check_shift
 from visuomotor.envs.names import TASKS, Condition, Task
 from visuomotor.runtime.rollout import rollout
@@ -53,6 +53,11 @@ class CollectConfig:
     seed: int = 0
     #: Replace an existing file at ``out`` (otherwise refused).
     overwrite: bool = False
+    #: compound-push's expert: the time jitter (lo, hi) of each stroke's advance; None: its default,
+    #: that of every line (0.85, 1.2); (1, 1): one duration per stroke length (docs/task.md).
+    push_time_jitter: tuple[float, float] | None = None
+    #: compound-push's expert: its back-off after each stroke (m); None: the task's standoff, 8 mm.
+    back_off: float | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -82,6 +87,13 @@ class CollectConfig:
             )
         if self.max_pushes is not None and self.max_pushes < 1:
             raise ValueError(f"CollectConfig.max_pushes must be >= 1 or None, got {self.max_pushes}")
+        if self.push_time_jitter is not None:  # a JSON list read back
+            self.push_time_jitter = (float(self.push_time_jitter[0]), float(self.push_time_jitter[1]))
+        self.expert_config()  # its checks too
+
+    def expert_config(self) -> Any:
+        """The expert's :class:`~visuomotor.envs.expert.ExpertConfig`, or None for its defaults."""
+        return expert_config(self.task, self.push_time_jitter, self.back_off, "CollectConfig")
 
     def plan(self) -> list[dict[str, Any]]:
         """Every episode to record: ``{"seed", "options"}``; episode i uses seed ``seed + i``."""
@@ -116,12 +128,14 @@ class CollectConfig:
 CHUNK = 8
 
 
-def _expert_chunk(task: str, image_size: int, items: list[dict[str, Any]]) -> list[Episode | None]:
-    """Record planned episodes with the scripted expert in a fresh environment (a worker's job): each
-    successful episode, or ``None`` for a failed one, in plan order."""
+def _expert_chunk(
+    task: str, image_size: int, items: list[dict[str, Any]], settings: Any = None
+) -> list[Episode | None]:
+    """Record planned episodes with the scripted expert (its config ``settings``) in a fresh environment
+    (a worker's job): each successful episode, or ``None`` for a failed one, in plan order."""
     env = make_task_env(task, image_size=image_size)
     try:
-        expert = make_expert(task, env.unwrapped)
+        expert = make_expert(task, env.unwrapped, settings)
         results = (rollout(env, expert, item["seed"], item["options"], record=True) for item in items)
         return [r.episode if r.success else None for r in results]
     finally:
@@ -136,7 +150,8 @@ def _expert_episodes(config: CollectConfig, plan: list[dict[str, Any]], workers:
     chunks = [plan[i : i + CHUNK] for i in range(0, len(plan), CHUNK)]
     pool = worker_pool(workers)
     try:
-        jobs = [pool.submit(_expert_chunk, config.task, config.image_size, c) for c in chunks]
+        settings = config.expert_config()
+        jobs = [pool.submit(_expert_chunk, config.task, config.image_size, c, settings) for c in chunks]
         for job in jobs:
             yield from job.result()
     finally:  # stopped early (an error, an interrupt): the jobs not yet started are dropped
@@ -156,7 +171,7 @@ def collect(config: CollectConfig, progress: bool = True, workers: int = 1) -> d
     plan = config.plan()
     env = make_task_env(config.task, image_size=config.image_size)
     base = env.unwrapped
-    expert = make_expert(config.task, base)
+    expert = make_expert(config.task, base, config.expert_config())
     parallel = workers > 1
     if parallel:  # the workers render; this process only writes
         env.close()

@@ -20,6 +20,7 @@ from visuomotor.envs import (
     DISTRACTOR_PARTS,
     TASKS,
     condition_positions,
+    expert_config,
     make_expert,
     make_task_env,
     task_geometry,
@@ -66,10 +67,18 @@ class RunConfig:
     #: Also run the task's expert from each episode's start (its seed and options) and report the edit
     #: distance of the policy's units, decoded and by the simulator, to the expert's labelled ones.
     expert_reference: bool = False
+    #: ``--policy expert`` and ``--expert-reference``: the compound-push expert's stroke time jitter
+    #: (lo, hi), as ``collect`` sets it; None: its default.
+    push_time_jitter: tuple[float, float] | None = None
+    #: ... and its back-off after each stroke (m); None: its default (the standoff).
+    back_off: float | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"RunConfig.task: unknown task {self.task!r}; available: {sorted(TASKS)}")
+        if self.push_time_jitter is not None:  # a JSON list read back
+            self.push_time_jitter = (float(self.push_time_jitter[0]), float(self.push_time_jitter[1]))
+        self.expert_config()  # its checks
         if self.task != "compound-push" and (self.min_pushes or self.max_pushes):
             raise ValueError(f"RunConfig.min_pushes / max_pushes: compound-push's, not {self.task!r}'s")
         if self.condition not in CONDITIONS:
@@ -105,6 +114,10 @@ class RunConfig:
             positions = [p for p in positions if DEFAULT_TASK.pushes_needed(p[1]) <= self.max_pushes]
         return positions
 
+    def expert_config(self) -> Any:
+        """The expert's :class:`~visuomotor.envs.expert.ExpertConfig`, or None for its defaults."""
+        return expert_config(self.task, self.push_time_jitter, self.back_off, "RunConfig")
+
     def episode_options(self, i: int) -> dict[str, Any]:
         positions = self.positions()
         x, y = positions[i % len(positions)]
@@ -118,10 +131,11 @@ class RunConfig:
         return options
 
 
-def load_policy(spec: str, env: Any, task: str = "compound-push") -> Policy:
-    """``"expert"`` gives the task's scripted expert on ``env``; otherwise ``spec`` is a checkpoint folder."""
+def load_policy(spec: str, env: Any, task: str = "compound-push", expert: Any = None) -> Policy:
+    """``"expert"`` gives the task's scripted expert on ``env`` (its config ``expert``); otherwise ``spec``
+    is a checkpoint folder."""
     if spec == "expert":
-        return make_expert(task, env.unwrapped)
+        return make_expert(task, env.unwrapped, expert)
     from visuomotor.policies.runner import load_policy_folder
 
     if not Path(spec).is_dir():
@@ -149,9 +163,9 @@ def run_episodes(
     env = make_task_env(config.task, image_size=config.image_size)
     results: list[EpisodeResult] = []
     try:
-        policy = load_policy(config.policy, env, config.task)
+        policy = load_policy(config.policy, env, config.task, config.expert_config())
         bar = tqdm(range(config.episodes), desc=f"run {config.condition}", unit="ep", disable=not progress)
-        expert = make_expert(config.task, env.unwrapped) if config.expert_reference else None
+        expert = make_expert(config.task, env.unwrapped, config.expert_config()) if config.expert_reference else None
         for i in bar:
             r = rollout(
                 env, policy, config.seed + i, config.episode_options(i), keep_frames=video is not None and i == 0

@@ -50,14 +50,16 @@ def trajectory_rmse(
     position: tuple[float, float],
     condition: str = "trained",
     task: str = "compound-push",
+    expert: Any = None,
 ) -> dict[str, Any]:
     """Joint RMSE (the task's joint units: rad for ``compound-push``) of ``policy`` and of holding the
-    start posture, against ``task``'s expert episode on ``env`` from the same seed and start position."""
+    start posture, against ``task``'s expert episode (its config ``expert``, None: the default) on
+    ``env`` from the same seed and start position."""
     options = {"condition": condition, "position": (float(position[0]), float(position[1]))}
-    expert = rollout(env, make_expert(task, env.unwrapped), seed, options, record=True).episode
+    reference = rollout(env, make_expert(task, env.unwrapped, expert), seed, options, record=True).episode
     run = rollout(env, policy, seed, options, record=True).episode
-    assert expert is not None and run is not None
-    ref = expert.joints.astype(np.float64)
+    assert reference is not None and run is not None
+    ref = reference.joints.astype(np.float64)
     joints = run.joints.astype(np.float64)
     policy_rmse, policy_dtw = _rmse(joints, ref), dtw_rmse(joints, ref)
     # Standing still is one posture: any alignment matches it to every step, so both RMSEs agree.
