@@ -119,6 +119,20 @@ def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tm
             ("READY", "push"),
             ("READY", "finish"),
         }
+        # The scenes come from the expert that recorded the policy's demos: with a 2 cm back-off the
+        # paddle rests in READY after a stroke 2 cm behind the block, by default 8 mm.
+        from visuomotor.envs.expert import ExpertConfig
+
+        def widest_gap(found):
+            gaps = []
+            for scene in found:
+                if scene.at == "READY":
+                    env.unwrapped.set_state(scene.state)
+                    gaps.append(env.unwrapped.block_pose()[1] - env.unwrapped.tip()[1])
+            return max(gaps)
+
+        wide = branch_scenes(env, per_condition=1, expert_config=ExpertConfig(back_off=0.02))
+        assert widest_gap(wide) > widest_gap(scenes) + 0.005
         policy = load_policy(str(small_policy), env)
         some = [next(s for s in scenes if s.expected == u) for u in ("approach", "push", "finish")]
         with one_torch_thread():

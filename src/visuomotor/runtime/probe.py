@@ -57,12 +57,12 @@ class Scene:
     expected: str
 
 
-def branch_scenes(env: gym.Env, per_condition: int = 10, seed: int = 20_000) -> list[Scene]:
+def branch_scenes(env: gym.Env, per_condition: int = 10, seed: int = 20_000, expert_config: Any = None) -> list[Scene]:
     """The unit boundaries of expert episodes (``per_condition`` starts of each condition, on and off the
     centre line in turn; seeds from ``seed``, off the evaluated ones') where the arm rests in the unit's
-    start state."""
+    start state; the expert with ``expert_config`` (None: its defaults), that of the policy's demos."""
     base: Any = env.unwrapped  # the task env: set_state, observe, attractor
-    expert = make_expert("compound-push", base)
+    expert = make_expert("compound-push", base, expert_config)
     scenes: list[Scene] = []
     k = 0
     for condition in CONDITIONS:
@@ -179,10 +179,12 @@ def closed_loop_attractors(
     return doc, np.asarray(hidden_at), labels
 
 
-def _closed_loop_figures(policy: AttractorPolicy, env: gym.Env, probe_starts: int, episodes: int) -> dict[str, Any]:
+def _closed_loop_figures(
+    policy: AttractorPolicy, env: gym.Env, probe_starts: int, episodes: int, expert: Any
+) -> dict[str, Any]:
     doc: dict[str, Any] = {}
     if probe_starts > 0:
-        doc["vision_probe"] = vision_probe(policy, env, branch_scenes(env, probe_starts))
+        doc["vision_probe"] = vision_probe(policy, env, branch_scenes(env, probe_starts, expert_config=expert))
     if episodes > 0:
         doc["closed_loop_attractors"], points, labels = closed_loop_attractors(policy, env, episodes)
         doc["_points"] = (points, labels)
@@ -190,11 +192,16 @@ def _closed_loop_figures(policy: AttractorPolicy, env: gym.Env, probe_starts: in
 
 
 def closed_loop_analysis(
-    policy_dir: str, out: str, probe_starts: int = 10, episodes: int = 10, image_size: int = 64
+    policy_dir: str,
+    out: str,
+    probe_starts: int = 10,
+    episodes: int = 10,
+    image_size: int = 64,
+    expert: Any = None,
 ) -> dict[str, Any]:
-    """The vision probe (``probe_starts`` expert episodes per condition make its scenes) and the
-    closed-loop attractor figures (``episodes`` episodes) of a compound-push policy; written to
-    ``OUT/closed_loop.json`` and ``OUT/pca_closed_loop.png``."""
+    """The vision probe (``probe_starts`` episodes per condition of the expert with config ``expert``
+    make its scenes) and the closed-loop attractor figures (``episodes`` episodes) of a compound-push
+    policy; written to ``OUT/closed_loop.json`` and ``OUT/pca_closed_loop.png``."""
     from pathlib import Path
 
     from visuomotor.envs import make_task_env
@@ -208,7 +215,7 @@ def closed_loop_analysis(
         if not isinstance(policy, AttractorPolicy):
             raise ValueError("the vision probe and the closed-loop figures need a multiple-attractor LSTM policy")
         with one_torch_thread():  # one small step at a time: a second thread only waits (as the demo's runs)
-            doc = _closed_loop_figures(policy, env, probe_starts, episodes)
+            doc = _closed_loop_figures(policy, env, probe_starts, episodes, expert)
     finally:
         env.close()
     points, labels = doc.pop("_points", (np.zeros((0, 1)), []))
