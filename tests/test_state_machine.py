@@ -150,3 +150,15 @@ def test_the_vision_probe_and_the_closed_loop_attractor_figures(small_policy, tm
     assert json.loads((tmp_path / "closed_loop.json").read_text()) == json.loads(json.dumps(doc))
     assert (tmp_path / "pca_closed_loop.png").stat().st_size > 1000
     assert "follows the scene" in format_probe({**doc, "vision_probe": probe})
+
+
+def test_analyze_runs_the_probe_on_the_scenes_of_the_expert_that_recorded_the_data(
+    small_policy, small_dataset, tmp_path
+):
+    from visuomotor.cli import main
+
+    out = tmp_path / "an"
+    argv = ["analyze", "--policy", str(small_policy), "--data", str(small_dataset), "--out", str(out)]
+    assert main([*argv, "--probe-starts", "1", "--closed-loop-episodes", "0"]) == 0
+    probe = json.loads((out / "closed_loop.json").read_text())["vision_probe"]
+    assert set(probe["per_attractor"]) >= {"HOME", "READY"}
