@@ -376,3 +376,21 @@ def test_every_flag_of_a_generated_command_has_a_help_line(command, capsys, monk
     flags, bare = _flags_without_help(capsys.readouterr().out)
     assert flags >= 8  # the layout this check reads
     assert bare == [], f"visuomotor {command}: flags without a help line"
+
+
+def test_record_flags_default_to_record_config():
+    """``record`` is hand-written with argparse (its parser is built without importing the runtime, for
+    start-up time), so its defaults are checked against :class:`RecordConfig`'s here: one default each."""
+    from visuomotor.cli import build_parser
+    from visuomotor.runtime.record import RecordConfig
+
+    args = build_parser().parse_args(
+        ["record", "--robot", "m:f", "--teleop", "keyboard", "--task-graph", "g", "--out", "o"]
+    )
+    defaults = RecordConfig(out="o", task_graph="g")
+    assert (args.speed, args.max_steps, not args.no_realtime, args.overwrite) == (
+        defaults.speed,
+        defaults.max_steps,
+        defaults.realtime,
+        defaults.overwrite,
+    )
