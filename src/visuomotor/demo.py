@@ -35,14 +35,14 @@ from visuomotor.training.loop import one_torch_thread
 SECTIONS = ("collect", "encoder", "policy", "select", "evaluate")
 #: The fields of each section that the demo sets itself: the stages' files (in ``out``), the seed (the
 #: demo's ``seed``), ``overwrite`` (each stage writes afresh into the demo's folder), the evaluated
-#: policy and condition, and the evaluation's ``max_pushes`` (the collection's). A run folder's
-#: ``config.json`` holds them; read back, the demo's own replace them.
+#: policy and condition. A run folder's ``config.json`` holds them; read back, the demo's own replace
+#: them. (The evaluation's ``max_pushes`` is the collection's too: checked, see ``_drop_derived``.)
 DERIVED = {
     "collect": ("out", "seed", "overwrite"),
     "encoder": ("data", "out", "seed", "overwrite"),
     "policy": ("data", "encoder", "out", "seed", "overwrite"),
     "select": (),
-    "evaluate": ("policy", "condition", "seed", "max_pushes"),
+    "evaluate": ("policy", "condition", "seed"),
 }
 
 
@@ -119,8 +119,7 @@ class DemoConfig:
         in every stage. An evaluation ``max_pushes`` other than the collection's is refused."""
         for name, fields in DERIVED.items():
             for key in fields:
-                if key != "max_pushes":
-                    getattr(self, name).pop(key, None)
+                getattr(self, name).pop(key, None)
         pushes = self.evaluate.pop("max_pushes", self.collect.get("max_pushes"))
         if pushes != self.collect.get("max_pushes"):
             raise ValueError(
@@ -153,14 +152,15 @@ class DemoConfig:
         return PolicySelectConfig(**self.select)
 
     def run_config(self, policy: str, condition: Condition) -> RunConfig:
-        # The expert an evaluation compares with (--expert-reference) is the one the demos came from.
+        # The evaluation's starts are the recorded ones, and the expert it compares with
+        # (--expert-reference) is the one the demos came from.
         collect = self.collect_config("x")
         expert = {"push_time_jitter": collect.push_time_jitter, "back_off": collect.back_off}
         return RunConfig(
             policy=policy,
             condition=condition,
             seed=self.seed,
-            max_pushes=self.max_pushes,
+            max_pushes=collect.max_pushes,
             **{**expert, **self.evaluate},
         )
 

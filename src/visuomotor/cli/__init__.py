@@ -324,14 +324,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         f"(ratio {d['ratio']:.2f}); figures in {args.out}"
     )
     if args.probe_starts > 0 or args.closed_loop_episodes > 0:
-        from visuomotor.data.episodes import EpisodeDataset
-        from visuomotor.envs import expert_config
+        from visuomotor.runtime.collect import recorded_expert_config
         from visuomotor.runtime.probe import closed_loop_analysis, format_probe
 
-        with EpisodeDataset(args.data) as ds:  # the probe's scenes come from the expert that recorded the demos
-            recorded = ds.collect_config or {}
-        jitter, back_off = recorded.get("push_time_jitter"), recorded.get("back_off")
-        expert = expert_config("compound-push", jitter, back_off, f"{args.data}'s collect_config")
+        expert = recorded_expert_config(args.data)  # the probe's scenes come from the expert of the demos
         doc = closed_loop_analysis(args.policy, args.out, args.probe_starts, args.closed_loop_episodes, expert=expert)
         print(format_probe(doc))
     return 0

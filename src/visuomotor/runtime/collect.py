@@ -10,7 +10,7 @@ from typing import Any, Literal, get_args
 
 from tqdm import tqdm
 
-from visuomotor.data.episodes import MAX_SEED, Episode, EpisodeWriter
+from visuomotor.data.episodes import MAX_SEED, Episode, EpisodeDataset, EpisodeWriter
 from visuomotor.envs import CONDITIONS, expert_config, make_expert, make_task_env, task_geometry
 from visuomotor.envs.geometry import check_shift
 from visuomotor.envs.names import TASKS, Condition, Task
@@ -121,6 +121,15 @@ class CollectConfig:
             }
             for i, (c, p) in enumerate(plan)
         ]
+
+
+def recorded_expert_config(path: str | Path) -> Any:
+    """The expert's config that ``collect`` recorded the episode file ``path`` with (its
+    ``collect_config`` attribute), or None for the expert's defaults (also for files of another source)."""
+    with EpisodeDataset(path) as ds:
+        doc = ds.collect_config or {}
+    where = f"{path}'s collect_config"
+    return expert_config(doc.get("task", "compound-push"), doc.get("push_time_jitter"), doc.get("back_off"), where)
 
 
 #: Planned episodes per job of a worker process (``collect(workers > 1)``): each job makes its own

@@ -387,13 +387,20 @@ def _recording(
     return robot_episode(images, joints, commands, final, options, index)
 
 
+def asks_operator(robot: Robot, prompt: bool) -> bool:
+    """Whether each episode starts with the operator asked to reset the scene: ``prompt`` is on and the
+    robot has no ``reset(index)`` hook of its own."""
+    return prompt and not callable(getattr(robot, "reset", None))
+
+
 def prepare_episode(robot: Robot, index: int, prompt: bool) -> None:
-    """Call the robot's ``reset(index)`` hook, or ask the operator to reset the scene."""
+    """Call the robot's ``reset(index)`` hook, or ask the operator to reset the scene (:func:`asks_operator`)."""
+    if asks_operator(robot, prompt):
+        input(f"episode {index}: reset the scene, then press Enter ")
+        return
     hook = getattr(robot, "reset", None)
     if callable(hook):
         hook(index)
-    elif prompt:
-        input(f"episode {index}: reset the scene, then press Enter ")
 
 
 def run_robot(
@@ -409,7 +416,7 @@ def run_robot(
     ``OUT/steps/episode_<i>.steps``
     (removed once the episode is in the HDF5 file). Stops at the first safe stop."""
     robot = check_robot(robot)
-    if config.prompt and not callable(getattr(robot, "reset", None)) and not sys.stdin.isatty():
+    if asks_operator(robot, config.prompt) and not sys.stdin.isatty():
         # Before the robot moves: a prompt nobody can answer would end the run in an EOFError.
         raise ValueError(
             f"{type(robot).__name__} has no reset(episode) hook, so the run asks the operator to reset the scene "

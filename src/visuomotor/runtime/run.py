@@ -163,15 +163,15 @@ def run_episodes(
     env = make_task_env(config.task, image_size=config.image_size)
     results: list[EpisodeResult] = []
     try:
-        policy = load_policy(config.policy, env, config.task, config.expert_config())
+        settings = config.expert_config()
+        policy = load_policy(config.policy, env, config.task, settings)
         bar = tqdm(range(config.episodes), desc=f"run {config.condition}", unit="ep", disable=not progress)
-        expert = make_expert(config.task, env.unwrapped, config.expert_config()) if config.expert_reference else None
+        expert = make_expert(config.task, env.unwrapped, settings) if config.expert_reference else None
         for i in bar:
-            r = rollout(
-                env, policy, config.seed + i, config.episode_options(i), keep_frames=video is not None and i == 0
-            )
+            options = config.episode_options(i)
+            r = rollout(env, policy, config.seed + i, options, keep_frames=video is not None and i == 0)
             if expert is not None:
-                reference = rollout(env, expert, config.seed + i, config.episode_options(i))
+                reference = rollout(env, expert, config.seed + i, options)
                 r.expert_units = [u.name for u in reference.units]
             results.append(r)
             bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
